@@ -1,0 +1,11 @@
+"""lerobot_rl2: RL² (adaptive RL latent compositional steering with test-time scaling) as a LeRobot policy.
+
+Importing this package registers the ``rl2`` policy type with LeRobot (``--policy.type=rl2``).
+"""
+
+from .configuration_rl2 import RL2Config
+from .modeling_rl2 import RL2Policy
+from .processor_rl2 import make_rl2_pre_post_processors
+
+__all__ = ["RL2Config", "RL2Policy", "make_rl2_pre_post_processors"]
+__version__ = "0.1.0"

@@ -1,0 +1,239 @@
+"""``RL2Config``: the ``rl2`` policy type (``--policy.type=rl2``).
+
+RL² wraps a frozen base VLA (``base_policy_path`` + ``base_policy_revision``) with three small heads. Each
+head has its own sub-config (``--policy.steering.*``, ``--policy.detector.*``, ``--policy.verifier.*``),
+as do latent extraction (``--policy.latent.*``) and candidate sampling (``--policy.sampling.*``).
+``--policy.mode`` picks the inference procedure (Algorithm 1 of the paper and its ablations).
+
+The base keeps its own normalization and tokenizer: the rl2 pipeline is pass-through (IDENTITY for every
+feature type) and :class:`~lerobot_rl2.modeling_rl2.RL2Policy` runs the base's saved processors itself, so
+``lerobot-train`` overriding normalizer stats with the current dataset's can never change what the
+frozen base sees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.optim.optimizers import AdamConfig
+
+MODES = (
+    "vanilla",  # 1 sample, original prompt
+    "repeated",  # N samples, original prompt
+    "rephrase",  # P prompts x S samples
+    "rl",  # steering head alone
+    "concat",  # half base, half steering-head samples
+    "rbf",  # rephrase + repulsive diversity guidance in early flow steps
+    "compose_always",  # composed VLA + steering velocities at every step
+    "compose_adaptive",  # the detector decides, per replanning step, between rephrase and compose
+)
+STEERING_ALGOS = ("qam", "bc", "cql")
+DETECTOR_TYPES = ("lstm", "mlp")
+VERIFIER_TYPES = ("critic", "oracle", "random", "contrastive", "remote")
+SELECTION_RULES = ("hierarchical", "argmax")
+
+
+class RL2ConfigError(Exception):
+    """An invalid ``--policy.*`` value. Deliberately not a ``ValueError``: draccus turns those into an
+    anonymous "Couldn't instantiate class" message, hiding what to fix."""
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise RL2ConfigError(f"--policy.{name}={value!r} is not valid; choose one of: {', '.join(choices)}.")
+
+
+@dataclass
+class LatentConfig:
+    """Which action-expert hidden states feed the steering head and the detector.
+
+    The latent is the input of the base's ``action_out_proj``: (tokens, width) per denoising step.
+    ``token_agg`` / ``step_agg``: ``mean``, ``first``, ``last``, ``index:<r>`` (relative position r in
+    [0, 1]) or ``concat:<k>`` (k evenly spaced entries, concatenated). Default = RL2-VLA's: mean over
+    action tokens at denoising step 0.
+    """
+
+    token_agg: str = "mean"
+    step_agg: str = "first"
+    drop_state_token: bool = True  # pi0 puts a state token first in the suffix
+
+    def __post_init__(self) -> None:
+        for name in ("token_agg", "step_agg"):
+            spec = getattr(self, name)
+            kind, _, arg = spec.partition(":")
+            if kind in ("mean", "first", "last") and not arg:
+                continue
+            if kind == "index" and arg.replace(".", "", 1).isdigit() and 0.0 <= float(arg) <= 1.0:
+                continue
+            if kind == "concat" and arg.isdigit() and int(arg) > 0:
+                continue
+            raise RL2ConfigError(
+                f"--policy.latent.{name}={spec!r} is not valid; "
+                "use mean, first, last, index:<r in [0,1]> or concat:<k>."
+            )
+
+
+@dataclass
+class SteeringConfig:
+    """The steering head: a QAM flow policy (or BC / CQL variant) on VLA latents. Defaults: RL2-VLA, pi0."""
+
+    algo: str = "qam"
+    horizon: int = 4  # H: action-chunk steps the head covers
+    action_dims: int = 7  # A: leading action dims the head covers; the rest follow the VLA velocity
+    hidden_dim: int = 512
+    num_layers: int = 4
+    num_critics: int = 10
+    critic_layer_norm: bool = True
+    discount: float = 0.99
+    target_tau: float = 0.005
+    pessimism: float = 0.5  # rho in mean - rho * std
+    flow_steps: int = 10
+    inv_temperature: float = 0.1  # paper: 0.1 for pi0, 0.02 for pi0.5
+    lr: float = 3e-4
+    grad_clip_norm: float = 1.0
+
+    def __post_init__(self) -> None:
+        _choice("steering.algo", self.algo, STEERING_ALGOS)
+        for name in ("horizon", "action_dims", "hidden_dim", "num_layers", "num_critics", "flow_steps"):
+            if getattr(self, name) <= 0:
+                raise RL2ConfigError(f"--policy.steering.{name} must be positive, got {getattr(self, name)}.")
+
+
+@dataclass
+class DetectorConfig:
+    """The SAFE failure detector on the same latents, with a functional conformal band."""
+
+    type: str = "lstm"
+    hidden_dim: int = 256
+    num_layers: int = 1
+    lambda_reg: float = 1.0
+    lr: float = 1e-3
+    alpha: float | None = None  # chosen by rl2-train-detector when None
+    band: str = "per_task"  # per_task | combined (unseen / OOD tasks)
+
+    def __post_init__(self) -> None:
+        _choice("detector.type", self.type, DETECTOR_TYPES)
+        _choice("detector.band", self.band, ("per_task", "combined"))
+        if self.alpha is not None and not 0.0 < self.alpha < 1.0:
+            raise RL2ConfigError(f"--policy.detector.alpha must be in (0, 1), got {self.alpha}.")
+
+
+@dataclass
+class VerifierConfig:
+    """Scores candidate action chunks; the inference loop picks the best."""
+
+    type: str = "critic"
+    remote_url: str | None = None  # RoboMonkey-style server, for type=remote
+    remote_timeout_s: float = 5.0
+    remote_retries: int = 2
+    fallback: str | None = None  # e.g. "critic": used (and logged) when the remote server fails
+
+    def __post_init__(self) -> None:
+        _choice("verifier.type", self.type, VERIFIER_TYPES)
+        if self.type == "remote" and not self.remote_url:
+            raise RL2ConfigError("--policy.verifier.type=remote needs --policy.verifier.remote_url=http://host:port.")
+
+
+@dataclass
+class SamplingConfig:
+    """How candidates are drawn and chosen. Defaults: the paper's pi0 setup (8 prompts x 5 samples)."""
+
+    num_prompts: int = 8  # P: original + P-1 rephrases
+    samples_per_prompt: int = 5  # S
+    compose_weight: float | None = None  # fixed w; None draws w ~ clip(N(mean, std), 0, 1) per candidate
+    compose_weight_mean: float = 0.5
+    compose_weight_std: float = 0.25
+    selection: str = "hierarchical"  # best prompt by mean score, then best sample; or flat argmax
+    gripper_vote: bool = True
+    num_flow_steps: int | None = None  # None: the base's own number of denoising steps
+
+    def __post_init__(self) -> None:
+        _choice("sampling.selection", self.selection, SELECTION_RULES)
+        if self.num_prompts < 1 or self.samples_per_prompt < 1:
+            raise RL2ConfigError("--policy.sampling.num_prompts and samples_per_prompt must be >= 1.")
+        if self.compose_weight is not None and not 0.0 <= self.compose_weight <= 1.0:
+            raise RL2ConfigError(f"--policy.sampling.compose_weight must be in [0, 1], got {self.compose_weight}.")
+
+
+@PreTrainedConfig.register_subclass("rl2")
+@dataclass
+class RL2Config(PreTrainedConfig):
+    """RL²: adaptive latent compositional steering of a frozen VLA with test-time scaling."""
+
+    # The frozen base VLA: a local directory or a Hub repo id (pin a revision for reproducibility).
+    base_policy_path: str | None = None
+    base_policy_revision: str | None = None
+
+    mode: str = "vanilla"
+    rephrases_path: str | None = None  # YAML/JSON: instruction -> list of rephrases
+
+    # Mirrors the base (filled from its config.json when left unset).
+    chunk_size: int | None = None
+    n_action_steps: int | None = None
+
+    latent: LatentConfig = field(default_factory=LatentConfig)
+    steering: SteeringConfig = field(default_factory=SteeringConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    verifier: VerifierConfig = field(default_factory=VerifierConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+
+    # Pass-through: the base's own saved processors normalize inside RL2Policy.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _choice("mode", self.mode, MODES)
+        if self.base_policy_path and (self.chunk_size is None or self.n_action_steps is None):
+            self._fill_from_base()
+        if self.chunk_size is not None and self.n_action_steps is not None and self.n_action_steps > self.chunk_size:
+            raise RL2ConfigError(
+                f"--policy.n_action_steps={self.n_action_steps} exceeds the base's chunk_size={self.chunk_size}."
+            )
+
+    def _fill_from_base(self) -> None:
+        """Copy chunk_size / n_action_steps from the base's config.json (clear error if unreadable)."""
+        from .base_loading import load_base_config
+
+        base_cfg, _ = load_base_config(self.base_policy_path, self.base_policy_revision)
+        if self.chunk_size is None:
+            self.chunk_size = base_cfg.chunk_size
+        if self.n_action_steps is None:
+            self.n_action_steps = min(base_cfg.n_action_steps, self.chunk_size)
+
+    def require_base(self) -> str:
+        """The base reference, or a clear error saying how to set it."""
+        if not self.base_policy_path:
+            raise RL2ConfigError(
+                "rl2 wraps a frozen base VLA: set --policy.base_policy_path=<Hub repo id or local dir> "
+                "(and optionally --policy.base_policy_revision=<commit>)."
+            )
+        return self.base_policy_path
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size or 1))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(lr=self.steering.lr, grad_clip_norm=self.steering.grad_clip_norm)
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        """Features come from the dataset/env; the policy checks them against the base at load time."""

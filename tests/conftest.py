@@ -1,0 +1,36 @@
+"""Shared fixtures: tiny offline base VLAs (LeRobot's own classes) built once per test session."""
+
+from __future__ import annotations
+
+import os
+
+# Nothing in the test-suite may reach the Hugging Face Hub.
+os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from lerobot_rl2.tiny_bases import SUPPORTED_KINDS, make_tiny_base
+
+B = 2
+
+
+@pytest.fixture(scope="session")
+def tiny_base_dirs(tmp_path_factory) -> dict[str, Path]:
+    """A saved tiny base per kind: {"pi0": dir, "pi05": dir, "smolvla": dir}."""
+    root = tmp_path_factory.mktemp("tiny_bases")
+    return {kind: make_tiny_base(kind, root / kind, seed=1) for kind in SUPPORTED_KINDS}
+
+
+def make_batch(batch_size: int = B, task: str = "pick up the red cube and put it in the toolbox", seed: int = 0):
+    """A raw observation batch shaped like our sim's (two 32x32 cameras, 7-d state) plus task strings."""
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.images.front": torch.rand(batch_size, 3, 32, 32, generator=g),
+        "observation.images.wrist": torch.rand(batch_size, 3, 32, 32, generator=g),
+        "observation.state": torch.randn(batch_size, 7, generator=g),
+        "task": [task] * batch_size,
+    }

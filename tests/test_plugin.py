@@ -1,0 +1,210 @@
+"""The `rl2` policy type: discovery by LeRobot, config validation, and save/reload of the wrapper."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import make_batch
+from safetensors import safe_open
+
+from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
+from lerobot_rl2.base_loading import BaseCheckpointError
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+
+
+def _run(args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+def test_lerobot_discovers_the_plugin_in_a_fresh_interpreter():
+    code = (
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "from lerobot.policies.factory import get_policy_class\n"
+        "print(PreTrainedConfig.get_choice_class('rl2').__name__, get_policy_class('rl2').__name__)\n"
+    )
+    r = _run([sys.executable, "-c", code])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[-2:] == ["RL2Config", "RL2Policy"]
+
+
+def test_import_registers_rl2():
+    r = _run(
+        [
+            sys.executable,
+            "-c",
+            "import lerobot_policy_rl2\nfrom lerobot.configs.policies import "
+            "PreTrainedConfig\nprint(PreTrainedConfig.get_choice_class('rl2'))",
+        ]
+    )
+    assert r.returncode == 0 and "RL2Config" in r.stdout, r.stderr
+
+
+def test_lerobot_train_help_parses():
+    r = _run([str(BIN / "lerobot-train"), "--policy.type=rl2", "--help"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    for flag in (
+        "--policy.base_policy_path",
+        "--policy.steering.algo",
+        "--policy.detector.type",
+        "--policy.verifier.type",
+        "--policy.sampling.num_prompts",
+        "--policy.mode",
+    ):
+        assert flag in r.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--mode=fancy"], "--policy.mode='fancy' is not valid"),
+        (["--steering.algo=ppo"], "--policy.steering.algo='ppo' is not valid"),
+        (["--latent.token_agg=median"], "--policy.latent.token_agg='median' is not valid"),
+        (["--verifier.type=remote"], "needs --policy.verifier.remote_url"),
+        (["--sampling.compose_weight=1.5"], "compose_weight must be in"),
+    ],
+)
+def test_bad_config_values_fail_clearly(args, message):
+    import re
+
+    import draccus
+    from draccus.utils import DecodingError
+
+    from lerobot_rl2.configuration_rl2 import RL2ConfigError
+
+    # sub-config errors arrive wrapped in draccus' DecodingError, which keeps our message
+    with pytest.raises((RL2ConfigError, DecodingError), match=re.escape(message)):
+        draccus.parse(RL2Config, args=[*args, "--push_to_hub=false"])
+
+
+def test_cli_shows_the_reason():
+    r = _run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=rl2",
+            "--policy.mode=fancy",
+            "--dataset.repo_id=x/y",
+            "--policy.push_to_hub=false",
+        ]
+    )
+    assert r.returncode != 0 and "--policy.mode='fancy' is not valid; choose one of: vanilla" in r.stderr
+
+
+def test_unknown_field_in_saved_config_fails(tmp_path, tiny_base_dirs):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False)
+    cfg._save_pretrained(tmp_path)
+    data = json.loads((tmp_path / "config.json").read_text())
+    data["steering"]["not_a_field"] = 3
+    (tmp_path / "config.json").write_text(json.dumps(data))
+    with pytest.raises(Exception, match="not_a_field"):
+        PreTrainedConfig.from_pretrained(tmp_path)
+
+
+def test_cli_unknown_flag_fails():
+    r = _run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=rl2",
+            "--policy.steering.not_a_flag=1",
+            "--dataset.repo_id=x/y",
+            "--policy.push_to_hub=false",
+        ]
+    )
+    assert r.returncode != 0
+    assert "not_a_flag" in r.stderr
+
+
+def test_missing_base_is_a_clear_error():
+    from lerobot_rl2.configuration_rl2 import RL2ConfigError
+
+    with pytest.raises(RL2ConfigError, match=r"set --policy\.base_policy_path"):
+        RL2Policy(RL2Config(push_to_hub=False))
+
+
+def test_missing_base_weights_name_the_path(tiny_base_dirs, tmp_path):
+    import shutil
+
+    bad = tmp_path / "base_without_weights"
+    shutil.copytree(tiny_base_dirs["smolvla"], bad)
+    (bad / "model.safetensors").unlink()
+    with pytest.raises(BaseCheckpointError, match=str(bad)):
+        RL2Policy(RL2Config(base_policy_path=str(bad), push_to_hub=False))
+
+
+def test_config_mirrors_base_chunking(tiny_base_dirs):
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False)
+    assert cfg.chunk_size == 10 and cfg.n_action_steps == 10
+    assert cfg.action_delta_indices == list(range(10))
+    from lerobot_rl2.configuration_rl2 import RL2ConfigError
+
+    with pytest.raises(RL2ConfigError, match="exceeds"):
+        RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), n_action_steps=20, push_to_hub=False)
+
+
+def test_action_dim_mismatch_is_caught(tiny_base_dirs):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False)
+    cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(6,))}
+    with pytest.raises(ValueError, match="Action dim mismatch"):
+        RL2Policy(cfg)
+
+
+@pytest.mark.parametrize("kind", ["pi0", "pi05", "smolvla"])
+def test_rl2_save_reload_identical_actions_and_no_base_weights(kind, tiny_base_dirs, tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs[kind]), device="cpu", push_to_hub=False))
+    pre, post = make_rl2_pre_post_processors(policy.config)
+    batch = make_batch()
+    base_cfg = policy.base.config
+    noise = torch.randn(2, base_cfg.chunk_size, base_cfg.max_action_dim, generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        a1 = post(policy.select_action(pre(dict(batch)), noise=noise))
+    assert a1.shape == (2, 7)
+
+    out = tmp_path / "rl2"
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    with safe_open(str(out / "model.safetensors"), framework="pt") as f:
+        assert not [k for k in f.keys() if k.startswith(("_base", "base", "model."))]  # noqa: SIM118
+    assert json.loads((out / "config.json").read_text())["base_policy_path"] == str(tiny_base_dirs[kind])
+
+    reloaded = RL2Policy.from_pretrained(out)
+    pre2, post2 = make_pre_post_processors(reloaded.config, pretrained_path=str(out))
+    with torch.inference_mode():
+        a2 = post2(reloaded.select_action(pre2(dict(batch)), noise=noise))
+    torch.testing.assert_close(a2, a1, rtol=0, atol=0)
+    # the queue replays the chunk: the next action is the chunk's second step, not a re-plan
+    with torch.inference_mode():
+        a3 = post2(reloaded.select_action(pre2(dict(batch)), noise=noise * 0))
+    assert not torch.equal(a3, a2)
+
+
+def test_base_stays_out_of_registry_but_follows_device_and_mode(tiny_base_dirs):
+    policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False))
+    assert list(policy.state_dict()) == [] and list(policy.parameters()) == []
+    policy.train()
+    assert policy.training and not policy.base.training
+    policy.to(torch.float64)
+    assert next(policy.base.parameters()).dtype == torch.float64
+
+
+def test_make_tiny_base_cli(tmp_path):
+    r = _run([str(BIN / "rl2-make-tiny-base"), "--kind=smolvla", f"--output_dir={tmp_path / 'b'}"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "b" / "model.safetensors").is_file()
+    policy = RL2Policy(RL2Config(base_policy_path=str(tmp_path / "b"), push_to_hub=False))
+    assert policy.config.chunk_size == 10
