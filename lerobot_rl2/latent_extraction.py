@@ -1,0 +1,126 @@
+"""Latents for offline RL: the frozen base's action-expert features for every frame of a dataset.
+
+:class:`LatentExtractor` turns a batch of frames (as LeRobot's dataloader yields them) into the
+aggregated latent (``--policy.latent.*``) and the base's own action chunk, with per-frame deterministic
+noise, so that ``rl2-extract-latents`` (precomputed columns) and training on the fly give the same
+values. :func:`offline_rl_targets` derives chunked-TD quantities from per-frame rewards.
+
+Column names written to a derived dataset (none starts with ``observation.`` or ``action``, so LeRobot
+neither normalizes them nor mistakes them for policy outputs):
+
+- ``rl2.latent`` (D,) — latent of the frame, prompt = the frame's task;
+- ``rl2.next_latent`` (D,) — latent H frames later in the same episode (clamped to its last frame);
+- ``rl2.chunk_reward`` (1,) — Σ_{i<H} γ^i r_{t+i}, stopping after the first terminal;
+- ``rl2.next_mask`` (1,) — 0 if a terminal falls inside the chunk (no bootstrap), else 1;
+- ``rl2.base_action`` (chunk · action_dim,) — the base's own sampled chunk in robot units, flattened
+  (LeRobot's stats code rejects 2-D columns; the shape is in ``meta/rl2_latents.json``);
+- ``next.reward`` / ``next.done`` — only when the source has none: −1 per step, 0 and terminal on the
+  last ``terminal_steps`` frames of each episode (the V-GPS / RL2 convention).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .adapters import CandidateSampler
+from .configuration_rl2 import LatentConfig
+from .latents import aggregate_latents, latent_dim
+
+LATENT = "rl2.latent"
+NEXT_LATENT = "rl2.next_latent"
+CHUNK_REWARD = "rl2.chunk_reward"
+NEXT_MASK = "rl2.next_mask"
+BASE_ACTION = "rl2.base_action"
+META_FILE = "rl2_latents.json"  # in <dataset>/meta/: how the columns were made
+
+
+def frame_noise(indices: Tensor | list[int], shape: tuple[int, int], seed: int) -> Tensor:
+    """Flow noise that depends only on (seed, global frame index): identical across batchings/shards."""
+    out = [torch.randn(shape, generator=torch.Generator().manual_seed(seed * 1_000_003 + int(i))) for i in indices]
+    return torch.stack(out)
+
+
+class LatentExtractor:
+    """Frames → (latent, base action chunk) with the frozen base. One candidate per frame, its own task."""
+
+    def __init__(self, policy: Any, preprocessor: Any, postprocessor: Any, latent_cfg: LatentConfig, seed: int = 0):
+        self.sampler = CandidateSampler(
+            policy, preprocessor, postprocessor, keep_state_token=not latent_cfg.drop_state_token
+        )
+        self.cfg = latent_cfg
+        self.seed = seed
+        a = self.sampler.adapter
+        tokens = a.chunk_size + (1 if getattr(a, "keep_state_token", False) else 0)
+        self.latent_dim = latent_dim(latent_cfg, a.latent_width, a.num_steps, tokens)
+
+    @torch.no_grad()
+    def __call__(self, batch: dict[str, Any], indices: Tensor | list[int]) -> tuple[Tensor, Tensor]:
+        """Returns ``latent`` (B, D) and ``base_action`` (B, chunk, action_dim) in robot units."""
+        a = self.sampler.adapter
+        tasks = batch["task"]
+        if isinstance(tasks, str):
+            tasks = [tasks]
+        noise = frame_noise(indices, (a.chunk_size, a.max_action_dim), self.seed)
+        cands = self.sampler.sample(batch, [[t] for t in tasks], 1, noise=noise)
+        latent = aggregate_latents(cands.latents[:, :, 0, 0], self.cfg)
+        return latent.float(), cands.actions[:, 0, 0].float()
+
+
+@dataclass
+class RewardConvention:
+    """Rewards when the dataset has no ``next.reward``: ``step_reward`` everywhere but the last
+    ``terminal_steps`` frames of each episode, which get ``final_reward`` and are terminal."""
+
+    step_reward: float = -1.0
+    final_reward: float = 0.0
+    terminal_steps: int = 3
+
+
+def convention_rewards(episode_index: np.ndarray, conv: RewardConvention) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame (reward, done) for frames in global order, from episode membership only."""
+    n = len(episode_index)
+    reward = np.full(n, conv.step_reward, dtype=np.float32)
+    done = np.zeros(n, dtype=bool)
+    for ep in np.unique(episode_index):
+        idx = np.flatnonzero(episode_index == ep)
+        last = idx[-conv.terminal_steps :] if conv.terminal_steps > 0 else idx[:0]
+        reward[last] = conv.final_reward
+        done[last] = True
+    return reward, done
+
+
+def offline_rl_targets(
+    latents: np.ndarray, reward: np.ndarray, done: np.ndarray, episode_index: np.ndarray, horizon: int, discount: float
+) -> dict[str, np.ndarray]:
+    """Chunked-TD quantities per frame t (global order; episodes contiguous):
+    next latent at t+H (clamped in-episode), Σ_{i<H} γ^i r_{t+i} up to and including the first terminal,
+    and the bootstrap mask (0 once a terminal is reached inside the chunk)."""
+    n = len(reward)
+    next_latent = np.empty_like(latents)
+    chunk_reward = np.zeros((n, 1), dtype=np.float32)
+    next_mask = np.ones((n, 1), dtype=np.float32)
+    for ep in np.unique(episode_index):
+        idx = np.flatnonzero(episode_index == ep)
+        if not np.all(np.diff(idx) == 1):
+            raise ValueError(f"episode {ep} is not contiguous in the dataset; cannot build chunked targets")
+        start, end = idx[0], idx[-1]
+        for t in idx:
+            total, alive = 0.0, True
+            for i in range(horizon):
+                j = t + i
+                if j > end:
+                    break
+                total += (discount**i) * float(reward[j])
+                if done[j]:
+                    alive = False
+                    break
+            chunk_reward[t, 0] = total
+            next_mask[t, 0] = 1.0 if alive else 0.0
+            next_latent[t] = latents[min(t + horizon, end)]
+        del start
+    return {NEXT_LATENT: next_latent, CHUNK_REWARD: chunk_reward, NEXT_MASK: next_mask}

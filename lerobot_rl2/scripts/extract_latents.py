@@ -1,0 +1,249 @@
+"""``rl2-extract-latents``: add the frozen base's latents (and offline-RL targets) to a LeRobotDataset.
+
+Reads any LeRobotDataset v3 (``--repo_id`` with optional ``--root``) and writes a *derived* dataset to
+``--output_dir`` holding every original column plus the ``rl2.*`` columns described in
+:mod:`lerobot_rl2.latent_extraction`; statistics are recomputed for the new columns.
+
+- **Resumable**: each batch of frames is written atomically to ``<work_dir>/batch-XXXXXX.safetensors``
+  before the next starts; a re-run skips finished batches (same batch boundaries, same per-frame noise:
+  identical values), so a kill loses at most the batch in flight and never duplicates a frame.
+- **Shardable**: under ``accelerate launch --num_processes=K rl2-extract-latents ...`` process p takes
+  batches p, p+K, …; the main process assembles the dataset once all batches exist.
+
+Example::
+
+    rl2-extract-latents --repo_id=local/piperx_demos --root=data/demos \\
+        --base_policy_path=outputs/base/checkpoints/last/pretrained_model \\
+        --output_dir=data/demos_latents --horizon=4
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from lerobot_rl2.configuration_rl2 import LatentConfig
+from lerobot_rl2.latent_extraction import (
+    BASE_ACTION,
+    CHUNK_REWARD,
+    LATENT,
+    META_FILE,
+    NEXT_LATENT,
+    NEXT_MASK,
+    LatentExtractor,
+    RewardConvention,
+    convention_rewards,
+    offline_rl_targets,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class ExtractLatentsConfig:
+    repo_id: str = ""  # source dataset (Hub id, or any name with --root)
+    root: str | None = None
+    base_policy_path: str = ""
+    base_policy_revision: str | None = None
+    output_dir: str = ""
+    output_repo_id: str | None = None  # default: <repo_id>_rl2_latents
+    work_dir: str | None = None  # default: <output_dir>.parts
+    latent: LatentConfig = field(default_factory=LatentConfig)
+    horizon: int = 4  # H of the steering head (chunked TD)
+    discount: float = 0.99
+    rewards: RewardConvention = field(default_factory=RewardConvention)
+    batch_size: int = 32
+    num_workers: int = 0
+    seed: int = 0
+    device: str | None = None
+    stop_after_batches: int | None = None  # testing aid: SIGKILL this process after N new batches
+
+
+class ExtractionError(ValueError):
+    """The dataset and the base VLA do not fit together."""
+
+
+def check_compatibility(ds_features: dict, base_cfg) -> None:
+    """Clear errors for missing cameras, state / action shape mismatches between dataset and base."""
+    from lerobot.configs.types import FeatureType
+    from lerobot.utils.constants import ACTION
+
+    for key, ft in base_cfg.input_features.items():
+        if key not in ds_features:
+            cams = sorted(k for k, v in ds_features.items() if v.get("dtype") in ("image", "video"))
+            raise ExtractionError(
+                f"The base VLA needs {key!r} but the dataset has no such column (its cameras: {cams}). "
+                "Use a dataset recorded with the same camera names, or rename the columns first."
+            )
+        if ft.type is not FeatureType.VISUAL and tuple(ds_features[key]["shape"]) != tuple(ft.shape):
+            raise ExtractionError(
+                f"Feature {key!r}: the dataset has shape {tuple(ds_features[key]['shape'])}, the base expects "
+                f"{tuple(ft.shape)}."
+            )
+    base_a = tuple(base_cfg.output_features[ACTION].shape)
+    ds_a = tuple(ds_features.get(ACTION, {}).get("shape", ()))
+    if ds_a != base_a:
+        raise ExtractionError(f"Action dim mismatch: the dataset's action has shape {ds_a}, the base outputs {base_a}.")
+
+
+def _batch_file(work: Path, k: int) -> Path:
+    return work / f"batch-{k:06d}.safetensors"
+
+
+def compute_batches(cfg: ExtractLatentsConfig, dataset, extractor: LatentExtractor, work: Path) -> None:
+    """Compute this process's missing batches (resumable, shard-aware)."""
+    from accelerate import PartialState
+
+    state = PartialState()
+    n = len(dataset)
+    n_batches = (n + cfg.batch_size - 1) // cfg.batch_size
+    mine = [k for k in range(n_batches) if k % state.num_processes == state.process_index]
+    todo = [k for k in mine if not _batch_file(work, k).exists()]
+    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"latents [{state.process_index}]",
+               disable=not state.is_local_main_process and state.num_processes > 1)  # fmt: skip
+    for new, k in enumerate(todo, start=1):
+        idx = list(range(k * cfg.batch_size, min(n, (k + 1) * cfg.batch_size)))
+        frames = [dataset[i] for i in idx]
+        batch = torch.utils.data.default_collate(frames)
+        latent, base_action = extractor(batch, idx)
+        tmp = work / f".tmp-{k:06d}-{os.getpid()}.safetensors"
+        save_file(
+            {"index": torch.tensor(idx), "latent": latent.cpu().contiguous(), "base_action": base_action.cpu()},
+            str(tmp),
+        )
+        os.replace(tmp, _batch_file(work, k))  # atomic: a batch file is complete or absent
+        bar.update(1)
+        if cfg.stop_after_batches is not None and new >= cfg.stop_after_batches:
+            os.kill(os.getpid(), signal.SIGKILL)  # simulate a hard kill (tests)
+    bar.close()
+    state.wait_for_everyone()
+
+
+def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, out: Path) -> Path:
+    """Gather all batches (each frame exactly once) and write the derived dataset with recomputed stats."""
+    from lerobot.datasets.dataset_tools import add_features, recompute_stats
+    from lerobot.utils.constants import DONE, REWARD
+
+    n = len(dataset)
+    latents = np.full((n, latent_dim), np.nan, dtype=np.float32)
+    chunk = None
+    seen = np.zeros(n, dtype=np.int64)
+    for f in sorted(work.glob("batch-*.safetensors")):
+        part = load_file(str(f))
+        idx = part["index"].numpy()
+        seen[idx] += 1
+        latents[idx] = part["latent"].numpy()
+        if chunk is None:
+            chunk = np.zeros((n, *part["base_action"].shape[1:]), dtype=np.float32)
+        chunk[idx] = part["base_action"].numpy()
+    if (seen != 1).any():
+        bad = np.flatnonzero(seen != 1)
+        raise RuntimeError(f"{len(bad)} frames missing or duplicated in {work} (e.g. {bad[:5].tolist()}); re-run.")
+
+    hf = dataset.hf_dataset
+    episode_index = np.asarray(hf["episode_index"]).reshape(-1)
+    features = dataset.meta.features
+    if REWARD in features and DONE in features:
+        reward = np.asarray(hf[REWARD], dtype=np.float32).reshape(-1)
+        done = np.asarray(hf[DONE]).reshape(-1).astype(bool)
+        source = "dataset"
+        extra = {}
+    else:
+        reward, done = convention_rewards(episode_index, cfg.rewards)
+        source = f"convention {asdict(cfg.rewards)}"
+        extra = {
+            REWARD: (reward.reshape(-1, 1), {"dtype": "float32", "shape": [1], "names": None}),
+            DONE: (done.reshape(-1, 1), {"dtype": "bool", "shape": [1], "names": None}),
+        }
+    targets = offline_rl_targets(latents, reward, done, episode_index, cfg.horizon, cfg.discount)
+    new_features = {
+        LATENT: (latents, {"dtype": "float32", "shape": [latent_dim], "names": None}),
+        NEXT_LATENT: (targets[NEXT_LATENT], {"dtype": "float32", "shape": [latent_dim], "names": None}),
+        CHUNK_REWARD: (targets[CHUNK_REWARD], {"dtype": "float32", "shape": [1], "names": None}),
+        NEXT_MASK: (targets[NEXT_MASK], {"dtype": "float32", "shape": [1], "names": None}),
+        # flattened: LeRobot's stats code cannot handle 2-D columns; the shape is in meta/rl2_latents.json
+        BASE_ACTION: (
+            chunk.reshape(n, -1),
+            {"dtype": "float32", "shape": [int(np.prod(chunk.shape[1:]))], "names": None},
+        ),
+        **extra,
+    }
+    repo_id = cfg.output_repo_id or f"{cfg.repo_id}_rl2_latents"
+    new_ds = add_features(dataset, new_features, output_dir=out, repo_id=repo_id)
+    recompute_stats(new_ds)
+    meta = {
+        "source_repo_id": cfg.repo_id,
+        "base_policy_path": cfg.base_policy_path,
+        "base_policy_revision": cfg.base_policy_revision,
+        "latent": asdict(cfg.latent),
+        "latent_dim": latent_dim,
+        "base_action_shape": list(chunk.shape[1:]),
+        "horizon": cfg.horizon,
+        "discount": cfg.discount,
+        "reward_source": source,
+        "seed": cfg.seed,
+    }
+    (out / "meta" / META_FILE).write_text(json.dumps(meta, indent=2))
+    return out
+
+
+def run(cfg: ExtractLatentsConfig) -> Path:
+    from accelerate import PartialState
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.base_loading import load_base_config, load_base_policy, load_base_processors
+
+    for name in ("repo_id", "base_policy_path", "output_dir"):
+        if not getattr(cfg, name):
+            raise SystemExit(f"rl2-extract-latents: --{name} is required")
+    out = Path(cfg.output_dir)
+    if (out / "meta" / META_FILE).is_file():
+        logger.info("%s already complete; nothing to do", out)
+        return out
+    if out.exists() and any(out.iterdir()):
+        raise SystemExit(f"{out} exists and was not written by rl2-extract-latents; choose another --output_dir")
+    state = PartialState()
+    dataset = LeRobotDataset(cfg.repo_id, root=cfg.root)
+    base_cfg, _ = load_base_config(cfg.base_policy_path, cfg.base_policy_revision)
+    check_compatibility(dataset.meta.features, base_cfg)
+    device = cfg.device or str(state.device)
+    policy, base_dir = load_base_policy(cfg.base_policy_path, cfg.base_policy_revision, device=device)
+    pre, post = load_base_processors(base_dir)
+    extractor = LatentExtractor(policy, pre, post, cfg.latent, seed=cfg.seed)
+    work = Path(cfg.work_dir or f"{out}.parts")
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "config.json").write_text(json.dumps(draccus.encode(cfg), indent=2, default=str))
+    compute_batches(cfg, dataset, extractor, work)
+    if state.is_main_process:
+        # assemble next to the output and rename at the end: an interrupted assembly leaves no half dataset
+        staging = out.with_name(out.name + ".assembling")
+        if staging.exists():
+            shutil.rmtree(staging)
+        staging.parent.mkdir(parents=True, exist_ok=True)
+        assemble(cfg, dataset, work, extractor.latent_dim, staging)
+        if out.exists():
+            out.rmdir()
+        os.replace(staging, out)
+        print(f"derived dataset with rl2 latents: {out} ({len(dataset)} frames, latent dim {extractor.latent_dim})")
+    state.wait_for_everyone()
+    return out
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO)
+    run(draccus.parse(ExtractLatentsConfig))
+
+
+if __name__ == "__main__":
+    main()
