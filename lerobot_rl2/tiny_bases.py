@@ -436,3 +436,44 @@ def make_tiny_base(
     post.save_pretrained(save_dir)
     spec.save(save_dir)
     return save_dir
+
+
+# ------------------------------------------------------------------------- tiny OpenVLA-style VLM
+def build_tiny_llava(save_dir: str | Path | None = None, vocab_size: int = 1024, image_size: int = 32, seed: int = 0):
+    """A tiny, random ``transformers``-native Llava (tiny CLIP vision tower + tiny Llama) with our BPE
+    tokenizer — the offline stand-in for OpenVLA's autoregressive action-token interface (the last 256
+    vocabulary ids are action bins, as in OpenVLA). Returns ``(model, processor)``; saved if ``save_dir``."""
+    import tempfile
+
+    from transformers import CLIPImageProcessor, LlavaConfig, LlavaForConditionalGeneration, LlavaProcessor
+
+    tok_dir = Path(save_dir) if save_dir is not None else Path(tempfile.mkdtemp())
+    tokenizer = build_tokenizer(tok_dir, vocab_size, extra_special_tokens={"image_token": "<image>"})
+    image_token_id = tokenizer.convert_tokens_to_ids("<image>")
+    config = LlavaConfig(
+        vision_config={
+            "model_type": "clip_vision_model", "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1,
+            "num_attention_heads": 2, "image_size": image_size, "patch_size": 8, "projection_dim": 32,
+        },
+        text_config={
+            "model_type": "llama", "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
+            "num_attention_heads": 4, "num_key_value_heads": 2, "vocab_size": vocab_size,
+            "max_position_embeddings": 256, "pad_token_id": tokenizer.pad_token_id,
+        },
+        image_token_index=image_token_id,
+        vision_feature_select_strategy="default",
+        vision_feature_layer=-1,
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    model = LlavaForConditionalGeneration(config).eval()
+    image_processor = CLIPImageProcessor(
+        size={"shortest_edge": image_size}, crop_size={"height": image_size, "width": image_size}
+    )
+    processor = LlavaProcessor(
+        image_processor=image_processor, tokenizer=tokenizer, patch_size=8, vision_feature_select_strategy="default",
+        num_additional_image_tokens=1,
+    )  # fmt: skip
+    if save_dir is not None:
+        model.save_pretrained(save_dir)
+        processor.save_pretrained(save_dir)
+    return model, processor
