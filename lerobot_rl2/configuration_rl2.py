@@ -93,6 +93,9 @@ class SteeringConfig:
     inv_temperature: float = 0.1  # paper: 0.1 for pi0, 0.02 for pi0.5
     lr: float = 3e-4
     grad_clip_norm: float = 1.0
+    # Clip sampled / scored actions to [-c, c] in the base's normalized space (QAM clips to 1 for
+    # bound-normalized actions); None for mean/std-normalized bases.
+    action_clip: float | None = None
 
     def __post_init__(self) -> None:
         _choice("steering.algo", self.algo, STEERING_ALGOS)
@@ -169,6 +172,10 @@ class RL2Config(PreTrainedConfig):
     mode: str = "vanilla"
     rephrases_path: str | None = None  # YAML/JSON: instruction -> list of rephrases
 
+    # Training the steering head: latents from the dataset's rl2.* columns (written by rl2-extract-latents)
+    # or computed on the fly with the frozen base ("base": slower, same values).
+    latent_source: str = "dataset"
+
     # Mirrors the base (filled from its config.json when left unset).
     chunk_size: int | None = None
     n_action_steps: int | None = None
@@ -191,6 +198,7 @@ class RL2Config(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _choice("mode", self.mode, MODES)
+        _choice("latent_source", self.latent_source, ("dataset", "base"))
         if self.base_policy_path and (self.chunk_size is None or self.n_action_steps is None):
             self._fill_from_base()
         if self.chunk_size is not None and self.n_action_steps is not None and self.n_action_steps > self.chunk_size:
@@ -218,8 +226,9 @@ class RL2Config(PreTrainedConfig):
         return self.base_policy_path
 
     @property
-    def observation_delta_indices(self) -> None:
-        return None
+    def observation_delta_indices(self) -> list[int] | None:
+        # on-the-fly latents need the observation H frames later (the chunked-TD next state)
+        return [0, self.steering.horizon] if self.latent_source == "base" else None
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -5,14 +5,16 @@ aggregated latent (``--policy.latent.*``) and the base's own action chunk, with 
 noise, so that ``rl2-extract-latents`` (precomputed columns) and training on the fly give the same
 values. :func:`offline_rl_targets` derives chunked-TD quantities from per-frame rewards.
 
-Column names written to a derived dataset (none starts with ``observation.`` or ``action``, so LeRobot
-neither normalizes them nor mistakes them for policy outputs):
+Column names written to a derived dataset. They start with ``observation.rl2.`` because LeRobot's
+processor pipelines carry only ``observation.*`` / ``action`` / a few fixed keys through to the policy;
+:class:`~lerobot_rl2.modeling_rl2.RL2Policy` removes them from its input features, so they are never
+normalized and never expected from an environment:
 
-- ``rl2.latent`` (D,) — latent of the frame, prompt = the frame's task;
-- ``rl2.next_latent`` (D,) — latent H frames later in the same episode (clamped to its last frame);
-- ``rl2.chunk_reward`` (1,) — Σ_{i<H} γ^i r_{t+i}, stopping after the first terminal;
-- ``rl2.next_mask`` (1,) — 0 if a terminal falls inside the chunk (no bootstrap), else 1;
-- ``rl2.base_action`` (chunk · action_dim,) — the base's own sampled chunk in robot units, flattened
+- ``observation.rl2.latent`` (D,) — latent of the frame, prompt = the frame's task;
+- ``observation.rl2.next_latent`` (D,) — latent H frames later in the same episode (clamped to its end);
+- ``observation.rl2.chunk_reward`` (1,) — Σ_{i<H} γ^i r_{t+i}, stopping after the first terminal;
+- ``observation.rl2.next_mask`` (1,) — 0 if a terminal falls inside the chunk (no bootstrap), else 1;
+- ``observation.rl2.base_action`` (chunk · action_dim,) — the base's own sampled chunk in robot units, flattened
   (LeRobot's stats code rejects 2-D columns; the shape is in ``meta/rl2_latents.json``);
 - ``next.reward`` / ``next.done`` — only when the source has none: −1 per step, 0 and terminal on the
   last ``terminal_steps`` frames of each episode (the V-GPS / RL2 convention).
@@ -31,11 +33,12 @@ from .adapters import CandidateSampler
 from .configuration_rl2 import LatentConfig
 from .latents import aggregate_latents, latent_dim
 
-LATENT = "rl2.latent"
-NEXT_LATENT = "rl2.next_latent"
-CHUNK_REWARD = "rl2.chunk_reward"
-NEXT_MASK = "rl2.next_mask"
-BASE_ACTION = "rl2.base_action"
+RL2_PREFIX = "observation.rl2."
+LATENT = RL2_PREFIX + "latent"
+NEXT_LATENT = RL2_PREFIX + "next_latent"
+CHUNK_REWARD = RL2_PREFIX + "chunk_reward"
+NEXT_MASK = RL2_PREFIX + "next_mask"
+BASE_ACTION = RL2_PREFIX + "base_action"
 META_FILE = "rl2_latents.json"  # in <dataset>/meta/: how the columns were made
 
 

@@ -21,6 +21,17 @@ from torch import Tensor, nn
 
 from .base_loading import load_base_policy, load_base_processors
 from .configuration_rl2 import RL2Config
+from .latent_extraction import (
+    CHUNK_REWARD,
+    LATENT,
+    META_FILE,
+    NEXT_LATENT,
+    NEXT_MASK,
+    RL2_PREFIX,
+    LatentExtractor,
+    RewardConvention,
+)
+from .steering import SteeringBatch, SteeringHead
 
 # Modes whose heads/inference loop are implemented in this version.
 _IMPLEMENTED_MODES = ("vanilla",)
@@ -48,6 +59,12 @@ class RL2Policy(PreTrainedPolicy):
         object.__setattr__(self, "_base_pre", base_pre)
         object.__setattr__(self, "_base_post", base_post)
         self._check_features_against_base()
+        extractor = LatentExtractor(base, base_pre, base_post, config.latent)
+        object.__setattr__(self, "_extractor", extractor)
+        self._check_steering_fits_base()
+        self.steering = SteeringHead(config.steering, obs_dim=extractor.latent_dim)
+        if dataset_meta is not None and config.latent_source == "dataset":
+            self._check_latent_columns(dataset_meta)
         self.reset()
 
     # ------------------------------------------------------------------------------------- base access
@@ -63,6 +80,10 @@ class RL2Policy(PreTrainedPolicy):
     def _check_features_against_base(self) -> None:
         """The dataset/env features must be what the base consumes; copy the base's when none are given."""
         base_cfg = self._base.config
+        # offline-RL columns (rl2-extract-latents) are data, not observations the policy consumes
+        self.config.input_features = {
+            k: v for k, v in (self.config.input_features or {}).items() if not k.startswith(RL2_PREFIX)
+        }
         if not self.config.input_features:
             self.config.input_features = dict(base_cfg.input_features)
         if not self.config.output_features:
@@ -85,6 +106,39 @@ class RL2Policy(PreTrainedPolicy):
                 f"the base VLA at {str(self._base_dir)!r} outputs {tuple(base_act)}."
             )
 
+    def _check_steering_fits_base(self) -> None:
+        sc, base_cfg = self.config.steering, self._base.config
+        action_dim = base_cfg.output_features[ACTION].shape[0]
+        if sc.action_dims > action_dim or sc.horizon > base_cfg.chunk_size:
+            raise ValueError(
+                f"--policy.steering covers {sc.horizon} steps x {sc.action_dims} dims, but the base VLA produces "
+                f"chunks of {base_cfg.chunk_size} x {action_dim}; lower --policy.steering.horizon / action_dims."
+            )
+
+    def _check_latent_columns(self, dataset_meta: Any) -> None:
+        """Training from rl2.* columns: they must exist and match this latent / horizon configuration."""
+        import json
+
+        missing = [k for k in (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK) if k not in dataset_meta.features]
+        if missing:
+            raise ValueError(
+                f"The dataset has no {missing} columns. Write them with `rl2-extract-latents "
+                f"--base_policy_path={self.config.base_policy_path} ...`, or train with --policy.latent_source=base "
+                "(computes latents on the fly, slower)."
+            )
+        meta_file = Path(dataset_meta.root) / "meta" / META_FILE
+        if not meta_file.is_file():
+            return
+        meta = json.loads(meta_file.read_text())
+        want = {"latent": vars(self.config.latent), "horizon": self.config.steering.horizon,
+                "discount": self.config.steering.discount, "latent_dim": self._extractor.latent_dim}  # fmt: skip
+        got = {k: meta.get(k) for k in want}
+        if got != want:
+            raise ValueError(
+                f"The dataset's rl2 latents were extracted with {got}, but this policy is configured for {want}. "
+                "Re-run rl2-extract-latents with matching --latent.* / --horizon / --discount."
+            )
+
     def _apply(self, fn, recurse: bool = True):
         super()._apply(fn, recurse)
         if "_base" in self.__dict__:
@@ -99,23 +153,86 @@ class RL2Policy(PreTrainedPolicy):
 
     # --------------------------------------------------------------------------------- LeRobot API
     def get_optim_params(self) -> list[nn.Parameter]:
-        params = [p for p in self.parameters() if p.requires_grad]
-        if not params:
-            raise RuntimeError(
-                "This rl2 policy has no trainable heads in this version of lerobot_policy_rl2 "
-                "(the steering head arrives with --policy.steering.*)."
-            )
-        return params
+        """The steering head's online networks (targets are EMA copies, the base is frozen)."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step: EMA target updates."""
+        self.steering.update_targets()
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         if "_base" in self.__dict__:
             self._base.reset()
 
-    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        raise RuntimeError(
-            "Training an rl2 policy needs a steering head (--policy.steering.*), not provided by this version."
-        )
+    def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """One QAM / BC update's losses on a lerobot-train batch (``reduction`` other than mean unsupported)."""
+        if reduction != "mean":
+            raise ValueError("rl2 trains with reduction='mean' only (no per-sample weighting)")
+        sb = self.steering_batch(batch)
+        loss, info = self.steering.compute_losses(sb)
+        return loss, info
+
+    def _normalized_head_actions(self, batch: dict[str, Any]) -> Tensor:
+        """The dataset's action chunk in the base's normalized space, first H steps x A dims, flattened."""
+        base_batch = self._base_pre(dict(batch))
+        actions = base_batch[ACTION]
+        if actions.dim() == 2:
+            raise ValueError("rl2 training needs action chunks: the dataset must provide action delta indices")
+        sc = self.config.steering
+        return actions[:, : sc.horizon, : sc.action_dims].reshape(actions.shape[0], -1).float()
+
+    def steering_batch(self, batch: dict[str, Any]) -> SteeringBatch:
+        """Latents, normalized action chunk and chunked-TD targets for a training batch."""
+        if self.config.latent_source == "dataset":
+            missing = [k for k in (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK) if k not in batch]
+            if missing:
+                raise KeyError(f"batch lacks {missing}: run rl2-extract-latents, or use --policy.latent_source=base")
+            return SteeringBatch(
+                obs=batch[LATENT].float(), actions=self._normalized_head_actions(batch),
+                chunk_reward=batch[CHUNK_REWARD].float().reshape(-1), next_obs=batch[NEXT_LATENT].float(),
+                next_mask=batch[NEXT_MASK].float().reshape(-1),
+            )  # fmt: skip
+        return self._steering_batch_on_the_fly(batch)
+
+    @torch.no_grad()
+    def _steering_batch_on_the_fly(self, batch: dict[str, Any]) -> SteeringBatch:
+        """Same quantities as rl2-extract-latents writes, from frames t and t+H (observation delta indices)."""
+        sc = self.config.steering
+        meta = getattr(self.config, "_runtime_dataset_meta", None)
+        if meta is None:
+            raise RuntimeError("--policy.latent_source=base needs the dataset metadata (train with lerobot-train)")
+        obs_keys = [
+            k
+            for k in batch
+            if k.startswith("observation.") and not k.endswith("_is_pad") and not k.startswith(RL2_PREFIX)
+        ]
+        now = {k: (batch[k][:, 0] if k in obs_keys else v) for k, v in batch.items()}
+        nxt = {k: batch[k][:, 1] for k in obs_keys}
+        nxt["task"] = batch["task"]
+        index = batch["index"].long().reshape(-1)
+        ep = batch["episode_index"].long().reshape(-1)
+        ep_end = torch.as_tensor([int(meta.episodes["dataset_to_index"][int(e)]) - 1 for e in ep])
+        next_index = torch.minimum(index + sc.horizon, ep_end)
+        obs, _ = self._extractor({k: v for k, v in now.items() if k in obs_keys or k == "task"}, index.tolist())
+        next_obs, _ = self._extractor(nxt, next_index.tolist())
+        conv = RewardConvention()
+        reward = torch.zeros_like(index, dtype=torch.float32)
+        mask = torch.ones_like(reward)
+        alive = torch.ones_like(reward, dtype=torch.bool)
+        for i in range(sc.horizon):
+            t = index + i
+            valid = alive & (t <= ep_end)
+            terminal = t > ep_end - conv.terminal_steps
+            r = torch.where(terminal, torch.tensor(conv.final_reward), torch.tensor(conv.step_reward))
+            reward += valid.float() * (sc.discount**i) * r
+            mask = torch.where(valid & terminal, torch.zeros_like(mask), mask)
+            alive = alive & ~terminal
+        dev = self.steering.critic.out.weight.device
+        return SteeringBatch(
+            obs=obs.to(dev), actions=self._normalized_head_actions(now).to(dev), chunk_reward=reward.to(dev),
+            next_obs=next_obs.to(dev), next_mask=mask.to(dev),
+        )  # fmt: skip
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], noise: Tensor | None = None, **kwargs: Any) -> Tensor:

@@ -1,0 +1,125 @@
+"""QAM steering head: known answers on small problems, and the lean adjoint against autograd."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from lerobot_rl2.configuration_rl2 import SteeringConfig
+from lerobot_rl2.steering import EnsembleMLP, SteeringBatch, SteeringHead
+
+
+def _train(head: SteeringHead, sample_batch, steps: int, lr: float = 1e-3) -> None:
+    opt = torch.optim.Adam([p for p in head.parameters() if p.requires_grad], lr=lr)
+    for _ in range(steps):
+        loss, _ = head.compute_losses(sample_batch())
+        opt.zero_grad()
+        loss.backward()  # no global grad clipping: these tests check the method's fixed points
+        opt.step()
+        head.update_targets()
+
+
+def test_ensemble_is_k_independent_mlps():
+    ens = EnsembleMLP(k=3, in_dim=4, out_dim=2, hidden_dim=8, num_layers=2)
+    x = torch.randn(5, 4)
+    out = ens(x)
+    assert out.shape == (3, 5, 2)
+    # member 1 alone, written out by hand, gives the same values
+    h = x
+    for lin, g, b in zip(ens.hidden, ens.norm_scale, ens.norm_bias, strict=True):
+        h = torch.nn.functional.gelu(
+            torch.nn.functional.layer_norm(h @ lin.weight[1] + lin.bias[1], (8,)) * g[1] + b[1]
+        )
+    torch.testing.assert_close(out[1], h @ ens.out.weight[1] + ens.out.bias[1])
+    assert not torch.allclose(out[0], out[1])
+
+
+def test_chain_mdp_critic_converges_to_discounted_return():
+    """States 0..4 move right; reaching state 5 pays 1 and terminates: Q(s) = γ^(4 − s)."""
+    torch.manual_seed(0)
+    gamma, n = 0.9, 5
+    cfg = SteeringConfig(horizon=1, action_dims=1, hidden_dim=32, num_layers=2, num_critics=4, discount=gamma,
+                         target_tau=0.02, inv_temperature=0.0, flow_steps=5)  # fmt: skip
+    head = SteeringHead(cfg, obs_dim=n + 1)
+    eye = torch.eye(n + 1)
+
+    def batch():
+        s = torch.randint(0, n, (128,))
+        done = s + 1 == n
+        return SteeringBatch(obs=eye[s], actions=0.1 * torch.randn(128, 1), chunk_reward=done.float(),
+                             next_obs=eye[s + 1], next_mask=(~done).float())  # fmt: skip
+
+    _train(head, batch, steps=1500, lr=3e-3)
+    with torch.no_grad():
+        q = head.q_values(eye[:n], torch.zeros(n, 1)).mean(0)
+    expected = torch.tensor([gamma ** (n - 1 - s) for s in range(n)])
+    assert torch.all((q - expected).abs() <= 0.05 * expected), (q, expected)
+
+
+def test_bandit_actor_matches_tilted_distribution():
+    """Gaussian behaviour data, Q(a) = 2a, τ_inv = 0.5: the target is π_β·exp(a). For a Gaussian prior
+    N(μ, σ²) that is N(μ + σ², σ²). π_β is the prior *as sampled with 10 Euler steps* (which contracts the
+    data's N(0, 1) to σ ≈ 0.88: Euler error of the flow itself, not of QAM), so μ, σ are measured from it.
+    20 flow steps: with QAM's 10, the discretized memoryless SDE overshoots the tilted mean by ~15 % here
+    (20 steps: within 4 %; the error shrinks with the step count, as it must for a correct implementation)."""
+    torch.manual_seed(0)
+    cfg = SteeringConfig(horizon=1, action_dims=1, hidden_dim=64, num_layers=2, num_critics=2, inv_temperature=0.5,
+                         flow_steps=20, target_tau=0.05)  # fmt: skip
+    head = SteeringHead(cfg, obs_dim=1)
+
+    def batch():
+        a = torch.randn(256, 1)
+        return SteeringBatch(obs=torch.zeros(256, 1), actions=a, chunk_reward=2 * a[:, 0],
+                             next_obs=torch.zeros(256, 1), next_mask=torch.zeros(256))  # fmt: skip
+
+    _train(head, batch, steps=1500, lr=2e-3)
+    prior = head.sample(torch.zeros(20000, 1), field=head.prior)[:, 0]
+    mu, sigma = prior.mean().item(), prior.std().item()
+    assert abs(mu) < 0.1 and 0.8 < sigma < 1.05  # a sane BC prior
+    samples = head.sample(torch.zeros(20000, 1))[:, 0]
+    assert samples.mean().item() == pytest.approx(mu + 0.5 * 2 * sigma**2, rel=0.1), (samples.mean(), mu, sigma)
+    assert samples.std().item() == pytest.approx(sigma, rel=0.1), (samples.std(), sigma)
+
+
+class _Linear(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.w = nn.Parameter(0.3 * torch.randn(d, d))
+        self.c = nn.Parameter(torch.randn(d))
+
+    def forward(self, obs, x, s):
+        return x @ self.w.T + self.c * float(s)
+
+
+def test_lean_adjoint_equals_autograd_through_the_rollout():
+    torch.manual_seed(0)
+    cfg = SteeringConfig(horizon=1, action_dims=3, hidden_dim=16, num_layers=1, num_critics=2, flow_steps=6,
+                         inv_temperature=0.7)  # fmt: skip
+    head = SteeringHead(cfg, obs_dim=2)
+    head.target_prior = _Linear(3)
+    obs, k, h = torch.randn(4, 2), cfg.flow_steps, 1.0 / cfg.flow_steps
+    x0 = torch.randn(4, 3, requires_grad=True)
+    xs, x = [], x0
+    for i in range(k):  # deterministic rollout with the base drift b(x, s + h) = 2 f(x, s + h) - x / (s + h)
+        xs.append(x)
+        x.retain_grad()
+        s_next = i * h + h
+        x = x + h * (2 * head.target_prior(obs, x, s_next) - x / s_next)
+    cost = (-cfg.inv_temperature * head.q_values(obs, x, target=True).mean(0)).sum()
+    cost.backward()
+    terminal = head.terminal_adjoint(obs, x.detach())
+    adjs = head.lean_adjoint(obs, [t.detach() for t in xs], terminal)
+    for i in range(k):
+        torch.testing.assert_close(adjs[i], xs[i].grad, atol=1e-5, rtol=1e-4)
+    assert math.isfinite(adjs[0].norm().item())
+
+
+def test_bc_variant_deploys_the_prior():
+    head = SteeringHead(SteeringConfig(algo="bc", hidden_dim=16, num_layers=1, num_critics=2), obs_dim=4)
+    assert head.deployed is head.prior
+    b = SteeringBatch(torch.randn(8, 4), torch.randn(8, 28), torch.randn(8), torch.randn(8, 4), torch.ones(8))
+    _, info = head.compute_losses(b)
+    assert "adjoint_loss" not in info and "flow_loss" in info and "critic_loss" in info

@@ -1,0 +1,103 @@
+"""Training the steering head through lerobot-train: precomputed vs on-the-fly latents, checkpoints, resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors import safe_open
+from toy_data import write_toy_dataset
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+HEAD = ["--policy.steering.hidden_dim=32", "--policy.steering.num_layers=2", "--policy.steering.num_critics=2",
+        "--policy.steering.flow_steps=4"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def latent_dataset(tiny_base_dirs, tmp_path_factory):
+    from lerobot_rl2.scripts.extract_latents import ExtractLatentsConfig, run
+
+    root = tmp_path_factory.mktemp("train")
+    write_toy_dataset(root / "src", episodes=3, length=12)
+    out = run(ExtractLatentsConfig(repo_id="local/toy", root=str(root / "src"),
+                                   base_policy_path=str(tiny_base_dirs["smolvla"]), output_dir=str(root / "lat"),
+                                   batch_size=6))  # fmt: skip
+    return out
+
+
+def _train(args, timeout=600):
+    r = subprocess.run([str(BIN / "lerobot-train"), *args], capture_output=True, text=True, env=ENV, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-4000:]
+    return r
+
+
+def test_lerobot_train_saves_heads_only_and_resumes(latent_dataset, tiny_base_dirs, tmp_path):
+    out = tmp_path / "run"
+    _train(["--policy.type=rl2", f"--policy.base_policy_path={tiny_base_dirs['smolvla']}", *HEAD,
+            "--dataset.repo_id=local/toy_rl2_latents", f"--dataset.root={latent_dataset}", "--steps=4",
+            "--batch_size=4", "--save_freq=2", "--num_workers=0", "--policy.push_to_hub=false",
+            f"--output_dir={out}", "--log_freq=1", "--wandb.enable=false"])  # fmt: skip
+    ckpt = out / "checkpoints" / "000004" / "pretrained_model"
+    with safe_open(str(ckpt / "model.safetensors"), framework="pt") as f:
+        keys = list(f.keys())
+    assert keys and all(k.startswith("steering.") for k in keys), keys[:5]
+    assert any(k.startswith("steering.critic.") for k in keys) and any(
+        k.startswith("steering.target_prior") for k in keys
+    )
+    step4 = {k: v.clone() for k, v in _load(ckpt).items()}
+
+    _train([f"--config_path={ckpt / 'train_config.json'}", "--resume=true", "--steps=6", "--save_freq=2"])
+    state = json.loads((out / "checkpoints" / "000006" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 6
+    step6 = _load(out / "checkpoints" / "000006" / "pretrained_model")
+    assert any(not torch.equal(step4[k], step6[k]) for k in step4)  # it kept training
+
+
+def _load(d):
+    from safetensors.torch import load_file
+
+    return load_file(str(d / "model.safetensors"))
+
+
+def test_missing_latent_columns_is_a_clear_error(tiny_base_dirs, tmp_path):
+    write_toy_dataset(tmp_path / "plain", episodes=1, length=6)
+    r = subprocess.run(
+        [str(BIN / "lerobot-train"), "--policy.type=rl2", f"--policy.base_policy_path={tiny_base_dirs['smolvla']}",
+         "--dataset.repo_id=local/toy", f"--dataset.root={tmp_path / 'plain'}", "--steps=1", "--batch_size=2",
+         "--num_workers=0", "--policy.push_to_hub=false", f"--output_dir={tmp_path / 'o'}", "--wandb.enable=false"],
+        capture_output=True, text=True, env=ENV, timeout=600,
+    )  # fmt: skip
+    assert r.returncode != 0 and "rl2-extract-latents" in r.stderr and "latent_source=base" in r.stderr
+
+
+def test_on_the_fly_latents_equal_precomputed(latent_dataset, tiny_base_dirs):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+    from lerobot.utils.constants import ACTION
+
+    from lerobot_rl2 import RL2Config
+
+    meta = LeRobotDatasetMetadata("local/toy_rl2_latents", root=latent_dataset)
+    policies = {}
+    for source in ("dataset", "base"):
+        cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), latent_source=source, push_to_hub=False)
+        cfg.steering.hidden_dim, cfg.steering.num_critics = 32, 2
+        policies[source] = make_policy(cfg, ds_meta=meta)
+    fps, h, chunk = meta.fps, 4, policies["base"].config.chunk_size
+    obs_keys = [k for k in meta.features if k.startswith("observation.")]
+    deltas = {ACTION: [i / fps for i in range(chunk)], **{k: [0.0, h / fps] for k in obs_keys}}
+    ds_fly = LeRobotDataset("local/toy_rl2_latents", root=latent_dataset, delta_timestamps=deltas)
+    ds_pre = LeRobotDataset("local/toy_rl2_latents", root=latent_dataset,
+                            delta_timestamps={ACTION: deltas[ACTION]})  # fmt: skip
+    idx = [0, 5, 9, 11, 12, 30, 35]  # includes frames whose chunk crosses the episode end
+    fly = policies["base"].steering_batch(torch.utils.data.default_collate([ds_fly[i] for i in idx]))
+    pre = policies["dataset"].steering_batch(torch.utils.data.default_collate([ds_pre[i] for i in idx]))
+    for name in ("obs", "next_obs", "actions", "chunk_reward", "next_mask"):
+        torch.testing.assert_close(getattr(fly, name), getattr(pre, name), atol=1e-5, rtol=1e-5, msg=name)
+    assert pre.next_mask.min() == 0 and pre.next_mask.max() == 1  # both terminal and bootstrapped frames
