@@ -179,7 +179,8 @@ def test_rl2_save_reload_identical_actions_and_no_base_weights(kind, tiny_base_d
     pre.save_pretrained(out)
     post.save_pretrained(out)
     with safe_open(str(out / "model.safetensors"), framework="pt") as f:
-        assert not [k for k in f.keys() if k.startswith(("_base", "base", "model."))]  # noqa: SIM118
+        keys = list(f.keys())
+    assert keys and all(k.startswith("steering.") for k in keys)
     assert json.loads((out / "config.json").read_text())["base_policy_path"] == str(tiny_base_dirs[kind])
 
     reloaded = RL2Policy.from_pretrained(out)
@@ -187,6 +188,12 @@ def test_rl2_save_reload_identical_actions_and_no_base_weights(kind, tiny_base_d
     with torch.inference_mode():
         a2 = post2(reloaded.select_action(pre2(dict(batch)), noise=noise))
     torch.testing.assert_close(a2, a1, rtol=0, atol=0)
+    # the steering head comes back exactly: identical velocities and values
+    e = torch.randn(3, policy.steering.obs_dim)
+    x = torch.randn(3, policy.steering.act_dim)
+    with torch.no_grad():
+        torch.testing.assert_close(reloaded.steering.velocity(e, x, 0.3), policy.steering.velocity(e, x, 0.3))
+        torch.testing.assert_close(reloaded.steering.value(e, x), policy.steering.value(e, x))
     # the queue replays the chunk: the next action is the chunk's second step, not a re-plan
     with torch.inference_mode():
         a3 = post2(reloaded.select_action(pre2(dict(batch)), noise=noise * 0))
@@ -195,7 +202,10 @@ def test_rl2_save_reload_identical_actions_and_no_base_weights(kind, tiny_base_d
 
 def test_base_stays_out_of_registry_but_follows_device_and_mode(tiny_base_dirs):
     policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False))
-    assert list(policy.state_dict()) == [] and list(policy.parameters()) == []
+    assert all(k.startswith("steering.") for k in policy.state_dict())
+    base_ids = {id(p) for p in policy.base.parameters()}
+    assert not any(id(p) in base_ids for p in policy.parameters())
+    assert {id(p) for p in policy.get_optim_params()} <= {id(p) for p in policy.steering.parameters()}
     policy.train()
     assert policy.training and not policy.base.training
     policy.to(torch.float64)
