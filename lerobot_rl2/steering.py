@@ -32,17 +32,22 @@ from torch import Tensor, nn
 
 from .configuration_rl2 import SteeringConfig
 
-
 # ------------------------------------------------------------------------------------------ networks
+# Layer order and numerics follow QAM's Flax MLP (Dense → GELU(tanh approx.) → LayerNorm(eps 1e-6)), so
+# the official checkpoints convert exactly (lerobot_rl2.qam_import).
+LN_EPS = 1e-6
+
+
 class MLP(nn.Module):
-    """``num_layers`` hidden layers of ``hidden_dim`` (GELU, optional LayerNorm), then a linear output."""
+    """``num_layers`` hidden layers of ``hidden_dim`` (GELU, then optional LayerNorm), a linear output."""
 
     def __init__(self, in_dim: int, out_dim: int, hidden_dim: int, num_layers: int, layer_norm: bool = False):
         super().__init__()
         layers: list[nn.Module] = []
         d = in_dim
         for _ in range(num_layers):
-            layers += [nn.Linear(d, hidden_dim), nn.LayerNorm(hidden_dim) if layer_norm else nn.Identity(), nn.GELU()]
+            norm = nn.LayerNorm(hidden_dim, eps=LN_EPS) if layer_norm else nn.Identity()
+            layers += [nn.Linear(d, hidden_dim), nn.GELU(approximate="tanh"), norm]
             d = hidden_dim
         layers.append(nn.Linear(d, out_dim))
         self.net = nn.Sequential(*layers)
@@ -81,10 +86,9 @@ class EnsembleMLP(nn.Module):
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.k, -1, -1)
         for lin, g, b in zip(self.hidden, self.norm_scale, self.norm_bias, strict=True):
-            x = lin(x)
+            x = F.gelu(lin(x), approximate="tanh")
             if self.layer_norm:
-                x = F.layer_norm(x, x.shape[-1:]) * g + b
-            x = F.gelu(x)
+                x = F.layer_norm(x, x.shape[-1:], eps=LN_EPS) * g + b
         return self.out(x)
 
 

@@ -30,9 +30,8 @@ def test_ensemble_is_k_independent_mlps():
     # member 1 alone, written out by hand, gives the same values
     h = x
     for lin, g, b in zip(ens.hidden, ens.norm_scale, ens.norm_bias, strict=True):
-        h = torch.nn.functional.gelu(
-            torch.nn.functional.layer_norm(h @ lin.weight[1] + lin.bias[1], (8,)) * g[1] + b[1]
-        )
+        h = torch.nn.functional.gelu(h @ lin.weight[1] + lin.bias[1], approximate="tanh")
+        h = torch.nn.functional.layer_norm(h, (8,), eps=1e-6) * g[1] + b[1]
     torch.testing.assert_close(out[1], h @ ens.out.weight[1] + ens.out.bias[1])
     assert not torch.allclose(out[0], out[1])
 
