@@ -139,6 +139,49 @@ class RL2Policy(PreTrainedPolicy):
                 "Re-run rl2-extract-latents with matching --latent.* / --horizon / --discount."
             )
 
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg: Any = None,
+        dataset_meta: Any = None,
+    ) -> Any:
+        """Model card for the pushed heads: base reference, dataset, algorithm, hyperparameters, how to run."""
+        from dataclasses import asdict
+        from importlib.resources import files
+
+        from huggingface_hub import ModelCard, ModelCardData
+
+        base = str(self.config.base_policy_path)
+        is_hub_id = not Path(base).exists() and base.count("/") == 1
+        card_data = ModelCardData(
+            license=license or "apache-2.0",
+            library_name="lerobot",
+            pipeline_tag="robotics",
+            tags=sorted(set(tags or []) | {"robotics", "lerobot", "rl2", self.config.steering.algo}),
+            model_name="rl2",
+            datasets=dataset_repo_id,
+            base_model=base if is_hub_id else None,
+        )
+        template = files("lerobot_rl2.templates").joinpath("rl2_modelcard.md").read_text(encoding="utf-8")
+        return ModelCard.from_template(
+            card_data,
+            template_str=template,
+            base_policy_path=base,
+            base_policy_revision=self.config.base_policy_revision or "unpinned",
+            base_type=self._base.config.type,
+            dataset_repo_id=dataset_repo_id,
+            algo=self.config.steering.algo,
+            steering=asdict(self.config.steering),
+            latent=asdict(self.config.latent),
+            latent_dim=self.steering.obs_dim,
+            repo_id=self.config.repo_id or "<repo id>",
+            steps=getattr(cfg, "steps", None),
+            batch_size=getattr(cfg, "batch_size", None),
+        )
+
     def _apply(self, fn, recurse: bool = True):
         super()._apply(fn, recurse)
         if "_base" in self.__dict__:
