@@ -96,6 +96,8 @@ class SteeringConfig:
     # Clip sampled / scored actions to [-c, c] in the base's normalized space (QAM clips to 1 for
     # bound-normalized actions); None for mean/std-normalized bases.
     action_clip: float | None = None
+    cql_alpha: float = 5.0  # algo=cql: weight of the conservative penalty (V-GPS)
+    cql_init_temperature: float = 1.0  # algo=cql: initial SAC entropy temperature (auto-tuned)
 
     def __post_init__(self) -> None:
         _choice("steering.algo", self.algo, STEERING_ALGOS)

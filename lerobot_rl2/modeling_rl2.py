@@ -31,7 +31,7 @@ from .latent_extraction import (
     LatentExtractor,
     RewardConvention,
 )
-from .steering import SteeringBatch, SteeringHead
+from .steering import SteeringBatch, make_steering_head
 
 # Modes whose heads/inference loop are implemented in this version.
 _IMPLEMENTED_MODES = ("vanilla",)
@@ -62,7 +62,7 @@ class RL2Policy(PreTrainedPolicy):
         extractor = LatentExtractor(base, base_pre, base_post, config.latent)
         object.__setattr__(self, "_extractor", extractor)
         self._check_steering_fits_base()
-        self.steering = SteeringHead(config.steering, obs_dim=extractor.latent_dim)
+        self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
         if dataset_meta is not None and config.latent_source == "dataset":
             self._check_latent_columns(dataset_meta)
         self.reset()

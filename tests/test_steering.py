@@ -122,3 +122,31 @@ def test_bc_variant_deploys_the_prior():
     b = SteeringBatch(torch.randn(8, 4), torch.randn(8, 28), torch.randn(8), torch.randn(8, 4), torch.ones(8))
     _, info = head.compute_losses(b)
     assert "adjoint_loss" not in info and "flow_loss" in info and "critic_loss" in info
+
+
+def test_cql_is_conservative_and_stays_in_the_data_support():
+    """Data actions a ~ U(−0.6, 0.6) with reward a, one step. A plain critic would extrapolate the trend and
+    rate a = 0.95 (never seen) highest; CQL must rate it below every in-support action, and its actor must
+    stay inside the data's support."""
+    from lerobot_rl2.steering import CQLSteeringHead, make_steering_head
+
+    torch.manual_seed(0)
+    cfg = SteeringConfig(algo="cql", horizon=1, action_dims=1, hidden_dim=64, num_layers=2, num_critics=2,
+                         action_clip=1.0, target_tau=0.05, cql_init_temperature=0.05)  # fmt: skip
+    head = make_steering_head(cfg, obs_dim=1)
+    assert isinstance(head, CQLSteeringHead)
+
+    def batch():
+        a = torch.rand(256, 1) * 1.2 - 0.6
+        return SteeringBatch(obs=torch.zeros(256, 1), actions=a, chunk_reward=a[:, 0],
+                             next_obs=torch.zeros(256, 1), next_mask=torch.zeros(256))  # fmt: skip
+
+    _train(head, batch, steps=1500, lr=1e-3)
+    obs = torch.zeros(1, 1)
+    with torch.no_grad():
+        q = {v: head.value(obs, torch.tensor([[v]])).item() for v in (-0.5, 0.0, 0.5, 0.95)}
+        a = head.sample(torch.zeros(2000, 1))
+    assert q[0.95] < min(q[-0.5], q[0.0], q[0.5]) - 1.0, q  # out-of-support actions are not over-estimated
+    assert (a.abs() <= 0.7).float().mean() > 0.95, a.abs().max()
+    with pytest.raises(NotImplementedError):
+        head.velocity(obs, a[:1], 0.0)

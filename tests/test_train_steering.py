@@ -101,3 +101,34 @@ def test_on_the_fly_latents_equal_precomputed(latent_dataset, tiny_base_dirs):
     for name in ("obs", "next_obs", "actions", "chunk_reward", "next_mask"):
         torch.testing.assert_close(getattr(fly, name), getattr(pre, name), atol=1e-5, rtol=1e-5, msg=name)
     assert pre.next_mask.min() == 0 and pre.next_mask.max() == 1  # both terminal and bootstrapped frames
+
+
+@pytest.mark.parametrize("algo", ["qam", "bc", "cql"])
+def test_every_algo_takes_an_optimizer_step(algo, latent_dataset, tiny_base_dirs):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+    from lerobot.utils.constants import ACTION
+
+    from lerobot_rl2 import RL2Config
+
+    meta = LeRobotDatasetMetadata("local/toy_rl2_latents", root=latent_dataset)
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False)
+    cfg.steering.algo, cfg.steering.hidden_dim, cfg.steering.num_critics = algo, 32, 2
+    policy = make_policy(cfg, ds_meta=meta)
+    ds = LeRobotDataset(
+        "local/toy_rl2_latents",
+        root=latent_dataset,
+        delta_timestamps={ACTION: [i / meta.fps for i in range(policy.config.chunk_size)]},
+    )
+    batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
+    opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    policy.train()
+    loss, info = policy.forward(batch)
+    loss.backward()
+    opt.step()
+    policy.update()
+    assert torch.isfinite(loss) and "critic_loss" in info
+    changed = {k for k, v in policy.state_dict().items() if not torch.equal(v, before[k])}
+    assert any(k.startswith("steering.critic.") for k in changed)
+    assert any(k.startswith("steering.target_critic.") for k in changed)  # EMA update ran
