@@ -132,3 +132,17 @@ def test_every_algo_takes_an_optimizer_step(algo, latent_dataset, tiny_base_dirs
     changed = {k for k, v in policy.state_dict().items() if not torch.equal(v, before[k])}
     assert any(k.startswith("steering.critic.") for k in changed)
     assert any(k.startswith("steering.target_critic.") for k in changed)  # EMA update ran
+
+
+def test_two_process_training_through_accelerate(latent_dataset, tiny_base_dirs, tmp_path):
+    """LeRobot's multi-GPU path (accelerate + DDP), exercised with two CPU processes."""
+    out = tmp_path / "ddp"
+    cmd = [str(BIN / "accelerate"), "launch", "--cpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no",
+           "--dynamo_backend=no", str(BIN / "lerobot-train"), "--policy.type=rl2",
+           f"--policy.base_policy_path={tiny_base_dirs['smolvla']}", *HEAD, "--dataset.repo_id=local/toy_rl2_latents",
+           f"--dataset.root={latent_dataset}", "--steps=4", "--batch_size=4", "--save_freq=4", "--num_workers=0",
+           "--policy.push_to_hub=false", f"--output_dir={out}", "--wandb.enable=false"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=600)
+    assert r.returncode == 0, r.stderr[-4000:]
+    with safe_open(str(out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors"), framework="pt") as f:
+        assert all(k.startswith("steering.") for k in f.keys())  # noqa: SIM118
