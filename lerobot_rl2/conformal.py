@@ -1,0 +1,133 @@
+"""Where the CP band is computed: SAFE's one-sided, time-varying functional conformal band, and the
+α-selection heuristic of the RL² paper.
+
+Calibration uses **successful** rollouts only: their failure-score curves (edge-padded to a common
+length) are split into D1 (fits the mean curve μ_t and the modulation h_t) and D2 (calibration).
+With k = ⌈(|D1| + 1)(1 − α)⌉, h_t is the pointwise max |s_i(t) − μ_t| over the D1 curves whose sup-deviation
+is at most the k-th smallest (all of D1 when k > |D1|). The bandwidth is the (1 − α) quantile of
+max_t (s_j(t) − μ_t)/h_t over D2, and the band is μ_t + bw·h_t: a fresh successful curve stays under it
+everywhere with probability ≈ 1 − α. A rollout is flagged at the first t with s(t) ≥ band(t).
+
+Bands are defined on inference (replanning) steps; :func:`band_on_env_steps` stretches one to env steps
+when the policy replans every ``n_action_steps`` (``np.interp``, as RL2-VLA does). Past its end a band
+holds its last value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DEFAULT_ALPHAS = tuple(round(a, 2) for a in np.arange(0.05, 0.501, 0.05))
+
+
+def pad_curves(curves: list[np.ndarray], length: int | None = None) -> np.ndarray:
+    """Edge-pad variable-length score curves to (N, length)."""
+    length = length or max(len(c) for c in curves)
+    return np.stack([np.pad(np.asarray(c, float)[:length], (0, max(0, length - len(c))), mode="edge") for c in curves])
+
+
+@dataclass
+class ConformalBand:
+    """A calibrated band μ_t + bw·h_t over ``len(upper)`` steps."""
+
+    alpha: float
+    upper: np.ndarray  # (T,)
+    mean: np.ndarray = field(repr=False)
+    modulation: np.ndarray = field(repr=False)
+    bandwidth: float = 0.0
+
+    def at(self, t: int | np.ndarray) -> np.ndarray:
+        """Band value at step(s) t (held constant past the calibrated horizon)."""
+        return self.upper[np.minimum(np.asarray(t), len(self.upper) - 1)]
+
+    def first_flag(self, scores: np.ndarray) -> int | None:
+        """First step where ``scores`` reaches the band, or None."""
+        hit = np.flatnonzero(np.asarray(scores) >= self.at(np.arange(len(scores))))
+        return int(hit[0]) if hit.size else None
+
+    def to_dict(self) -> dict:
+        return {"alpha": self.alpha, "upper": self.upper.tolist(), "mean": self.mean.tolist(),
+                "modulation": self.modulation.tolist(), "bandwidth": self.bandwidth}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ConformalBand:
+        return cls(alpha=d["alpha"], upper=np.asarray(d["upper"]), mean=np.asarray(d["mean"]),
+                   modulation=np.asarray(d["modulation"]), bandwidth=d["bandwidth"])  # fmt: skip
+
+
+def calibrate_band(
+    success_curves: list[np.ndarray], alpha: float, fit_fraction: float = 0.3, seed: int = 0
+) -> ConformalBand:
+    """Functional CP band from successful rollouts' score curves (see the module docstring)."""
+    if len(success_curves) < 4:
+        raise ValueError(
+            f"calibrating a conformal band needs successful rollouts; got {len(success_curves)} (need >= 4). "
+            "Collect more rollouts, or check that the env reports is_success."
+        )
+    s = pad_curves(success_curves)
+    s = s[np.random.default_rng(seed).permutation(len(s))]
+    n1 = max(2, round(fit_fraction * len(s)))
+    d1, d2 = s[:n1], s[n1:]
+    mu = d1.mean(0)
+    dev = np.abs(d1 - mu)
+    k = math.ceil((n1 + 1) * (1 - alpha))
+    if k > n1:
+        h = dev.max(0) + 1e-8
+    else:
+        sup = dev.max(1)
+        gamma = np.sort(sup)[k - 1]
+        h = dev[sup <= gamma].max(0) + 1e-8
+    scores = ((d2 - mu) / h).max(1)
+    bw = float(np.quantile(scores, 1 - alpha))
+    return ConformalBand(alpha=alpha, upper=mu + bw * h, mean=mu, modulation=h, bandwidth=bw)
+
+
+def band_on_env_steps(band: ConformalBand, n_action_steps: int, episode_length: int | None = None) -> ConformalBand:
+    """Stretch a band on inference steps to env steps (replanning every ``n_action_steps``)."""
+    t_inf = np.arange(len(band.upper)) * n_action_steps
+    t_env = np.arange(episode_length or len(band.upper) * n_action_steps)
+
+    def stretch(x: np.ndarray) -> np.ndarray:
+        return np.interp(t_env, t_inf, x)
+
+    return ConformalBand(alpha=band.alpha, upper=stretch(band.upper), mean=stretch(band.mean),
+                         modulation=stretch(band.modulation), bandwidth=band.bandwidth)  # fmt: skip
+
+
+@dataclass
+class DetectionMetrics:
+    """Rollout-level detection quality of a band: failure = positive, flagged anywhere = predicted failure."""
+
+    alpha: float
+    tpr: float
+    tnr: float
+    balanced_accuracy: float
+    mean_detection_time: float  # first flag / length, averaged over detected failures (1.0 when none)
+
+
+def evaluate_band(band: ConformalBand, curves: list[np.ndarray], failed: list[bool]) -> DetectionMetrics:
+    """TPR (failed rollouts flagged anywhere), TNR (successful ones never flagged), their mean, timeliness."""
+    flags = [band.first_flag(c) for c in curves]
+    fail_idx = [i for i, f in enumerate(failed) if f]
+    succ_idx = [i for i, f in enumerate(failed) if not f]
+    if not fail_idx or not succ_idx:
+        raise ValueError(
+            "evaluating a detector needs both failed and successful rollouts "
+            f"(got {len(fail_idx)} failed, {len(succ_idx)} successful)"
+        )
+    tpr = np.mean([flags[i] is not None for i in fail_idx])
+    tnr = np.mean([flags[i] is None for i in succ_idx])
+    times = [flags[i] / len(curves[i]) for i in fail_idx if flags[i] is not None]
+    return DetectionMetrics(alpha=band.alpha, tpr=float(tpr), tnr=float(tnr), balanced_accuracy=float((tpr + tnr) / 2),
+                            mean_detection_time=float(np.mean(times)) if times else 1.0)  # fmt: skip
+
+
+def select_alphas(metrics: list[DetectionMetrics], k: int = 3, steering_beats_base: bool = True) -> list[float]:
+    """The paper's heuristic: the top-k α by balanced accuracy; ties broken towards the larger α (more
+    steering) when the steering head alone beats the base, otherwise towards the smaller α."""
+    sign = 1.0 if steering_beats_base else -1.0
+    ranked = sorted(metrics, key=lambda m: (-round(m.balanced_accuracy, 9), -sign * m.alpha))
+    return [m.alpha for m in ranked[:k]]
