@@ -117,6 +117,7 @@ class DetectorConfig:
     lr: float = 1e-3
     alpha: float | None = None  # chosen by rl2-train-detector when None
     band: str = "per_task"  # per_task | combined (unseen / OOD tasks)
+    band_length: int = 0  # inference steps of the calibrated band stored in the checkpoint (0: none yet)
 
     def __post_init__(self) -> None:
         _choice("detector.type", self.type, DETECTOR_TYPES)
@@ -151,8 +152,10 @@ class SamplingConfig:
     compose_weight_mean: float = 0.5
     compose_weight_std: float = 0.25
     selection: str = "hierarchical"  # best prompt by mean score, then best sample; or flat argmax
-    gripper_vote: bool = True
-    num_flow_steps: int | None = None  # None: the base's own number of denoising steps
+    gripper_dim: int | None = None  # action index of the gripper for the majority vote (None: no vote)
+    gripper_threshold: float = 0.0  # gripper values above it count as "closed"
+    rbf_scale: float = 20.0  # mode=rbf: strength of the repulsive diversity guidance (VLS)
+    rbf_until: float = 0.2  # mode=rbf: guidance while s < rbf_until (the early, noisy flow steps)
 
     def __post_init__(self) -> None:
         _choice("sampling.selection", self.selection, SELECTION_RULES)

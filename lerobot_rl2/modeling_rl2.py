@@ -21,6 +21,8 @@ from torch import Tensor, nn
 
 from .base_loading import load_base_policy, load_base_processors
 from .configuration_rl2 import RL2Config
+from .detector import make_detector
+from .inference import RL2Planner, StepTelemetry
 from .latent_extraction import (
     CHUNK_REWARD,
     LATENT,
@@ -31,10 +33,11 @@ from .latent_extraction import (
     LatentExtractor,
     RewardConvention,
 )
+from .rephrases import load_rephrases, prompts_for
 from .steering import SteeringBatch, make_steering_head
+from .verifiers import make_verifier
 
-# Modes whose heads/inference loop are implemented in this version.
-_IMPLEMENTED_MODES = ("vanilla",)
+PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
 
 
 class RL2Policy(PreTrainedPolicy):
@@ -46,10 +49,17 @@ class RL2Policy(PreTrainedPolicy):
     def __init__(self, config: RL2Config, dataset_stats: dict | None = None, dataset_meta: Any = None, **kwargs: Any):
         super().__init__(config)
         config.require_base()
-        if config.mode not in _IMPLEMENTED_MODES:
-            raise NotImplementedError(
-                f"--policy.mode={config.mode} needs the steering/detector/verifier heads, which this version of "
-                f"lerobot_policy_rl2 does not provide yet; available: {', '.join(_IMPLEMENTED_MODES)}."
+        if config.mode == "compose_adaptive" and config.detector.band_length == 0:
+            raise ValueError(
+                "--policy.mode=compose_adaptive needs a trained detector with a calibrated conformal band, and this "
+                "checkpoint has none. Train and calibrate one (rl2-train-detector), or pick another mode."
+            )
+        self._rephrases = load_rephrases(config.rephrases_path) if config.rephrases_path else None
+        if config.mode in PROMPT_MODES and config.sampling.num_prompts > 1 and self._rephrases is None:
+            raise ValueError(
+                f"--policy.mode={config.mode} samples {config.sampling.num_prompts} prompts per step: give "
+                "--policy.rephrases_path=<YAML/JSON: instruction -> list of rephrases>, or "
+                "--policy.sampling.num_prompts=1."
             )
         base, base_dir = load_base_policy(config.base_policy_path, config.base_policy_revision, device=config.device)
         base_pre, base_post = load_base_processors(base_dir)
@@ -63,6 +73,12 @@ class RL2Policy(PreTrainedPolicy):
         object.__setattr__(self, "_extractor", extractor)
         self._check_steering_fits_base()
         self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
+        self.detector = make_detector(config.detector, extractor.latent_dim)
+        self.register_buffer("detector_band", torch.full((config.detector.band_length,), float("inf")))
+        planner = RL2Planner(config, extractor.sampler, self.steering,
+                             make_verifier(config.verifier, self.steering, config.steering.horizon,
+                                           config.steering.action_dims), self.detector, None)  # fmt: skip
+        object.__setattr__(self, "_planner", planner)
         if dataset_meta is not None and config.latent_source == "dataset":
             self._check_latent_columns(dataset_meta)
         self.reset()
@@ -205,8 +221,19 @@ class RL2Policy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._step = 0
+        self._current_prompts: list[str] | None = None
+        self.telemetry: list[StepTelemetry] = []
         if "_base" in self.__dict__:
             self._base.reset()
+        if "detector" in self._modules:
+            self.detector.reset()
+
+    def set_detector_band(self, band: Any) -> None:
+        """Install a calibrated conformal band (inference steps) for ``compose_adaptive``."""
+        values = torch.as_tensor(band, dtype=torch.float32).reshape(-1)
+        self.config.detector.band_length = values.numel()
+        self.detector_band = values.to(self.detector_band.device)
 
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict]:
         """One QAM / BC update's losses on a lerobot-train batch (``reduction`` other than mean unsupported)."""
@@ -282,8 +309,12 @@ class RL2Policy(PreTrainedPolicy):
         """One action chunk (B, chunk_size, action_dim), unnormalized, on the policy's device.
 
         ``batch`` is what the rl2 preprocessor outputs: raw observations plus ``task`` strings. The base's
-        own processors normalize and tokenize them. ``noise`` (B, chunk, max_action_dim) fixes the flow noise.
+        own processors normalize and tokenize them. ``vanilla`` runs the base's own sampler (``noise``
+        (B, chunk, max_action_dim) fixes its flow noise); every other mode runs Algorithm 1
+        (:class:`~lerobot_rl2.inference.RL2Planner`).
         """
+        if self.config.mode != "vanilla":
+            return self._plan(batch)
         base_batch = self._base_pre(dict(batch))
         chunk = (
             self._base.predict_action_chunk(base_batch, noise=noise)
@@ -292,6 +323,21 @@ class RL2Policy(PreTrainedPolicy):
         )
         device = chunk.device
         return self._base_post(chunk).to(device)
+
+    def _plan(self, batch: dict[str, Any]) -> Tensor:
+        tasks = batch.get("task")
+        b = next(v.shape[0] for k, v in batch.items() if isinstance(v, Tensor) and k.startswith("observation."))
+        tasks = [tasks] * b if isinstance(tasks, str) else list(tasks or [""] * b)
+        if self._current_prompts is None or len(self._current_prompts) != b:
+            self._current_prompts = list(tasks)
+        p = self.config.sampling.num_prompts if self.config.mode in PROMPT_MODES else 1
+        prompts = [prompts_for(self._rephrases, t, cur, p) for t, cur in zip(tasks, self._current_prompts, strict=True)]
+        self._planner.band = self.detector_band
+        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step)
+        self._current_prompts = [prompts[i][w] for i, w in enumerate(winners)]
+        self.telemetry.append(telemetry)
+        self._step += 1
+        return chunk
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], noise: Tensor | None = None, **kwargs: Any) -> Tensor:

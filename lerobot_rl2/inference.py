@@ -1,0 +1,226 @@
+"""Algorithm 1 of the RL² paper: candidates per mode, compositional steering, adaptive gating, selection.
+
+**Where composition happens**: :func:`composed_velocity` — at every flow step, per candidate,
+``u = w·u_vla + (1 − w)·u_rl`` on the leading H x A block the steering head covers (the other dims and
+steps follow the VLA), ``w ~ clip(N(mean, std), 0, 1)`` per candidate or fixed (:func:`draw_weights`).
+
+One replanning step (:meth:`RL2Planner.plan`), for B observations:
+
+1. prompts: the current instruction plus rephrases (P of them; 1 for ``vanilla`` / ``repeated`` / ``rl`` /
+   ``concat``), each prefix encoded **once** and shared by its S candidates;
+2. a *probe*: one plain sample per prompt, with that prompt's first candidate noise, gives the per-prompt
+   latent e (RL2-VLA takes the head's observation per prompt this way); the detector reads the latent of
+   prompt 0;
+3. candidates: plain (``vanilla``, ``repeated``, ``rephrase``), repulsive (``rbf``), composed with w = 0
+   (``rl``), half/half (``concat``), composed (``compose_always``), or — ``compose_adaptive`` — composed only
+   for the observations whose detector score reaches the conformal band at this step;
+4. the verifier scores all candidates; selection picks the best prompt by mean score then its best sample
+   (``hierarchical``, CoVer-style) or the flat argmax; the gripper is set by majority vote inside the chosen
+   prompt group; the winning prompt becomes the instruction of the next step.
+
+All noise comes from torch's global RNG in a fixed order, so modes that do the same computations draw the
+same numbers: ``compose_adaptive`` with an infinite band reproduces ``rephrase`` exactly, with −∞ it
+reproduces ``compose_always``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .adapters import CandidateSampler, FlowContext, VelocityFn
+from .configuration_rl2 import RL2Config, SamplingConfig
+from .latents import aggregate_latents
+from .verifiers import Verifier, VerifierInput
+
+PLAIN_MODES = ("vanilla", "repeated", "rephrase")
+SINGLE_PROMPT_MODES = ("vanilla", "repeated", "rl", "concat")
+
+
+def draw_weights(n: int, cfg: SamplingConfig, device: torch.device | str = "cpu") -> Tensor:
+    """Per-candidate composition weights: fixed, or clip(N(mean, std), 0, 1)."""
+    if cfg.compose_weight is not None:
+        return torch.full((n,), float(cfg.compose_weight), device=device)
+    w = torch.randn(n) * cfg.compose_weight_std + cfg.compose_weight_mean
+    return w.clamp(0.0, 1.0).to(device)
+
+
+def composed_velocity(head: Any, latents: Tensor, w: Tensor, horizon: int, action_dims: int) -> VelocityFn:
+    """u = w·u_vla + (1 − w)·u_rl on x[:, :H, :A]; ``latents`` (M, D) and ``w`` (M,) per candidate."""
+
+    def fn(x: Tensor, s: float, ctx: FlowContext, u_base: Tensor, latent: Tensor) -> Tensor:
+        m = x.shape[0]
+        x_head = x[:, :horizon, :action_dims].reshape(m, -1)
+        u_rl = head.velocity(latents, x_head, s).reshape(m, horizon, action_dims)
+        ww = w.view(m, 1, 1)
+        out = u_base.clone()
+        out[:, :horizon, :action_dims] = ww * u_base[:, :horizon, :action_dims] + (1 - ww) * u_rl
+        return out
+
+    return fn
+
+
+def repulsive_velocity(group_size: int, scale: float, until_s: float, dims: int) -> VelocityFn:
+    """VLS-style diversity (``rbf``): while s < ``until_s`` (the early, noisy steps), push each candidate away
+    from the others of the same observation along −∇ Σ_{i≠j} 1/(‖x_i − x_j‖ + ε) (unit-normalized)."""
+
+    def fn(x: Tensor, s: float, ctx: FlowContext, u_base: Tensor, latent: Tensor) -> Tensor:
+        if s >= until_s or group_size < 2:
+            return u_base
+        # lerobot-eval runs under inference_mode: leave it (and clone x out of it) to take a gradient
+        with torch.inference_mode(False), torch.enable_grad():
+            xx = x[..., :dims].clone().reshape(-1, group_size, x.shape[1] * dims).requires_grad_(True)
+            d = torch.cdist(xx, xx) + torch.eye(group_size, device=x.device) * 1e9
+            potential = (1.0 / (d + 1e-6)).sum()
+            (g,) = torch.autograd.grad(potential, xx)
+        g = (g / (g.norm() + 1e-12)).to(u_base)
+        out = u_base.clone()
+        out[..., :dims] = out[..., :dims] - scale * g.reshape(x.shape[0], x.shape[1], dims)
+        return out
+
+    return fn
+
+
+def select(scores: Tensor, rule: str) -> tuple[Tensor, Tensor]:
+    """(B, P, S) scores → chosen (prompt, sample) per observation."""
+    b, _, s = scores.shape
+    if rule == "hierarchical":
+        p_idx = scores.mean(-1).argmax(-1)
+        s_idx = scores[torch.arange(b), p_idx].argmax(-1)
+    else:
+        flat = scores.reshape(b, -1).argmax(-1)
+        p_idx, s_idx = flat // s, flat % s
+    return p_idx, s_idx
+
+
+def gripper_vote(group: Tensor, chosen: Tensor, dim: int, threshold: float) -> Tensor:
+    """Majority vote on the gripper inside the chosen prompt group: ``group`` (B, S, chunk, A), ``chosen``
+    (B, chunk, A). Per step, if most samples are above ``threshold`` the gripper takes the median of those,
+    else of the others (the lower middle value for even counts); a tie keeps the chosen sample's side."""
+    g = group[..., dim]  # (B, S, chunk)
+    closed = g > threshold
+    n_closed, n = closed.sum(1), g.shape[1]
+    chosen_closed = chosen[..., dim] > threshold
+    side = torch.where(2 * n_closed == n, chosen_closed, 2 * n_closed > n)  # (B, chunk)
+    masked = torch.where(closed == side.unsqueeze(1), g, torch.nan)
+    out = chosen.clone()
+    out[..., dim] = torch.nanmedian(masked, dim=1).values
+    return out
+
+
+@dataclass
+class StepTelemetry:
+    """What happened at one replanning step, per observation."""
+
+    step: int
+    branch: list[str]
+    detector_score: list[float | None]
+    band: list[float | None]
+    prompt: list[str]
+    prompt_index: list[int]
+    sample_index: list[int]
+    spread: list[float]  # mean per-dim std of the candidate chunks
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class RL2Planner:
+    """Runs one replanning step of Algorithm 1 for a batch of observations."""
+
+    def __init__(self, config: RL2Config, sampler: CandidateSampler, steering: Any, verifier: Verifier,
+                 detector: Any = None, band: Tensor | None = None):  # fmt: skip
+        self.cfg = config
+        self.sampler = sampler
+        self.steering = steering
+        self.verifier = verifier
+        self.detector = detector
+        self.band = band
+
+    @property
+    def mode(self) -> str:
+        return self.cfg.mode
+
+    def _shape(self) -> tuple[int, int]:
+        sc = self.cfg.sampling
+        n = sc.num_prompts * sc.samples_per_prompt
+        if self.mode == "vanilla":
+            return 1, 1
+        if self.mode in SINGLE_PROMPT_MODES:
+            return 1, n
+        return sc.num_prompts, sc.samples_per_prompt
+
+    @torch.no_grad()
+    def plan(
+        self, batch: dict[str, Any], prompts: list[list[str]], step: int, history: Tensor | None = None
+    ) -> tuple[Tensor, list[int], StepTelemetry]:
+        """Returns the chosen chunk (B, chunk, A) in robot units, the winning prompt index per observation,
+        and the telemetry of this step. ``prompts``: per observation, at least P prompts (current first)."""
+        adapter = self.sampler.adapter
+        sc, st = self.cfg.sampling, self.cfg.steering
+        p, s = self._shape()
+        prompts = [ps[:p] for ps in prompts]
+        b = len(prompts)
+        m = b * p * s
+        noise = torch.randn(m, adapter.chunk_size, adapter.max_action_dim).to(adapter.device)
+
+        ctx = self.sampler.encode(batch, prompts)  # B·P prefixes, once each
+        probe_noise = noise.reshape(b * p, s, *noise.shape[1:])[:, 0]
+        probe = adapter.sample(ctx, noise=probe_noise)
+        e = aggregate_latents(probe.latents, self.cfg.latent)  # (B·P, D)
+
+        branch = [self.mode] * b
+        det_scores: list[float | None] = [None] * b
+        band_vals: list[float | None] = [None] * b
+        flagged = torch.zeros(b, dtype=torch.bool)
+        if self.mode == "compose_adaptive":
+            score = self.detector.step(e.reshape(b, p, -1)[:, 0].to(self._det_device()))
+            limit = self.band[min(step, len(self.band) - 1)]
+            flagged = (score >= limit).cpu()
+            det_scores = [float(v) for v in score]
+            band_vals = [float(limit)] * b
+            branch = ["compose" if f else "rephrase" for f in flagged.tolist()]
+
+        ctx = adapter.expand(ctx, s)
+        e_rows = e.repeat_interleave(s, dim=0)
+        velocity_fn = None
+        if self.mode in ("compose_always", "rl", "concat") or (self.mode == "compose_adaptive" and flagged.any()):
+            if self.mode == "rl":
+                w = torch.zeros(m, device=noise.device)
+            elif self.mode == "concat":
+                w = torch.ones(b, p, s, device=noise.device)
+                w[..., s // 2 :] = 0.0
+                w = w.reshape(m)
+            else:
+                w = draw_weights(m, sc, noise.device)
+                if self.mode == "compose_adaptive":
+                    keep_plain = (~flagged).to(noise.device).repeat_interleave(p * s)
+                    w = torch.where(keep_plain, torch.ones_like(w), w)
+            velocity_fn = composed_velocity(self.steering, e_rows, w, st.horizon, st.action_dims)
+        elif self.mode == "rbf":
+            velocity_fn = repulsive_velocity(p * s, sc.rbf_scale, sc.rbf_until, st.action_dims)
+        out = adapter.sample(ctx, noise=noise, velocity_fn=velocity_fn, return_latents=False)
+
+        act_norm = out.actions[..., : adapter.action_dim].reshape(b, p, s, adapter.chunk_size, -1)
+        actions = self.sampler.unnormalize(out.actions).reshape(b, p, s, adapter.chunk_size, -1)
+        gt = batch.get("action") if isinstance(batch.get("action"), Tensor) and batch["action"].dim() == 3 else None
+        scores = self.verifier.score(VerifierInput(
+            observation=batch, prompts=prompts, actions=actions, actions_norm=act_norm,
+            latents=e.reshape(b, p, -1), history=history, ground_truth=gt,
+        ))  # fmt: skip
+        p_idx, s_idx = select(scores, sc.selection)
+        ar = torch.arange(b)
+        chosen = actions[ar, p_idx, s_idx]
+        if sc.gripper_dim is not None and s > 1:
+            chosen = gripper_vote(actions[ar, p_idx], chosen, sc.gripper_dim, sc.gripper_threshold)
+        telemetry = StepTelemetry(
+            step=step, branch=branch, detector_score=det_scores, band=band_vals,
+            prompt=[prompts[i][int(p_idx[i])] for i in range(b)], prompt_index=p_idx.tolist(),
+            sample_index=s_idx.tolist(), spread=actions.flatten(1, 2).std(1).mean((-1, -2)).tolist(),
+            extra={"prompts": prompts},
+        )  # fmt: skip
+        return chosen, p_idx.tolist(), telemetry
+
+    def _det_device(self) -> torch.device:
+        return next(self.detector.parameters()).device

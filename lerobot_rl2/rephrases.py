@@ -1,0 +1,57 @@
+"""Instruction rephrases (``--policy.rephrases_path``): a YAML or JSON file mapping each instruction to a
+list of rephrasings. The prompts of a replanning step are the current instruction (the previous step's
+winner) followed by the other rephrases of the episode's task."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+class RephraseError(ValueError):
+    """A missing or malformed rephrases file, or a task it does not cover."""
+
+
+def load_rephrases(path: str | Path) -> dict[str, list[str]]:
+    """Read and validate ``{instruction: [rephrase, ...]}`` (keys matched case- and space-insensitively)."""
+    p = Path(path)
+    if not p.is_file():
+        raise RephraseError(f"--policy.rephrases_path={str(p)!r} does not exist")
+    text = p.read_text()
+    try:
+        if p.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:
+        raise RephraseError(f"{p} is not valid {'YAML' if p.suffix in ('.yaml', '.yml') else 'JSON'}: {e}") from e
+    if not isinstance(data, dict) or not all(
+        isinstance(k, str) and isinstance(v, list) and all(isinstance(x, str) for x in v) for k, v in data.items()
+    ):
+        raise RephraseError(f"{p} must map each instruction (a string) to a list of rephrases (strings)")
+    return {_key(k): [k, *[x for x in v if x != k]] for k, v in data.items()}
+
+
+def _key(s: str) -> str:
+    return " ".join(s.lower().split()).rstrip(".")
+
+
+def prompts_for(rephrases: dict[str, list[str]] | None, task: str, current: str, n: int) -> list[str]:
+    """``n`` prompts for ``task``: ``current`` first, then the task's other phrasings in file order."""
+    if n == 1:
+        return [current]
+    if rephrases is None or _key(task) not in rephrases:
+        known = sorted(rephrases or {})[:5]
+        raise RephraseError(
+            f"no rephrases for task {task!r} in --policy.rephrases_path (it covers e.g. {known}); add it, "
+            "or use --policy.sampling.num_prompts=1."
+        )
+    options = [x for x in rephrases[_key(task)] if x != current]
+    if len(options) < n - 1:
+        raise RephraseError(
+            f"task {task!r} has {len(options)} rephrases besides the current prompt, {n - 1} are needed; add more "
+            f"or lower --policy.sampling.num_prompts to {len(options) + 1}."
+        )
+    return [current, *options[: n - 1]]

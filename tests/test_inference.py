@@ -1,0 +1,137 @@
+"""Algorithm 1: exact identities of compositional steering and adaptive gating, every mode, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import make_batch
+
+from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
+from lerobot_rl2.configuration_rl2 import MODES
+from lerobot_rl2.inference import composed_velocity, gripper_vote, select
+from lerobot_rl2.latents import aggregate_latents
+from lerobot_rl2.rephrases import RephraseError
+
+TASK = "pick up the red cube and put it in the toolbox"
+REPHRASES = {TASK: ["grab the red block and drop it into the toolbox", "move the red cube to the toolbox",
+                    "put the red cube inside the tool box"]}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def rephrases_file(tmp_path_factory):
+    f = tmp_path_factory.mktemp("reph") / "rephrases.json"
+    f.write_text(json.dumps(REPHRASES))
+    return str(f)
+
+
+def _policy(base_dir, mode, rephrases=None, **sampling):
+    cfg = RL2Config(base_policy_path=str(base_dir), mode=mode, rephrases_path=rephrases, push_to_hub=False)
+    cfg.steering.hidden_dim, cfg.steering.num_critics, cfg.steering.flow_steps = 16, 2, 4
+    cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = sampling.get("p", 3), sampling.get("s", 2)
+    if mode == "compose_adaptive":
+        cfg.detector.band_length = 5
+    return RL2Policy(cfg)
+
+
+def _rollout(policy, steps=3, seed=0):
+    pre, post = make_rl2_pre_post_processors(policy.config)
+    policy.reset()
+    torch.manual_seed(seed)
+    outs = []
+    for t in range(steps):
+        batch = pre(make_batch(2, task=TASK, seed=t))
+        with torch.inference_mode():
+            outs.append(post(policy.predict_action_chunk(batch)))
+    return torch.stack(outs)
+
+
+@pytest.fixture(scope="module")
+def pi0(tiny_base_dirs):
+    return tiny_base_dirs["pi0"]
+
+
+def test_w1_composition_equals_plain_sampling_and_w0_equals_the_head(pi0, rephrases_file):
+    policy = _policy(pi0, "compose_always", rephrases_file)
+    sampler, head = policy._extractor.sampler, policy.steering
+    adapter = sampler.adapter
+    ctx = sampler.encode(make_batch(2, task=TASK), [[TASK], [TASK]])
+    probe = adapter.sample(ctx, noise=torch.randn(2, 10, adapter.max_action_dim))
+    e = aggregate_latents(probe.latents, policy.config.latent)
+    ctx = adapter.expand(ctx, 3)
+    e_rows = e.repeat_interleave(3, 0)
+    noise = torch.randn(6, 10, adapter.max_action_dim)
+    plain = adapter.sample(ctx, noise=noise, return_latents=False).actions
+    w1 = adapter.sample(ctx, noise=noise, velocity_fn=composed_velocity(head, e_rows, torch.ones(6), 4, 7)).actions
+    assert torch.equal(w1, plain)  # exact: w = 1 is the base's own sampler
+    w0 = adapter.sample(ctx, noise=noise, velocity_fn=composed_velocity(head, e_rows, torch.zeros(6), 4, 7)).actions
+    alone = head.sample(e_rows, noise=noise[:, :4, :7].reshape(6, -1)).reshape(6, 4, 7)
+    torch.testing.assert_close(w0[:, :4, :7], alone, atol=1e-5, rtol=0)  # w = 0 is the steering head alone
+    assert not torch.allclose(w0[:, :4, :7], plain[:, :4, :7])
+
+
+@pytest.mark.parametrize(("band", "reference"), [(float("inf"), "rephrase"), (float("-inf"), "compose_always")])
+def test_adaptive_with_infinite_bands_equals_its_two_branches(pi0, rephrases_file, band, reference):
+    ref = _policy(pi0, reference, rephrases_file)
+    ada = _policy(pi0, "compose_adaptive", rephrases_file)
+    ada.load_state_dict(ref.state_dict() | {"detector_band": ada.detector_band}, strict=False)
+    ada.set_detector_band(np.full(5, band))
+    a, b = _rollout(ref), _rollout(ada)
+    assert torch.equal(a, b)
+    assert {br for t in ada.telemetry for br in t.branch} == {"rephrase" if band > 0 else "compose"}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_every_mode_produces_a_chunk(pi0, rephrases_file, mode):
+    policy = _policy(pi0, mode, rephrases_file)
+    if mode == "compose_adaptive":
+        policy.set_detector_band(np.full(5, 0.5))
+    out = _rollout(policy, steps=2)
+    assert out.shape == (2, 2, 10, 7) and torch.isfinite(out).all()
+    if mode != "vanilla":
+        assert len(policy.telemetry) == 2 and len(policy.telemetry[0].prompt) == 2
+
+
+def test_winning_rephrase_carries_to_the_next_step(pi0, rephrases_file):
+    policy = _policy(pi0, "rephrase", rephrases_file)
+    _rollout(policy, steps=2)
+    t0, t1 = policy.telemetry
+    for i in range(2):
+        assert t1.extra["prompts"][i][0] == t0.prompt[i]  # the step-0 winner is the step-1 instruction
+        assert sorted(t1.extra["prompts"][i]) != [] and len(set(t1.extra["prompts"][i])) == 3
+        assert policy._current_prompts[i] == t1.prompt[i]
+
+
+def test_user_errors_fail_at_load_time(pi0, rephrases_file, tmp_path):
+    cfg = RL2Config(base_policy_path=str(pi0), mode="compose_adaptive", rephrases_path=rephrases_file,
+                    push_to_hub=False)  # fmt: skip
+    with pytest.raises(ValueError, match="needs a trained detector"):
+        RL2Policy(cfg)
+    with pytest.raises(ValueError, match="rephrases_path"):
+        RL2Policy(RL2Config(base_policy_path=str(pi0), mode="rephrase", push_to_hub=False))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(RephraseError, match="not valid JSON"):
+        RL2Policy(RL2Config(base_policy_path=str(pi0), mode="rephrase", rephrases_path=str(bad), push_to_hub=False))
+    policy = _policy(pi0, "rephrase", rephrases_file)
+    pre, _ = make_rl2_pre_post_processors(policy.config)
+    with pytest.raises(RephraseError, match="no rephrases for task 'stack the blocks'"):
+        policy.predict_action_chunk(pre(make_batch(1, task="stack the blocks")))
+
+
+def test_selection_rules():
+    scores = torch.tensor([[[0.0, 10.0], [4.0, 5.0]]])  # prompt 0: mean 5, max 10; prompt 1: mean 4.5
+    assert [int(v) for v in select(scores, "hierarchical")] == [0, 1]
+    scores = torch.tensor([[[0.0, 6.0], [5.5, 5.5]]])
+    assert [int(v) for v in select(scores, "hierarchical")] == [1, 0]
+    assert [int(v) for v in select(scores, "argmax")] == [0, 1]
+
+
+def test_gripper_majority_vote():
+    group = torch.zeros(1, 3, 2, 2)
+    group[0, :, :, 1] = torch.tensor([[1.0, -1.0], [0.8, -1.0], [-1.0, 1.0]])  # step 0: 2 of 3 closed
+    chosen = group[0, 2].unsqueeze(0)  # the chosen sample is open at step 0
+    voted = gripper_vote(group, chosen, dim=1, threshold=0.0)
+    assert voted[0, 0, 1] == pytest.approx(0.8) and voted[0, 1, 1] == -1.0  # closed side's (lower) median
