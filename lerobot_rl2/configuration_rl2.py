@@ -135,9 +135,13 @@ class VerifierConfig:
     remote_timeout_s: float = 5.0
     remote_retries: int = 2
     fallback: str | None = None  # e.g. "critic": used (and logged) when the remote server fails
+    remote_action_format: str = "first"  # first: each candidate's first action (RoboMonkey); chunk: all of it
 
     def __post_init__(self) -> None:
         _choice("verifier.type", self.type, VERIFIER_TYPES)
+        _choice("verifier.remote_action_format", self.remote_action_format, ("first", "chunk"))
+        if self.fallback is not None:
+            _choice("verifier.fallback", self.fallback, ("critic", "random"))
         if self.type == "remote" and not self.remote_url:
             raise RL2ConfigError("--policy.verifier.type=remote needs --policy.verifier.remote_url=http://host:port.")
 

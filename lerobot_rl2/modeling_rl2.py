@@ -155,6 +155,29 @@ class RL2Policy(PreTrainedPolicy):
                 "Re-run rl2-extract-latents with matching --latent.* / --horizon / --discount."
             )
 
+    @classmethod
+    def _load_as_safetensor(cls, model: RL2Policy, model_file: str, map_location: str, strict: bool) -> RL2Policy:
+        """Load the heads, first checking that the saved shapes fit this base / latent / action configuration
+        (torch would only report a size mismatch)."""
+        from safetensors import safe_open
+
+        state = model.state_dict()
+        bad = []
+        with safe_open(model_file, framework="pt") as f:
+            for key in f.keys():  # noqa: SIM118 - safe_open handles are not iterable
+                if key in state and tuple(f.get_slice(key).get_shape()) != tuple(state[key].shape):
+                    bad.append(f"{key}: saved {tuple(f.get_slice(key).get_shape())}, here {tuple(state[key].shape)}")
+        if bad:
+            cfg = model.config
+            raise ValueError(
+                f"The rl2 heads in {model_file} do not fit this configuration: {'; '.join(bad[:3])}. The steering "
+                f"head sees {model.steering.obs_dim}-d latents (base {cfg.base_policy_path!r}, --policy.latent "
+                f"{vars(cfg.latent)}) and {cfg.steering.horizon}x{cfg.steering.action_dims} action blocks here. "
+                "Use the base and --policy.latent.* / --policy.steering.* the heads were trained with, or retrain "
+                "them (lerobot-train --policy.type=rl2 ...)."
+            )
+        return super()._load_as_safetensor(model, model_file, map_location, strict)
+
     def generate_model_card(
         self,
         dataset_repo_id: str,

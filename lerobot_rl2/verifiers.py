@@ -8,10 +8,21 @@ score per candidate, (B, P, S), higher is better, on the policy's device.
 - ``random`` — i.i.d. uniform scores: the control for ablations.
 - ``oracle`` — minus the distance to a ground-truth chunk (offline analysis on datasets); an error where
   the batch carries no ground truth.
+- ``remote`` — an HTTP client for verifier servers in RoboMonkey's format (``POST /process`` with
+  ``instruction``, ``image`` / ``image_path`` and ``action`` → ``{"rewards": [...]}``): timeouts, retries, a
+  clear error when the server is down, slow or answers with the wrong number of scores — or, with
+  ``--policy.verifier.fallback=critic``, a logged fallback to the critic verifier.
 """
 
 from __future__ import annotations
 
+import base64
+import io
+import json
+import logging
+import time
+import urllib.error
+import urllib.request
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,6 +96,88 @@ class OracleVerifier(Verifier):
         return -((inp.actions - gt) ** 2).mean(dim=(-1, -2)).sqrt()
 
 
+class RemoteVerifierError(RuntimeError):
+    """The remote verifier server could not score the candidates."""
+
+
+def _png_b64(image: Tensor) -> str:
+    """(3, H, W) float in [0, 1] (or uint8 HWC) → base64 PNG."""
+    from PIL import Image
+
+    arr = image.detach().cpu()
+    if arr.dtype != torch.uint8:
+        arr = (arr.clamp(0, 1) * 255).round().to(torch.uint8)
+    if arr.shape[0] in (1, 3):
+        arr = arr.permute(1, 2, 0)
+    buf = io.BytesIO()
+    Image.fromarray(arr.numpy()).save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+class RemoteVerifier(Verifier):
+    """Client of a RoboMonkey-style verifier server: one ``POST /process`` per observation, scoring every
+    candidate's first action (RoboMonkey) or its whole chunk (``remote_action_format=chunk``)."""
+
+    name = "remote"
+
+    def __init__(self, cfg: VerifierConfig, fallback: Verifier | None = None, image_key: str | None = None):
+        self.url = cfg.remote_url.rstrip("/") + "/process"
+        self.timeout = cfg.remote_timeout_s
+        self.retries = cfg.remote_retries
+        self.action_format = cfg.remote_action_format
+        self.fallback = fallback
+        self.image_key = image_key
+
+    def _post(self, payload: dict[str, Any], n: int) -> list[float]:
+        data = json.dumps(payload).encode()
+        last: Exception | None = None
+        for attempt in range(self.retries + 1):
+            try:
+                req = urllib.request.Request(self.url, data=data, headers={"Content-Type": "application/json"})
+                with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                    body = json.loads(resp.read().decode())
+                rewards = body.get("rewards") if isinstance(body, dict) else None
+                if not isinstance(rewards, list) or len(rewards) != n:
+                    got = "no 'rewards' list" if not isinstance(rewards, list) else f"{len(rewards)} scores"
+                    raise RemoteVerifierError(
+                        f"verifier server {self.url} returned {got} for {n} candidates; it must answer "
+                        '{"rewards": [one float per action]}'
+                    )
+                return [float(r) for r in rewards]
+            except RemoteVerifierError:
+                raise
+            except (urllib.error.URLError, TimeoutError, OSError, ValueError) as e:
+                last = e
+                if attempt < self.retries:
+                    time.sleep(min(0.2 * 2**attempt, 1.0))
+        raise RemoteVerifierError(
+            f"verifier server {self.url} unreachable or too slow after {self.retries + 1} tries "
+            f"(timeout {self.timeout}s): {type(last).__name__}: {last}. Start the server, raise "
+            "--policy.verifier.remote_timeout_s, or set --policy.verifier.fallback=critic."
+        ) from last
+
+    def score(self, inp: VerifierInput) -> Tensor:
+        b, p, s = inp.actions.shape[:3]
+        try:
+            out = []
+            for i in range(b):
+                acts = inp.actions[i].reshape(p * s, *inp.actions.shape[3:])
+                acts = acts[:, 0] if self.action_format == "first" else acts.flatten(1)
+                payload: dict[str, Any] = {"instruction": inp.prompts[i][0], "action": acts.cpu().tolist()}
+                key = self.image_key or next((k for k in inp.observation if k.startswith("observation.images.")), None)
+                if key is not None:
+                    payload["image"] = _png_b64(inp.observation[key][i])
+                out.append(self._post(payload, p * s))
+            return torch.tensor(out, device=inp.actions.device).reshape(b, p, s)
+        except RemoteVerifierError as e:
+            if self.fallback is None:
+                raise
+            logging.getLogger(__name__).warning(
+                "remote verifier failed (%s); falling back to %s", e, self.fallback.name
+            )
+            return self.fallback.score(inp)
+
+
 def make_verifier(cfg: VerifierConfig, steering_head: Any, horizon: int, action_dims: int) -> Verifier:
     if cfg.type == "critic":
         return CriticVerifier(steering_head, horizon, action_dims)
@@ -92,6 +185,10 @@ def make_verifier(cfg: VerifierConfig, steering_head: Any, horizon: int, action_
         return RandomVerifier()
     if cfg.type == "oracle":
         return OracleVerifier()
+    if cfg.type == "remote":
+        fallback = make_verifier(VerifierConfig(type=cfg.fallback), steering_head, horizon, action_dims) if (
+            cfg.fallback) else None  # fmt: skip
+        return RemoteVerifier(cfg, fallback=fallback)
     raise NotImplementedError(
-        f"--policy.verifier.type={cfg.type} is not available in this version (critic, random, oracle are)."
+        f"--policy.verifier.type={cfg.type} is not available in this version (critic, random, oracle, remote are)."
     )

@@ -135,3 +135,13 @@ def test_gripper_majority_vote():
     chosen = group[0, 2].unsqueeze(0)  # the chosen sample is open at step 0
     voted = gripper_vote(group, chosen, dim=1, threshold=0.0)
     assert voted[0, 0, 1] == pytest.approx(0.8) and voted[0, 1, 1] == -1.0  # closed side's (lower) median
+
+
+def test_heads_trained_for_another_latent_fail_at_load_with_what_to_do(pi0, tmp_path):
+    policy = _policy(pi0, "vanilla")
+    policy.save_pretrained(tmp_path / "rl2")
+    with pytest.raises(ValueError, match="do not fit this configuration") as e:
+        RL2Policy.from_pretrained(tmp_path / "rl2", config=RL2Config(
+            base_policy_path=str(pi0), latent=type(policy.config.latent)(token_agg="concat:2"), push_to_hub=False,
+            steering=policy.config.steering))  # fmt: skip
+    assert "--policy.latent" in str(e.value)
