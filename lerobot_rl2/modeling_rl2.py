@@ -235,8 +235,9 @@ class RL2Policy(PreTrainedPolicy):
 
     # --------------------------------------------------------------------------------- LeRobot API
     def get_optim_params(self) -> list[nn.Parameter]:
-        """The steering head's online networks (targets are EMA copies, the base is frozen)."""
-        return [p for p in self.parameters() if p.requires_grad]
+        """The steering head's online networks (targets are EMA copies, the base is frozen, the detector has
+        its own trainer)."""
+        return [p for p in self.steering.parameters() if p.requires_grad]
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: EMA target updates."""

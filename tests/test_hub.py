@@ -12,6 +12,8 @@ from safetensors import safe_open
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 
+HEADS = ("steering.", "detector.", "detector_band")  # all an rl2 checkpoint may hold
+
 
 class LocalHub:
     """The two HfApi calls LeRobot's push code makes, writing to ``root/<repo_id>`` instead of the Hub."""
@@ -76,7 +78,7 @@ def test_push_uploads_heads_config_processors_and_card_then_reloads(tiny_base_di
         "train_config.json",
     ], files
     with safe_open(str(repo / "model.safetensors"), framework="pt") as f:
-        assert all(k.startswith("steering.") for k in f.keys())  # noqa: SIM118 - heads only, no base weights
+        assert all(k.startswith(HEADS) for k in f.keys())  # noqa: SIM118 - heads only, no base weights
     card = (repo / "README.md").read_text()
     assert str(tiny_base_dirs["pi0"]) in card and "local/toy" in card and "qam" in card
     assert "lerobot-eval --policy.path=me/rl2-tiny" in card

@@ -16,6 +16,8 @@ from safetensors import safe_open
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.base_loading import BaseCheckpointError
 
+HEADS = ("steering.", "detector.", "detector_band")  # all an rl2 checkpoint may hold
+
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
@@ -180,7 +182,7 @@ def test_rl2_save_reload_identical_actions_and_no_base_weights(kind, tiny_base_d
     post.save_pretrained(out)
     with safe_open(str(out / "model.safetensors"), framework="pt") as f:
         keys = list(f.keys())
-    assert keys and all(k.startswith("steering.") for k in keys)
+    assert keys and all(k.startswith(HEADS) for k in keys)
     assert json.loads((out / "config.json").read_text())["base_policy_path"] == str(tiny_base_dirs[kind])
 
     reloaded = RL2Policy.from_pretrained(out)
@@ -202,7 +204,7 @@ def test_rl2_save_reload_identical_actions_and_no_base_weights(kind, tiny_base_d
 
 def test_base_stays_out_of_registry_but_follows_device_and_mode(tiny_base_dirs):
     policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False))
-    assert all(k.startswith("steering.") for k in policy.state_dict())
+    assert all(k.startswith(HEADS) for k in policy.state_dict())
     base_ids = {id(p) for p in policy.base.parameters()}
     assert not any(id(p) in base_ids for p in policy.parameters())
     assert {id(p) for p in policy.get_optim_params()} <= {id(p) for p in policy.steering.parameters()}

@@ -13,6 +13,8 @@ import torch
 from safetensors import safe_open
 from toy_data import write_toy_dataset
 
+HEADS = ("steering.", "detector.", "detector_band")  # all an rl2 checkpoint may hold
+
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 HEAD = ["--policy.steering.hidden_dim=32", "--policy.steering.num_layers=2", "--policy.steering.num_critics=2",
@@ -46,7 +48,7 @@ def test_lerobot_train_saves_heads_only_and_resumes(latent_dataset, tiny_base_di
     ckpt = out / "checkpoints" / "000004" / "pretrained_model"
     with safe_open(str(ckpt / "model.safetensors"), framework="pt") as f:
         keys = list(f.keys())
-    assert keys and all(k.startswith("steering.") for k in keys), keys[:5]
+    assert keys and all(k.startswith(HEADS) for k in keys), keys[:5]
     assert any(k.startswith("steering.critic.") for k in keys) and any(
         k.startswith("steering.target_prior") for k in keys
     )
@@ -145,4 +147,4 @@ def test_two_process_training_through_accelerate(latent_dataset, tiny_base_dirs,
     r = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=600)
     assert r.returncode == 0, r.stderr[-4000:]
     with safe_open(str(out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors"), framework="pt") as f:
-        assert all(k.startswith("steering.") for k in f.keys())  # noqa: SIM118
+        assert all(k.startswith(HEADS) for k in f.keys())  # noqa: SIM118
