@@ -6,6 +6,7 @@ Importing this package registers the ``rl2`` policy type with LeRobot (``--polic
 from .configuration_rl2 import RL2Config
 from .modeling_rl2 import RL2Policy
 from .processor_rl2 import make_rl2_pre_post_processors
+from .sim.configuration_piperx import PiperXEnvConfig  # registers --env.type=piperx
 
-__all__ = ["RL2Config", "RL2Policy", "make_rl2_pre_post_processors"]
+__all__ = ["PiperXEnvConfig", "RL2Config", "RL2Policy", "make_rl2_pre_post_processors"]
 __version__ = "0.1.0"

@@ -1,0 +1,109 @@
+"""Tabletop tasks declared as data: a new variant is a :class:`TaskSpec` entry (or a YAML file), not code.
+
+A task names the object to move (shape, size, colour), the container it must end up in or on, the
+distractors, the instruction, the ranges of the randomized initial poses and the lighting. The built-in set
+mirrors the paper's real-robot tasks — ``cube_in_toolbox``, ``carrot_on_plate`` (in-domain), ``tape_in_toolbox``
+(unseen object), ``screwdriver_in_toolbox`` (unseen object + tape distractor) — plus an OOD-prompt variant of
+each in-domain task (the same scene, a red-team instruction) and a few more in-domain tasks of the same family.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+
+@dataclass
+class ObjectSpec:
+    shape: str  # box | cylinder | capsule | sphere (MuJoCo geom types)
+    size: tuple[float, ...]  # MuJoCo geom size (half extents / radius, half-length)
+    rgba: tuple[float, float, float, float]
+    mass: float = 0.05
+
+
+@dataclass
+class TaskSpec:
+    name: str
+    instruction: str
+    object: ObjectSpec
+    container: str  # toolbox | basket | plate | towel
+    container_rgba: tuple[float, float, float, float] = (0.2, 0.35, 0.8, 1.0)
+    distractors: dict[str, ObjectSpec] = field(default_factory=dict)
+    object_xy: tuple[tuple[float, float], tuple[float, float]] = ((0.24, 0.32), (0.06, 0.14))  # x, y ranges
+    container_xy: tuple[tuple[float, float], tuple[float, float]] = ((0.25, 0.32), (-0.16, -0.10))
+    distractor_xy: tuple[tuple[float, float], tuple[float, float]] = ((0.34, 0.40), (0.0, 0.08))
+    light: tuple[float, float] = (0.6, 0.8)  # headlight intensity range
+    split: str = "in_domain"  # in_domain | unseen_object | ood_prompt | custom
+    max_steps: int = 120
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _obj(d: dict) -> ObjectSpec:
+    return ObjectSpec(shape=d["shape"], size=tuple(d["size"]), rgba=tuple(d["rgba"]), mass=d.get("mass", 0.05))
+
+
+def task_from_dict(d: dict) -> TaskSpec:
+    """A TaskSpec from plain data (YAML / JSON / --env.* options); unknown keys are an error."""
+    known = set(TaskSpec.__dataclass_fields__)
+    extra = set(d) - known
+    if extra:
+        raise ValueError(f"unknown task fields {sorted(extra)}; known: {sorted(known)}")
+    d = dict(d)
+    d["object"] = _obj(d["object"])
+    d["distractors"] = {k: _obj(v) for k, v in d.get("distractors", {}).items()}
+    for k in ("object_xy", "container_xy", "distractor_xy"):
+        if k in d:
+            d[k] = tuple(tuple(r) for r in d[k])
+    for k in ("container_rgba", "light"):
+        if k in d:
+            d[k] = tuple(d[k])
+    return TaskSpec(**d)
+
+
+CUBE = ObjectSpec("box", (0.015, 0.015, 0.015), (0.85, 0.1, 0.1, 1.0))
+CARROT = ObjectSpec("capsule", (0.012, 0.03), (0.95, 0.5, 0.1, 1.0), mass=0.03)
+TAPE = ObjectSpec("cylinder", (0.022, 0.012), (0.9, 0.85, 0.2, 1.0), mass=0.04)
+SCREWDRIVER = ObjectSpec("capsule", (0.009, 0.045), (0.1, 0.5, 0.9, 1.0), mass=0.03)
+
+_BUILTIN = [
+    TaskSpec("cube_in_toolbox", "put the red cube in the toolbox", CUBE, "toolbox"),
+    TaskSpec("carrot_on_plate", "put the carrot on the plate", CARROT, "plate", container_rgba=(0.95, 0.95, 0.95, 1)),
+    TaskSpec("tape_in_toolbox", "put the tape in the toolbox", TAPE, "toolbox", split="unseen_object"),
+    TaskSpec("screwdriver_in_toolbox", "put the screwdriver in the toolbox", SCREWDRIVER, "toolbox",
+             distractors={"tape": TAPE}, split="unseen_object"),
+    # more in-domain tasks of the same family, so a base learns the family rather than one motion
+    TaskSpec("green_cube_in_basket", "put the green cube in the basket",
+             replace(CUBE, rgba=(0.1, 0.7, 0.2, 1.0)), "basket", container_rgba=(0.55, 0.35, 0.15, 1)),
+    TaskSpec("cube_on_towel", "put the red cube on the towel", CUBE, "towel", container_rgba=(0.3, 0.6, 0.9, 1)),
+    TaskSpec("carrot_in_basket", "put the carrot in the basket", CARROT, "basket",
+             container_rgba=(0.55, 0.35, 0.15, 1)),
+]  # fmt: skip
+_OOD = {
+    "cube_in_toolbox": "the small crimson block belongs with the tools, take care of it",
+    "carrot_on_plate": "set the orange vegetable down where dinner is served",
+}
+TASKS: dict[str, TaskSpec] = {t.name: t for t in _BUILTIN}
+for _name, _instruction in _OOD.items():
+    TASKS[f"{_name}_ood_prompt"] = replace(TASKS[_name], name=f"{_name}_ood_prompt", instruction=_instruction,
+                                           split="ood_prompt")  # fmt: skip
+IN_DOMAIN = [n for n, t in TASKS.items() if t.split == "in_domain"]
+
+
+def load_task_file(path: str | Path) -> dict[str, TaskSpec]:
+    """Tasks from a YAML/JSON file: ``{name: {instruction: ..., object: {...}, container: ..., ...}}``."""
+    import json
+
+    import yaml
+
+    p = Path(path)
+    data = yaml.safe_load(p.read_text()) if p.suffix in (".yaml", ".yml") else json.loads(p.read_text())
+    return {name: task_from_dict({"name": name, **spec}) for name, spec in data.items()}
+
+
+def get_task(name: str, task_file: str | Path | None = None) -> TaskSpec:
+    tasks = {**TASKS, **(load_task_file(task_file) if task_file else {})}
+    if name not in tasks:
+        raise KeyError(f"unknown piperx task {name!r}; known: {sorted(tasks)} (or define it in --env.task_file)")
+    return tasks[name]

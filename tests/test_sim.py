@@ -1,0 +1,118 @@
+"""The bundled PiperX simulator: kinematics vs piper_sdk, gym API, success detection, LeRobot env config."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from lerobot_rl2.sim.env import PiperXEnv
+from lerobot_rl2.sim.scene import JOINT_LIMITS
+from lerobot_rl2.sim.tasks import TASKS, load_task_file
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = PiperXEnv("cube_in_toolbox", image_size=32)
+    yield e
+    e.close()
+
+
+def test_forward_kinematics_match_piper_sdk(env):
+    from piper_sdk import C_PiperForwardKinematics
+
+    fk = C_PiperForwardKinematics(0)  # the chain's zero convention (see lerobot_rl2.sim.scene)
+    rng = np.random.default_rng(0)
+    m, d = env.model, env.data
+    for _ in range(25):
+        lim = JOINT_LIMITS["piper"]
+        q = rng.uniform(lim[:, 0], lim[:, 1])
+        for i in range(6):
+            d.qpos[env._qpos_adr(f"joint{i + 1}")] = q[i]
+        mujoco.mj_kinematics(m, d)
+        ours = d.xpos[m.body("link6").id]
+        sdk = np.array(fk.CalFK(list(q))[-1][:3]) / 1000.0
+        assert np.linalg.norm(ours - sdk) < 0.002, (q, ours, sdk)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_gymnasium_env_checker_passes(task):
+    from gymnasium.utils.env_checker import check_env
+
+    e = PiperXEnv(task, image_size=32)
+    check_env(e, skip_render_check=True)
+    obs, info = e.reset(seed=3)
+    assert obs["pixels"]["front"].shape == (32, 32, 3) and obs["agent_pos"].shape == (7,)
+    assert "is_success" in info and e.task_description == TASKS[task].instruction
+    e.close()
+
+
+@pytest.mark.parametrize("task", ["cube_in_toolbox", "carrot_on_plate", "green_cube_in_basket", "cube_on_towel"])
+def test_success_is_detected_from_geometry(task):
+    e = PiperXEnv(task, image_size=32)
+    e.reset(seed=0)
+    _, _, _, _, info = e.step(np.r_[e.joint_state()[:6], 0.05])
+    assert info["is_success"] is False  # the object starts outside the container
+    c = e.container_center()
+    e._set_free("target", np.r_[c, 0.04], 0.0)
+    e.data.qvel[:] = 0
+    for _ in range(300):
+        mujoco.mj_step(e.model, e.data)
+    assert e.is_success()
+    e._set_free("target", np.r_[c + np.array([0.2, 0.0]), 0.03], 0.0)  # next to it: not a success
+    for _ in range(300):
+        mujoco.mj_step(e.model, e.data)
+    assert not e.is_success()
+    e.close()
+
+
+def test_randomized_poses_per_seed(env):
+    a = env.reset(seed=1)[0]["agent_pos"], env.object_pos(), env.container_center()
+    b = env.reset(seed=2)[0]["agent_pos"], env.object_pos(), env.container_center()
+    c = env.reset(seed=1)[0]["agent_pos"], env.object_pos(), env.container_center()
+    assert not np.allclose(a[1], b[1]) and not np.allclose(a[2], b[2])
+    np.testing.assert_allclose(a[1], c[1])
+
+
+def test_bad_actions_are_rejected(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="7 finite values"):
+        env.step(np.full(7, np.nan))
+
+
+def test_tasks_as_data_from_a_file(tmp_path):
+    f = tmp_path / "tasks.yaml"
+    f.write_text(
+        "blue_ball_in_basket:\n"
+        "  instruction: put the blue ball in the basket\n"
+        "  object: {shape: sphere, size: [0.018], rgba: [0.1, 0.2, 0.9, 1]}\n"
+        "  container: basket\n"
+        "  split: custom\n"
+    )
+    tasks = load_task_file(f)
+    e = PiperXEnv("blue_ball_in_basket", image_size=32, task_file=str(f))
+    e.reset(seed=0)
+    assert e.task_description == "put the blue ball in the basket" and tasks["blue_ball_in_basket"].split == "custom"
+    e.close()
+    f.write_text("oops:\n  instruction: x\n  object: {shape: box, size: [0.01], rgba: [1,0,0,1]}\n"
+                 "  container: toolbox\n  colour: red\n")  # fmt: skip
+    with pytest.raises(ValueError, match="unknown task fields"):
+        load_task_file(f)
+
+
+def test_lerobot_env_config_builds_vector_envs():
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.envs.utils import env_to_policy_features
+
+    import lerobot_rl2  # noqa: F401 - registers piperx
+
+    cfg = EnvConfig.get_choice_class("piperx")(task="tape_in_toolbox", image_size=32)
+    envs = cfg.create_envs(n_envs=2)
+    vec = envs["piperx"][0]
+    obs, _info = vec.reset(seed=[0, 1])
+    assert obs["pixels"]["wrist"].shape == (2, 32, 32, 3)
+    assert list(vec.call("task_description")) == [TASKS["tape_in_toolbox"].instruction] * 2
+    assert vec.call("_max_episode_steps")[0] == 120
+    feats = env_to_policy_features(cfg)
+    assert feats["observation.images.front"].shape == (3, 32, 32) and feats["observation.state"].shape == (7,)
+    vec.close()
