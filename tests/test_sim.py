@@ -116,3 +116,31 @@ def test_lerobot_env_config_builds_vector_envs():
     feats = env_to_policy_features(cfg)
     assert feats["observation.images.front"].shape == (3, 32, 32) and feats["observation.state"].shape == (7,)
     vec.close()
+
+
+def test_lerobot_eval_runs_rl2_on_piperx_and_reports_zero_for_a_random_policy(tiny_base_dirs, tmp_path):
+    """The whole LeRobot path: --policy.path=<rl2 dir> --env.type=piperx. A random tiny base never succeeds,
+    so pc_success must be 0 (LeRobot 0.6.1 would report 100 if the env forgot info['is_success'])."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
+
+    policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False))
+    rl2_dir = tmp_path / "rl2"
+    policy.save_pretrained(rl2_dir)
+    for proc in make_rl2_pre_post_processors(policy.config):
+        proc.save_pretrained(rl2_dir)
+    out = tmp_path / "eval"
+    r = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={rl2_dir}", "--env.type=piperx",
+         "--env.task=carrot_on_plate", "--env.image_size=32", "--env.episode_length=20", "--eval.n_episodes=2",
+         "--eval.batch_size=2", "--policy.device=cpu", f"--output_dir={out}"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["pc_success"] == 0.0 and info["overall"]["n_episodes"] == 2
