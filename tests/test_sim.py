@@ -144,3 +144,14 @@ def test_lerobot_eval_runs_rl2_on_piperx_and_reports_zero_for_a_random_policy(ti
     assert r.returncode == 0, r.stderr[-3000:]
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["pc_success"] == 0.0 and info["overall"]["n_episodes"] == 2
+
+
+@pytest.mark.parametrize("task", [n for n, t in TASKS.items() if t.split == "in_domain"])
+def test_scripted_expert_succeeds(task):
+    """The expert is the demo source: >= 9 of 10 seeds here (scripts/expert_success.py runs 100)."""
+    from lerobot_rl2.sim.expert import ScriptedExpert, run_episode
+
+    e = PiperXEnv(task, image_size=32)
+    expert = ScriptedExpert(seed=0)
+    assert sum(run_episode(e, expert, seed) for seed in range(10)) >= 9
+    e.close()

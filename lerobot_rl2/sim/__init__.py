@@ -4,6 +4,11 @@
 ``lerobot_rl2/PiperX-v0`` (``gym.make("lerobot_rl2/PiperX-v0", task="cube_in_toolbox")``).
 """
 
+import os
+
+# headless rendering; must be set before mujoco is first imported (osmesa also works: MUJOCO_GL=osmesa)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import gymnasium as gym
 
 GYM_ID = "lerobot_rl2/PiperX-v0"

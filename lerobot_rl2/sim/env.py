@@ -4,7 +4,8 @@
   real arms; clipped to the variant's limits;
 - observation: ``pixels`` = {``front``, ``wrist``} uint8 (H, W, 3) and ``agent_pos`` = 6 joints + opening;
 - ``info["is_success"]`` on **every** step (LeRobot 0.6.1's eval counts a missing key as a success), computed
-  from geometry: the object's centre inside the container's interior footprint, below its rim, and at rest;
+  from geometry: the object's centre inside the container's interior footprint, below its rim, and at rest
+  (linear speed < 5 cm/s; a round object may keep rolling slightly in place);
 - ``task_description`` = the instruction.
 
 Headless rendering uses ``MUJOCO_GL=egl`` (set by default here) or ``osmesa``.
@@ -160,8 +161,9 @@ class PiperXEnv(gym.Env):
         half, rim = container_interior(self.spec_task.container)
         p = self.object_pos()
         inside = np.all(np.abs(p[:2] - self._container) <= half)
-        vel = np.linalg.norm(self.data.cvel[self.model.body("target").id])
-        return bool(inside and p[2] < rim and vel < 0.2)
+        dof = self.model.jnt_dofadr[self.model.joint("target_joint").id]
+        speed = np.linalg.norm(self.data.qvel[dof : dof + 3])  # linear velocity of the free joint
+        return bool(inside and p[2] < rim and speed < 0.05)
 
     def _info(self) -> dict:
         return {"is_success": self.is_success()}

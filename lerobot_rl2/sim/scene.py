@@ -58,32 +58,35 @@ def _arm_xml(variant: str) -> str:
     open_tags, close_tags = [], []
     for i, (name, pos, quat, end) in enumerate(_CHAIN):
         radius = 0.035 if i < 3 else 0.028
-        look = f'size="{radius}" rgba="0.85 0.85 0.88 1"'
+        look = f'size="{radius}" rgba="0.85 0.85 0.88 1" class="arm"'
         if end != "0 0 0":
             geom = f'<geom type="capsule" fromto="0 0 0 {end}" {look} mass="0.4"/>'
         else:
             geom = f'<geom type="sphere" {look} mass="0.3"/>'
 
         open_tags.append(
-            f'<body name="{name}" pos="{pos}" quat="{quat}">'
+            f'<body name="{name}" pos="{pos}" quat="{quat}" gravcomp="1">'
             f'<joint name="joint{i + 1}" axis="0 0 1" range="{lim[i, 0]} {lim[i, 1]}"/>{geom}'
         )
         close_tags.append("</body>")
     gripper = f"""
-      <geom type="box" size="0.045 0.012 0.02" pos="0 0 0.075" rgba="0.2 0.2 0.22 1" mass="0.2"/>
+      <geom type="box" size="0.045 0.012 0.02" pos="0 0 0.075" rgba="0.2 0.2 0.22 1" mass="0.2" class="arm"/>
       <camera name="wrist" pos="0.05 0 0.06" xyaxes="0 1 0 1 0 0" fovy="80"/>
       <site name="tcp" pos="0 0 0.135" size="0.005" rgba="1 0 0 0"/>
-      <body name="finger_left" pos="0 0 0.1">
+      <body name="finger_left" pos="0 0 0.1" gravcomp="1">
         <joint name="finger_left" type="slide" axis="1 0 0" range="0 {GRIPPER_STROKE / 2}" damping="5"/>
-        <geom name="pad_left" type="box" size="0.006 0.011 0.03" pos="0.006 0 0.03" rgba="0.15 0.15 0.15 1"
-              friction="2 0.05 0.001" mass="0.03"/>
+        <geom name="pad_left" class="arm" type="box" size="0.006 0.011 0.03" pos="0.006 0 0.03"
+              rgba="0.15 0.15 0.15 1" friction="2 0.05 0.001" mass="0.03"/>
       </body>
-      <body name="finger_right" pos="0 0 0.1">
+      <body name="finger_right" pos="0 0 0.1" gravcomp="1">
         <joint name="finger_right" type="slide" axis="-1 0 0" range="0 {GRIPPER_STROKE / 2}" damping="5"/>
-        <geom name="pad_right" type="box" size="0.006 0.011 0.03" pos="-0.006 0 0.03" rgba="0.15 0.15 0.15 1"
-              friction="2 0.05 0.001" mass="0.03"/>
+        <geom name="pad_right" class="arm" type="box" size="0.006 0.011 0.03" pos="-0.006 0 0.03"
+              rgba="0.15 0.15 0.15 1" friction="2 0.05 0.001" mass="0.03"/>
       </body>"""
-    base = '<body name="base_link"><geom type="cylinder" size="0.055 0.06" pos="0 0 0.06" rgba="0.3 0.3 0.32 1"/>'
+    base = (
+        '<body name="base_link">'
+        '<geom type="cylinder" size="0.055 0.06" pos="0 0 0.06" rgba="0.3 0.3 0.32 1" class="arm"/>'
+    )
     return base + "".join(open_tags) + gripper + "".join(close_tags) + "</body>"
 
 
@@ -151,7 +154,9 @@ def scene_xml(objects: list[SceneObject], variant: str = "piper", light: float =
   </visual>
   <default>
     <joint damping="3" armature="0.05"/>
-    <geom solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <geom solref="0.005 1" solimp="0.95 0.99 0.001" contype="1" conaffinity="3"/>
+    <!-- arm geoms touch the world and the objects but not each other (no self-collision) -->
+    <default class="arm"><geom contype="2" conaffinity="1"/></default>
   </default>
   <worldbody>
     <geom name="table" type="plane" size="1 1 0.05" rgba="0.55 0.45 0.35 1"/>
