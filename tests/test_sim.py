@@ -155,3 +155,39 @@ def test_scripted_expert_succeeds(task):
     expert = ScriptedExpert(seed=0)
     assert sum(run_episode(e, expert, seed) for seed in range(10)) >= 9
     e.close()
+
+
+def test_make_demos_writes_a_resumable_dataset_that_lerobot_trains_on(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.scripts.make_demos import MakeDemosConfig, run
+
+    root = tmp_path / "demos"
+    cfg = MakeDemosConfig(root=str(root), tasks=["cube_in_toolbox", "carrot_on_plate"], episodes_per_task=1,
+                          image_size=32, use_videos=False)  # fmt: skip
+    run(cfg)
+    cfg.episodes_per_task = 2
+    run(cfg)  # resumes: one more episode per task, none re-recorded
+    ds = LeRobotDataset("local/piperx_demos", root=root)
+    assert ds.meta.total_episodes == 4
+    frame = ds[0]
+    assert frame["observation.images.front"].shape == (3, 32, 32) and frame["action"].shape == (7,)
+    assert {ds[i]["task"] for i in range(len(ds))} == {TASKS["cube_in_toolbox"].instruction,
+                                                       TASKS["carrot_on_plate"].instruction}  # fmt: skip
+    r = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=act",
+         "--policy.pretrained_backbone_weights=null", "--policy.dim_model=32", "--policy.dim_feedforward=64",
+         "--policy.n_heads=2", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.chunk_size=5",
+         "--policy.n_action_steps=5", "--policy.latent_dim=8", "--policy.n_vae_encoder_layers=1",
+         "--policy.push_to_hub=false", "--policy.device=cpu", "--dataset.repo_id=local/piperx_demos",
+         f"--dataset.root={root}", "--steps=2", "--batch_size=2", "--num_workers=0", f"--output_dir={tmp_path / 'act'}",
+         "--wandb.enable=false"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "act" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()

@@ -1,0 +1,112 @@
+"""``rl2-make-demos``: record the scripted expert on PiperX tasks into a LeRobotDataset v3.
+
+Only successful episodes are kept (the expert's noise makes them imperfect, not failed). Images are stored
+as video (default) or PNG (``--use_videos=false``); features follow ``--env.type=piperx``:
+``observation.images.{front,wrist}``, ``observation.state`` (6 joints + gripper), ``action``, and the task
+string. Re-running resumes: episodes already in the dataset are kept and recording continues from there.
+
+    rl2-make-demos --root=data/piperx_demos --tasks='[cube_in_toolbox,carrot_on_plate]' --episodes_per_task=50
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import draccus
+import numpy as np
+from tqdm import tqdm
+
+JOINT_NAMES = [f"joint{i + 1}" for i in range(6)] + ["gripper"]
+
+
+@dataclass
+class MakeDemosConfig:
+    root: str = "data/piperx_demos"
+    repo_id: str = "local/piperx_demos"
+    tasks: list[str] = field(default_factory=lambda: ["cube_in_toolbox", "carrot_on_plate"])
+    episodes_per_task: int = 20
+    image_size: int = 64
+    use_videos: bool = True
+    seed: int = 0
+    waypoint_noise: float = 0.003
+    action_noise: float = 0.005
+    max_attempts_factor: int = 3  # give up on a task after this many attempts per wanted episode
+
+
+def _features(image_size: int, use_videos: bool) -> dict:
+    from lerobot_rl2.sim import CAMERAS
+
+    img = {"dtype": "video" if use_videos else "image", "shape": (image_size, image_size, 3),
+           "names": ["height", "width", "channels"]}  # fmt: skip
+    feats = {f"observation.images.{c}": dict(img) for c in CAMERAS}
+    feats["observation.state"] = {"dtype": "float32", "shape": (7,), "names": JOINT_NAMES}
+    feats["action"] = {"dtype": "float32", "shape": (7,), "names": JOINT_NAMES}
+    return feats
+
+
+def run(cfg: MakeDemosConfig):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.sim import CAMERAS
+    from lerobot_rl2.sim.env import PiperXEnv
+    from lerobot_rl2.sim.expert import ExpertConfig, ScriptedExpert, run_episode
+
+    root = Path(cfg.root)
+    if (root / "meta" / "info.json").is_file():
+        ds = LeRobotDataset.resume(cfg.repo_id, root=root)
+        done: dict[str, int] = {}
+        for t in ds.meta.episodes["tasks"]:
+            done[t[0]] = done.get(t[0], 0) + 1
+    else:
+        feats = _features(cfg.image_size, cfg.use_videos)
+        ds = LeRobotDataset.create(
+            repo_id=cfg.repo_id, fps=10, root=root, robot_type="piperx", features=feats, use_videos=cfg.use_videos
+        )
+        done = {}
+    expert = ScriptedExpert(
+        ExpertConfig(waypoint_noise=cfg.waypoint_noise, action_noise=cfg.action_noise), seed=cfg.seed
+    )
+    for ti, task in enumerate(cfg.tasks):
+        env = PiperXEnv(task, image_size=cfg.image_size)
+        have = done.get(env.task_description, 0)
+        bar = tqdm(total=cfg.episodes_per_task, initial=have, desc=task)
+        attempt = 0
+        while have < cfg.episodes_per_task:
+            if attempt >= cfg.max_attempts_factor * cfg.episodes_per_task:
+                raise RuntimeError(f"the expert keeps failing on {task!r}; check the task definition")
+            frames = []
+
+            def record(obs, action, info, frames=frames):
+                frame = {f"observation.images.{c}": obs["pixels"][c] for c in CAMERAS}
+                frame.update({"observation.state": obs["agent_pos"], "action": np.asarray(action, np.float32)})
+                frames.append(frame)
+
+            # seeds are disjoint per task and attempt: re-runs record new, reproducible episodes
+            seed = cfg.seed * 1_000_000 + ti * 10_000 + have * 10 + attempt % 10
+            ok = run_episode(env, expert, seed, on_step=record)
+            attempt += 1
+            if not ok:
+                continue
+            for f in frames:
+                ds.add_frame({**f, "task": env.task_description})
+            ds.save_episode()
+            have += 1
+            attempt = 0
+            bar.update(1)
+        bar.close()
+        env.close()
+    ds.finalize()
+    return ds
+
+
+def main() -> None:
+    ds = run(draccus.parse(MakeDemosConfig))
+    print(f"{ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames in {ds.root}")
+
+
+if __name__ == "__main__":
+    main()
