@@ -235,12 +235,12 @@ class Pi0Adapter(FlowVLAAdapter):
             return action_tokens
         return torch.cat([self._state_token, action_tokens], dim=1)
 
-    def encode(self, batch: dict[str, Tensor]) -> FlowContext:
-        from lerobot.policies.pi0.modeling_pi0 import make_att_2d_masks, prepare_attention_masks_4d
+    def _encode_paligemma_prefix(self, batch: dict[str, Tensor]) -> tuple[Tensor, Any]:
+        """SigLIP + Gemma prefix KV cache (the same code path for pi0 and pi0.5)."""
+        from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 
         images, img_masks = self.policy._preprocess_images(batch)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
-        state = self.policy.prepare_state(batch)
         m = self.model
         with torch.no_grad():
             embs, pad, att = m.embed_prefix(images, img_masks, tokens, masks)
@@ -253,7 +253,12 @@ class Pi0Adapter(FlowVLAAdapter):
                 inputs_embeds=[embs, None],
                 use_cache=True,
             )
-        return FlowContext(rows=embs.shape[0], n=1, prefix_pad_masks=pad, past_key_values=pkv, state=state)
+        return pad, pkv
+
+    def encode(self, batch: dict[str, Tensor]) -> FlowContext:
+        pad, pkv = self._encode_paligemma_prefix(batch)
+        state = self.policy.prepare_state(batch)
+        return FlowContext(rows=pad.shape[0], n=1, prefix_pad_masks=pad, past_key_values=pkv, state=state)
 
     def _denoise(self, ctx: FlowContext, x: Tensor, tau: Tensor) -> Tensor:
         return self.model.denoise_step(
@@ -268,23 +273,8 @@ class Pi05Adapter(Pi0Adapter):
     kind = "pi05"
 
     def encode(self, batch: dict[str, Tensor]) -> FlowContext:
-        from lerobot.policies.pi05.modeling_pi05 import make_att_2d_masks, prepare_attention_masks_4d
-
-        images, img_masks = self.policy._preprocess_images(batch)
-        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
-        m = self.model
-        with torch.no_grad():
-            embs, pad, att = m.embed_prefix(images, img_masks, tokens, masks)
-            att4d = prepare_attention_masks_4d(make_att_2d_masks(pad, att))
-            m.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"
-            _, pkv = m.paligemma_with_expert.forward(
-                attention_mask=att4d,
-                position_ids=torch.cumsum(pad, dim=1) - 1,
-                past_key_values=None,
-                inputs_embeds=[embs, None],
-                use_cache=True,
-            )
-        return FlowContext(rows=embs.shape[0], n=1, prefix_pad_masks=pad, past_key_values=pkv)
+        pad, pkv = self._encode_paligemma_prefix(batch)
+        return FlowContext(rows=pad.shape[0], n=1, prefix_pad_masks=pad, past_key_values=pkv)
 
     def _denoise(self, ctx: FlowContext, x: Tensor, tau: Tensor) -> Tensor:
         return self.model.denoise_step(
@@ -298,7 +288,7 @@ class SmolVLAAdapter(FlowVLAAdapter):
     kind = "smolvla"
 
     def encode(self, batch: dict[str, Tensor]) -> FlowContext:
-        from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks
+        from lerobot.policies.common.vla_utils import make_att_2d_masks
 
         images, img_masks = self.policy.prepare_images(batch)
         state = self.policy.prepare_state(batch)
