@@ -51,7 +51,7 @@ class PiperXEnv(gym.Env):
             "agent_pos": gym.spaces.Box(low - 0.5, high + 0.5, dtype=np.float32),
         })  # fmt: skip
         self._build(light=float(np.mean(self.spec_task.light)))
-        self._renderer: mujoco.Renderer | None = None
+        self._renderers: dict[int, mujoco.Renderer] = {}
         self._steps = 0
 
     # ------------------------------------------------------------------------------------ model
@@ -144,12 +144,11 @@ class PiperXEnv(gym.Env):
 
     def render_camera(self, camera: str, size: int | None = None) -> np.ndarray:
         size = size or self.image_size
-        if self._renderer is None or self._renderer.height != size:
-            if self._renderer is not None:
-                self._renderer.close()
-            self._renderer = mujoco.Renderer(self.model, size, size)
-        self._renderer.update_scene(self.data, camera=camera)
-        return self._renderer.render().copy()
+        renderer = self._renderers.get(size)
+        if renderer is None:  # one renderer per size: observations and eval videos alternate sizes every step
+            renderer = self._renderers[size] = mujoco.Renderer(self.model, size, size)
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render().copy()
 
     def _obs(self) -> dict:
         return {"pixels": {c: self.render_camera(c) for c in CAMERAS}, "agent_pos": self.joint_state()}
@@ -169,9 +168,9 @@ class PiperXEnv(gym.Env):
         return {"is_success": self.is_success()}
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers = {}
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
