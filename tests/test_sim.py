@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -144,6 +146,27 @@ def test_lerobot_eval_runs_rl2_on_piperx_and_reports_zero_for_a_random_policy(ti
     assert r.returncode == 0, r.stderr[-3000:]
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["pc_success"] == 0.0 and info["overall"]["n_episodes"] == 2
+
+
+@pytest.fixture(scope="module")
+def never_succeeding_rl2(tiny_base_dirs, tmp_path_factory):
+    from eval_helpers import save_rl2
+
+    from lerobot_rl2 import RL2Config, RL2Policy
+
+    policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False))
+    return save_rl2(policy, tmp_path_factory.mktemp("rl2_pi0"))
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_lerobot_eval_runs_on_every_task(task, never_succeeding_rl2, tmp_path):
+    """lerobot-eval --env.task=<task> for every bundled task (in-process CLI): 0 % for a random tiny base and an
+    episode video per rendered episode."""
+    from eval_helpers import lerobot_eval
+
+    info = lerobot_eval(never_succeeding_rl2, tmp_path, task=task, episodes=2, episode_length=10)
+    assert info["overall"]["pc_success"] == 0.0 and info["overall"]["n_episodes"] == 2
+    assert all(Path(v).is_file() for v in info["overall"]["video_paths"])
 
 
 @pytest.mark.parametrize("task", [n for n, t in TASKS.items() if t.split == "in_domain"])
