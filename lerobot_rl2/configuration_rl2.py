@@ -108,22 +108,58 @@ class SteeringConfig:
 
 @dataclass
 class DetectorConfig:
-    """The SAFE failure detector on the same latents, with a functional conformal band."""
+    """The SAFE failure detector on the same latents, with functional conformal bands.
+
+    ``rl2-train-detector`` fills the ``band_*`` fields: one band per task instruction (and ``"*"``, the
+    combined band for unseen / OOD instructions) per α, on inference steps of a policy replanning every
+    ``band_replan_steps`` env steps; the values live in the checkpoint's ``detector_bands`` buffer.
+    """
 
     type: str = "lstm"
     hidden_dim: int = 256
     num_layers: int = 1
-    lambda_reg: float = 1.0
+    lambda_reg: float = 1.0  # SAFE's default; rl2-train-detector sweeps it
     lr: float = 1e-3
-    alpha: float | None = None  # chosen by rl2-train-detector when None
-    band: str = "per_task"  # per_task | combined (unseen / OOD tasks)
-    band_length: int = 0  # inference steps of the calibrated band stored in the checkpoint (0: none yet)
+    step_agg: str | None = None  # denoising-step aggregation of the detector's latent (None: --policy.latent's)
+    alpha: float | None = None  # which calibrated band runs (rl2-train-detector picks one; any of band_alphas)
+    band: str = "per_task"  # per_task (falls back to the combined band for unknown instructions) | combined
+    band_tasks: list[str] = field(default_factory=list)
+    band_alphas: list[float] = field(default_factory=list)
+    band_length: int = 0  # inference steps of the stored bands (0: none calibrated yet)
+    band_replan_steps: int = 0  # env steps per inference step during calibration
 
     def __post_init__(self) -> None:
         _choice("detector.type", self.type, DETECTOR_TYPES)
         _choice("detector.band", self.band, ("per_task", "combined"))
+        if self.step_agg is not None:
+            LatentConfig(step_agg=self.step_agg)  # validates the spec
         if self.alpha is not None and not 0.0 < self.alpha < 1.0:
             raise RL2ConfigError(f"--policy.detector.alpha must be in (0, 1), got {self.alpha}.")
+        has = [bool(self.band_tasks), bool(self.band_alphas), self.band_length > 0]
+        if any(has) and not all(has):
+            raise RL2ConfigError(
+                "detector.band_tasks / band_alphas / band_length are written together by rl2-train-detector; "
+                f"got {len(self.band_tasks)} tasks, {len(self.band_alphas)} alphas, length {self.band_length}."
+            )
+        if (
+            self.band_alphas
+            and self.alpha is not None
+            and not any(abs(self.alpha - a) < 1e-9 for a in self.band_alphas)
+        ):
+            raise RL2ConfigError(
+                f"--policy.detector.alpha={self.alpha} has no calibrated band in this checkpoint; "
+                f"choose one of {self.band_alphas} (or re-run rl2-train-detector with --alphas including it)."
+            )
+
+    @property
+    def has_bands(self) -> bool:
+        return self.band_length > 0
+
+    def alpha_index(self) -> int:
+        """Row of the running α in the stored bands (the chosen α, or the first stored one)."""
+        if self.alpha is None:
+            return 0
+        return min(range(len(self.band_alphas)), key=lambda i: abs(self.band_alphas[i] - self.alpha))
 
 
 @dataclass
@@ -233,6 +269,12 @@ class RL2Config(PreTrainedConfig):
                 "(and optionally --policy.base_policy_revision=<commit>)."
             )
         return self.base_policy_path
+
+    @property
+    def detector_latent(self) -> LatentConfig:
+        """The detector's latent: ``--policy.latent`` with the detector's own step aggregation, if any."""
+        return LatentConfig(token_agg=self.latent.token_agg, step_agg=self.detector.step_agg or self.latent.step_agg,
+                            drop_state_token=self.latent.drop_state_token)  # fmt: skip
 
     @property
     def observation_delta_indices(self) -> list[int] | None:

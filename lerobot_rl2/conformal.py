@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+COMBINED_BAND = "*"  # key of the band calibrated on every task together (used for unseen / OOD instructions)
 DEFAULT_ALPHAS = tuple(round(a, 2) for a in np.arange(0.05, 0.501, 0.05))
 
 

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from .adapters import CandidateSampler, FlowContext, VelocityFn
 from .configuration_rl2 import RL2Config, SamplingConfig
-from .latents import aggregate_latents
+from .latents import step_aggregate, token_aggregate
 from .verifiers import Verifier, VerifierInput
 
 PLAIN_MODES = ("vanilla", "repeated", "rephrase")
@@ -130,13 +130,15 @@ class RL2Planner:
     """Runs one replanning step of Algorithm 1 for a batch of observations."""
 
     def __init__(self, config: RL2Config, sampler: CandidateSampler, steering: Any, verifier: Verifier,
-                 detector: Any = None, band: Tensor | None = None):  # fmt: skip
+                 detector: Any = None):  # fmt: skip
         self.cfg = config
         self.sampler = sampler
         self.steering = steering
         self.verifier = verifier
         self.detector = detector
-        self.band = band
+        # latents of the last step's current-prompt probe: "latent" (B, D) as the steering head sees it,
+        # "detector_latent" (B, D_det), "per_step" (steps, B, F) token-aggregated (rl2-collect-rollouts stores it)
+        self.last_latents: dict[str, Tensor] | None = None
 
     @property
     def mode(self) -> str:
@@ -153,10 +155,12 @@ class RL2Planner:
 
     @torch.no_grad()
     def plan(
-        self, batch: dict[str, Any], prompts: list[list[str]], step: int, history: Tensor | None = None
-    ) -> tuple[Tensor, list[int], StepTelemetry]:
+        self, batch: dict[str, Any], prompts: list[list[str]], step: int, history: Tensor | None = None,
+        band: Tensor | None = None,
+    ) -> tuple[Tensor, list[int], StepTelemetry]:  # fmt: skip
         """Returns the chosen chunk (B, chunk, A) in robot units, the winning prompt index per observation,
-        and the telemetry of this step. ``prompts``: per observation, at least P prompts (current first)."""
+        and the telemetry of this step. ``prompts``: per observation, at least P prompts (current first);
+        ``band``: (B,) conformal-band values at this step (``compose_adaptive``)."""
         adapter = self.sampler.adapter
         sc, st = self.cfg.sampling, self.cfg.steering
         p, s = self._shape()
@@ -168,18 +172,23 @@ class RL2Planner:
         ctx = self.sampler.encode(batch, prompts)  # B·P prefixes, once each
         probe_noise = noise.reshape(b * p, s, *noise.shape[1:])[:, 0]
         probe = adapter.sample(ctx, noise=probe_noise)
-        e = aggregate_latents(probe.latents, self.cfg.latent)  # (B·P, D)
+        per_step = token_aggregate(probe.latents, self.cfg.latent.token_agg)  # (steps, B·P, F)
+        e = step_aggregate(per_step, self.cfg.latent.step_agg)  # (B·P, D)
+        per_step0 = per_step.reshape(per_step.shape[0], b, p, -1)[:, :, 0]
+        e_det = step_aggregate(per_step0, self.cfg.detector_latent.step_agg)  # (B, D_det), current prompt
+        self.last_latents = {"latent": e.reshape(b, p, -1)[:, 0], "detector_latent": e_det, "per_step": per_step0}
 
         branch = [self.mode] * b
         det_scores: list[float | None] = [None] * b
         band_vals: list[float | None] = [None] * b
         flagged = torch.zeros(b, dtype=torch.bool)
         if self.mode == "compose_adaptive":
-            score = self.detector.step(e.reshape(b, p, -1)[:, 0].to(self._det_device()))
-            limit = self.band[min(step, len(self.band) - 1)]
-            flagged = (score >= limit).cpu()
+            if band is None:
+                raise ValueError("compose_adaptive needs the conformal band values of this step")
+            score = self.detector.step(e_det.to(self._det_device()))
+            flagged = (score.cpu() >= band.cpu()).reshape(b)
             det_scores = [float(v) for v in score]
-            band_vals = [float(limit)] * b
+            band_vals = [float(v) for v in band]
             branch = ["compose" if f else "rephrase" for f in flagged.tolist()]
 
         ctx = adapter.expand(ctx, s)
@@ -200,7 +209,10 @@ class RL2Planner:
             velocity_fn = composed_velocity(self.steering, e_rows, w, st.horizon, st.action_dims)
         elif self.mode == "rbf":
             velocity_fn = repulsive_velocity(p * s, sc.rbf_scale, sc.rbf_until, st.action_dims)
-        out = adapter.sample(ctx, noise=noise, velocity_fn=velocity_fn, return_latents=False)
+        if s == 1 and velocity_fn is None:
+            out = probe  # one plain sample per prompt with the probe's noise: the probe *is* the candidate
+        else:
+            out = adapter.sample(ctx, noise=noise, velocity_fn=velocity_fn, return_latents=False)
 
         act_norm = out.actions[..., : adapter.action_dim].reshape(b, p, s, adapter.chunk_size, -1)
         actions = self.sampler.unnormalize(out.actions).reshape(b, p, s, adapter.chunk_size, -1)

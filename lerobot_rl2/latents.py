@@ -53,15 +53,26 @@ def _reduce(x: Tensor, dim: int, spec: str) -> Tensor:
     return x.index_select(dim, torch.tensor(idx, device=x.device))
 
 
-def aggregate_latents(latents: Tensor, cfg: LatentConfig) -> Tensor:
-    """(steps, *batch, tokens, width) → (*batch, feature_dim). (Whether pi0's state token is among the
-    tokens is decided at capture time: ``make_adapter(..., keep_state_token=not cfg.drop_state_token)``.)"""
+def token_aggregate(latents: Tensor, token_agg: str) -> Tensor:
+    """(steps, *batch, tokens, width) → (steps, *batch, k_t·width): the token axis reduced only. This is what
+    ``rl2-collect-rollouts`` stores per step, so the step aggregation can be chosen later
+    (:func:`step_aggregate`)."""
     if latents.dim() < 3:
         raise ValueError(f"latents must be (steps, ..., tokens, width), got shape {tuple(latents.shape)}")
-    x = _reduce(latents, 0, cfg.step_agg)  # (k_s, *batch, tokens, width)
-    x = _reduce(x, x.dim() - 2, cfg.token_agg)  # (k_s, *batch, k_t, width)
-    x = x.movedim(0, -3)  # (*batch, k_s, k_t, width)
-    return x.flatten(-3)
+    return _reduce(latents, latents.dim() - 2, token_agg).flatten(-2)
+
+
+def step_aggregate(per_step: Tensor, step_agg: str) -> Tensor:
+    """(steps, *batch, F) → (*batch, k_s·F)."""
+    x = _reduce(per_step, 0, step_agg)  # (k_s, *batch, F)
+    return x.movedim(0, -2).flatten(-2)
+
+
+def aggregate_latents(latents: Tensor, cfg: LatentConfig) -> Tensor:
+    """(steps, *batch, tokens, width) → (*batch, feature_dim), ordered step-major then token. (Whether pi0's
+    state token is among the tokens is decided at capture time: ``make_adapter(..., keep_state_token=not
+    cfg.drop_state_token)``.) The two reductions act on different axes, so token-then-step == step-then-token."""
+    return step_aggregate(token_aggregate(latents, cfg.token_agg), cfg.step_agg)
 
 
 def latent_dim(cfg: LatentConfig, width: int, num_steps: int, num_tokens: int) -> int:

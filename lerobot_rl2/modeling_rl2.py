@@ -9,10 +9,12 @@ pass-through.
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs.types import FeatureType
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -21,6 +23,7 @@ from torch import Tensor, nn
 
 from .base_loading import load_base_policy, load_base_processors
 from .configuration_rl2 import RL2Config
+from .conformal import COMBINED_BAND
 from .detector import make_detector
 from .inference import RL2Planner, StepTelemetry
 from .latent_extraction import (
@@ -33,6 +36,7 @@ from .latent_extraction import (
     LatentExtractor,
     RewardConvention,
 )
+from .latents import latent_dim
 from .rephrases import load_rephrases, prompts_for
 from .steering import SteeringBatch, make_steering_head
 from .verifiers import make_verifier
@@ -45,11 +49,13 @@ class RL2Policy(PreTrainedPolicy):
 
     config_class = RL2Config
     name = "rl2"
+    # Set by rl2-collect-rollouts: every replanning step (vanilla too) keeps its latents in ``last_latents``.
+    record_latents: bool = False
 
     def __init__(self, config: RL2Config, dataset_stats: dict | None = None, dataset_meta: Any = None, **kwargs: Any):
         super().__init__(config)
         config.require_base()
-        if config.mode == "compose_adaptive" and config.detector.band_length == 0:
+        if config.mode == "compose_adaptive" and not config.detector.has_bands:
             raise ValueError(
                 "--policy.mode=compose_adaptive needs a trained detector with a calibrated conformal band, and this "
                 "checkpoint has none. Train and calibrate one (rl2-train-detector), or pick another mode."
@@ -73,11 +79,20 @@ class RL2Policy(PreTrainedPolicy):
         object.__setattr__(self, "_extractor", extractor)
         self._check_steering_fits_base()
         self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
-        self.detector = make_detector(config.detector, extractor.latent_dim)
-        self.register_buffer("detector_band", torch.full((config.detector.band_length,), float("inf")))
+        a = extractor.sampler.adapter
+        tokens = a.chunk_size + (1 if getattr(a, "keep_state_token", False) else 0)
+        self.detector = make_detector(
+            config.detector, latent_dim(config.detector_latent, a.latent_width, a.num_steps, tokens)
+        )
+        dc = config.detector
+        # (tasks, alphas, inference steps); "*" is the combined band (rl2-train-detector fills them)
+        self.register_buffer(
+            "detector_bands", torch.full((len(dc.band_tasks), len(dc.band_alphas), dc.band_length), float("inf"))
+        )
+        self._warned_tasks: set[str] = set()
         planner = RL2Planner(config, extractor.sampler, self.steering,
                              make_verifier(config.verifier, self.steering, config.steering.horizon,
-                                           config.steering.action_dims), self.detector, None)  # fmt: skip
+                                           config.steering.action_dims), self.detector)  # fmt: skip
         object.__setattr__(self, "_planner", planner)
         if dataset_meta is not None and config.latent_source == "dataset":
             self._check_latent_columns(dataset_meta)
@@ -248,16 +263,55 @@ class RL2Policy(PreTrainedPolicy):
         self._step = 0
         self._current_prompts: list[str] | None = None
         self.telemetry: list[StepTelemetry] = []
+        self.last_latents: dict[str, Tensor] | None = None
         if "_base" in self.__dict__:
             self._base.reset()
         if "detector" in self._modules:
             self.detector.reset()
 
-    def set_detector_band(self, band: Any) -> None:
-        """Install a calibrated conformal band (inference steps) for ``compose_adaptive``."""
-        values = torch.as_tensor(band, dtype=torch.float32).reshape(-1)
-        self.config.detector.band_length = values.numel()
-        self.detector_band = values.to(self.detector_band.device)
+    def set_detector_bands(self, bands: dict[str, dict[float, Any]], alpha: float | None = None,
+                           replan_steps: int | None = None) -> None:  # fmt: skip
+        """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
+        task with the same alphas; shorter bands are edge-padded) and the α that runs."""
+        if COMBINED_BAND not in bands:
+            raise ValueError(f'detector bands need a combined band under the key "{COMBINED_BAND}" for unseen tasks')
+        alphas = sorted({float(a) for b in bands.values() for a in b})
+        if any(sorted(float(a) for a in b) != alphas for b in bands.values()):
+            raise ValueError("every task's bands must cover the same alphas")
+        rows = [[np.asarray(bands[t][a], dtype=np.float32).reshape(-1) for a in sorted(bands[t])] for t in bands]
+        length = max(len(v) for row in rows for v in row)
+        values = torch.tensor(np.array([[np.pad(v, (0, length - len(v)), mode="edge") for v in row] for row in rows]))
+        dc = self.config.detector
+        dc.band_tasks, dc.band_alphas, dc.band_length = list(bands), alphas, length
+        dc.band_replan_steps = replan_steps or self.config.n_action_steps
+        dc.alpha = alphas[0] if alpha is None else float(alpha)
+        dc.__post_init__()  # validates alpha against the stored ones
+        self.detector_bands = values.to(self.detector_bands.device)
+
+    def set_detector_band(self, band: Any, alpha: float = 0.1) -> None:
+        """One band for every task (the combined band only)."""
+        self.set_detector_bands({COMBINED_BAND: {alpha: band}}, alpha=alpha)
+
+    def band_limits(self, step: int, tasks: list[str]) -> Tensor:
+        """Band value per observation at inference step ``step``: the task's band (``--policy.detector.band=
+        per_task``; the combined one for instructions it was not calibrated on) at the running α, with the
+        step mapped through env time when this policy replans at another rate than calibration did."""
+        dc = self.config.detector
+        rows = []
+        for t in tasks:
+            if dc.band == "per_task" and t in dc.band_tasks:
+                rows.append(dc.band_tasks.index(t))
+                continue
+            if dc.band == "per_task" and t not in self._warned_tasks:
+                self._warned_tasks.add(t)
+                logging.getLogger(__name__).warning("no calibrated band for task %r: using the combined band", t)
+            rows.append(dc.band_tasks.index(COMBINED_BAND))
+        pos = step * self.config.n_action_steps / (dc.band_replan_steps or self.config.n_action_steps)
+        band = self.detector_bands[rows, dc.alpha_index()]  # (B, L)
+        lo = min(int(pos), dc.band_length - 1)
+        hi = min(lo + 1, dc.band_length - 1)
+        frac = min(pos - int(pos), 1.0) if hi > lo else 0.0
+        return band[:, lo] * (1 - frac) + band[:, hi] * frac if frac else band[:, lo]
 
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict]:
         """One QAM / BC update's losses on a lerobot-train batch (``reduction`` other than mean unsupported)."""
@@ -337,7 +391,7 @@ class RL2Policy(PreTrainedPolicy):
         (B, chunk, max_action_dim) fixes its flow noise); every other mode runs Algorithm 1
         (:class:`~lerobot_rl2.inference.RL2Planner`).
         """
-        if self.config.mode != "vanilla":
+        if self.config.mode != "vanilla" or self.record_latents:
             return self._plan(batch)
         base_batch = self._base_pre(dict(batch))
         chunk = (
@@ -356,8 +410,9 @@ class RL2Policy(PreTrainedPolicy):
             self._current_prompts = list(tasks)
         p = self.config.sampling.num_prompts if self.config.mode in PROMPT_MODES else 1
         prompts = [prompts_for(self._rephrases, t, cur, p) for t, cur in zip(tasks, self._current_prompts, strict=True)]
-        self._planner.band = self.detector_band
-        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step)
+        limits = self.band_limits(self._step, tasks) if self.config.mode == "compose_adaptive" else None
+        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step, band=limits)
+        self.last_latents = self._planner.last_latents
         self._current_prompts = [prompts[i][w] for i, w in enumerate(winners)]
         self.telemetry.append(telemetry)
         self._step += 1

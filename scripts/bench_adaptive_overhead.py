@@ -50,7 +50,7 @@ def main() -> None:
         cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = args.prompts, args.samples
         cfg.steering.horizon = 4
         if mode == "compose_adaptive":
-            cfg.detector.band_length = 100
+            cfg.detector.band_tasks, cfg.detector.band_alphas, cfg.detector.band_length = ["*"], [0.1], 100
         policies[mode] = RL2Policy(cfg).eval()
     policies["compose_adaptive"].set_detector_band(np.full(100, np.inf))  # never fires: rephrase + gating
     pre, _ = make_rl2_pre_post_processors(policies["rephrase"].config)

@@ -12,7 +12,7 @@ from safetensors import safe_open
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 
-HEADS = ("steering.", "detector.", "detector_band")  # all an rl2 checkpoint may hold
+HEADS = ("steering.", "detector.", "detector_bands")  # all an rl2 checkpoint may hold
 
 
 class LocalHub:

@@ -31,8 +31,8 @@ def _policy(base_dir, mode, rephrases=None, **sampling):
     cfg = RL2Config(base_policy_path=str(base_dir), mode=mode, rephrases_path=rephrases, push_to_hub=False)
     cfg.steering.hidden_dim, cfg.steering.num_critics, cfg.steering.flow_steps = 16, 2, 4
     cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = sampling.get("p", 3), sampling.get("s", 2)
-    if mode == "compose_adaptive":
-        cfg.detector.band_length = 5
+    if mode == "compose_adaptive":  # a placeholder band, replaced by set_detector_band(...) below
+        cfg.detector.band_tasks, cfg.detector.band_alphas, cfg.detector.band_length = ["*"], [0.1], 5
     return RL2Policy(cfg)
 
 
@@ -76,7 +76,7 @@ def test_w1_composition_equals_plain_sampling_and_w0_equals_the_head(pi0, rephra
 def test_adaptive_with_infinite_bands_equals_its_two_branches(pi0, rephrases_file, band, reference):
     ref = _policy(pi0, reference, rephrases_file)
     ada = _policy(pi0, "compose_adaptive", rephrases_file)
-    ada.load_state_dict(ref.state_dict() | {"detector_band": ada.detector_band}, strict=False)
+    ada.load_state_dict(ref.state_dict() | {"detector_bands": ada.detector_bands}, strict=False)
     ada.set_detector_band(np.full(5, band))
     a, b = _rollout(ref), _rollout(ada)
     assert torch.equal(a, b)

@@ -13,7 +13,7 @@ import torch
 from safetensors import safe_open
 from toy_data import write_toy_dataset
 
-HEADS = ("steering.", "detector.", "detector_band")  # all an rl2 checkpoint may hold
+HEADS = ("steering.", "detector.", "detector_bands")  # all an rl2 checkpoint may hold
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
