@@ -126,6 +126,14 @@ class StepTelemetry:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def _spread(actions: Tensor) -> list[float]:
+    """Mean per-dim std over the candidates of each observation ((B, P, S, chunk, A); 0 for one candidate)."""
+    flat = actions.flatten(1, 2)
+    if flat.shape[1] < 2:
+        return [0.0] * flat.shape[0]
+    return flat.std(1).mean((-1, -2)).tolist()
+
+
 class RL2Planner:
     """Runs one replanning step of Algorithm 1 for a batch of observations."""
 
@@ -229,7 +237,7 @@ class RL2Planner:
         telemetry = StepTelemetry(
             step=step, branch=branch, detector_score=det_scores, band=band_vals,
             prompt=[prompts[i][int(p_idx[i])] for i in range(b)], prompt_index=p_idx.tolist(),
-            sample_index=s_idx.tolist(), spread=actions.flatten(1, 2).std(1).mean((-1, -2)).tolist(),
+            sample_index=s_idx.tolist(), spread=_spread(actions),
             extra={"prompts": prompts},
         )  # fmt: skip
         return chosen, p_idx.tolist(), telemetry

@@ -105,6 +105,11 @@ class RL2Policy(PreTrainedPolicy):
         return self._base
 
     @property
+    def inference_step(self) -> int:
+        """Replanning steps run since the last ``reset()``."""
+        return self._step
+
+    @property
     def base_dir(self) -> Path:
         return self._base_dir
 
@@ -269,6 +274,12 @@ class RL2Policy(PreTrainedPolicy):
         if "detector" in self._modules:
             self.detector.reset()
 
+    def set_detector(self, detector: nn.Module, step_agg: str | None = None) -> None:
+        """Install a trained failure detector (its latent uses ``step_agg`` over denoising steps)."""
+        self.config.detector.step_agg = step_agg
+        self.detector = detector.to(self.detector_bands.device)
+        self._planner.detector = self.detector
+
     def set_detector_bands(self, bands: dict[str, dict[float, Any]], alpha: float | None = None,
                            replan_steps: int | None = None) -> None:  # fmt: skip
         """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
@@ -281,11 +292,12 @@ class RL2Policy(PreTrainedPolicy):
         rows = [[np.asarray(bands[t][a], dtype=np.float32).reshape(-1) for a in sorted(bands[t])] for t in bands]
         length = max(len(v) for row in rows for v in row)
         values = torch.tensor(np.array([[np.pad(v, (0, length - len(v)), mode="edge") for v in row] for row in rows]))
-        dc = self.config.detector
-        dc.band_tasks, dc.band_alphas, dc.band_length = list(bands), alphas, length
-        dc.band_replan_steps = replan_steps or self.config.n_action_steps
-        dc.alpha = alphas[0] if alpha is None else float(alpha)
-        dc.__post_init__()  # validates alpha against the stored ones
+        from dataclasses import replace
+
+        dc = replace(self.config.detector, band_tasks=list(bands), band_alphas=alphas, band_length=length,
+                     band_replan_steps=replan_steps or self.config.n_action_steps,
+                     alpha=alphas[0] if alpha is None else float(alpha))  # validates alpha first  # fmt: skip
+        self.config.detector = dc
         self.detector_bands = values.to(self.detector_bands.device)
 
     def set_detector_band(self, band: Any, alpha: float = 0.1) -> None:

@@ -22,6 +22,9 @@ class PiperXEnvConfig(EnvConfig):
     image_size: int = 64
     variant: str = "piper"  # piper | piper_x (joint limits)
     task_file: str | None = None
+    # End the episode at the first successful step (LeRobot's convention). false: run the full episode_length
+    # (info["is_success"] still every step) - equal-length rollouts for detector calibration.
+    terminate_on_success: bool = True
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -59,5 +62,6 @@ class PiperXEnvConfig(EnvConfig):
             "fps": self.fps,
             "task_file": self.task_file,
             "episode_length": self.episode_length,
+            "terminate_on_success": self.terminate_on_success,
             "max_episode_steps": self.episode_length,  # consumed by gym.make (TimeLimit, _max_episode_steps)
         }

@@ -32,7 +32,7 @@ class PiperXEnv(gym.Env):
 
     def __init__(self, task: str | TaskSpec = "cube_in_toolbox", image_size: int = 64, variant: str = "piper",
                  fps: int = 10, task_file: str | None = None, render_mode: str = "rgb_array",
-                 episode_length: int | None = None):  # fmt: skip
+                 episode_length: int | None = None, terminate_on_success: bool = True):  # fmt: skip
         super().__init__()
         self.spec_task = task if isinstance(task, TaskSpec) else get_task(task, task_file)
         self.variant = variant
@@ -40,6 +40,7 @@ class PiperXEnv(gym.Env):
         self.fps = fps
         self.render_mode = render_mode
         self.max_steps = episode_length or self.spec_task.max_steps
+        self.terminate_on_success = terminate_on_success
         self.task_description = self.spec_task.instruction
         self.task = self.spec_task.name
         low = np.r_[JOINT_LIMITS[variant][:, 0], 0.0].astype(np.float32)
@@ -132,9 +133,9 @@ class PiperXEnv(gym.Env):
             mujoco.mj_step(self.model, self.data)
         self._steps += 1
         info = self._info()
-        terminated = bool(info["is_success"])
+        terminated = bool(info["is_success"]) and self.terminate_on_success
         truncated = self._steps >= self.max_steps
-        return self._obs(), float(terminated), terminated, truncated, info
+        return self._obs(), float(info["is_success"]), terminated, truncated, info
 
     # ---------------------------------------------------------------------------- observation
     def joint_state(self) -> np.ndarray:

@@ -1,0 +1,82 @@
+"""Figures people would rather look at than JSON: detector score curves with their conformal band, balanced
+accuracy vs α, ROC; per-episode steering telemetry (detector score vs band, which branch ran)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from .conformal import COMBINED_BAND
+
+
+def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = None) -> list[Path]:
+    """``scores_and_bands.png``, ``alpha_selection.png``, ``roc.png`` for a
+    :class:`~lerobot_rl2.detector_training.DetectorTrainingResult`. Returns the written paths."""
+    from sklearn.metrics import roc_curve
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    unit = replan_steps or 1
+    xlabel = "env step" if replan_steps else "inference step"
+
+    tasks = [t for t in result.bands if t != COMBINED_BAND] + [COMBINED_BAND]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for r, c in zip(result.val, result.val_scores, strict=True):
+            if task != COMBINED_BAND and r.task != task:
+                continue
+            ax.plot(np.arange(len(c)) * unit, c, color="tab:green" if r.success else "tab:red", alpha=0.35, lw=1)
+        band = result.bands[task][result.alpha]
+        ax.plot(np.arange(len(band.upper)) * unit, band.upper, color="black", lw=2, label=f"band α={result.alpha}")
+        ax.set_title("combined (unseen tasks)" if task == COMBINED_BAND else task[:40], fontsize=9)
+        ax.set_xlabel(xlabel)
+    axes[0][0].set_ylabel("failure score")
+    axes[0][0].plot([], [], color="tab:green", label="success")
+    axes[0][0].plot([], [], color="tab:red", label="failure")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "scores_and_bands.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for mode, style in (("per_task", "-"), ("combined", "--")):
+        ms = result.metrics[mode]
+        a = [m.alpha for m in ms]
+        ax.plot(a, [m.balanced_accuracy for m in ms], style, color="black", label=f"balanced acc ({mode})")
+        if mode == "per_task":
+            ax.plot(a, [m.tpr for m in ms], style, color="tab:red", alpha=0.7, label="TPR")
+            ax.plot(a, [m.tnr for m in ms], style, color="tab:green", alpha=0.7, label="TNR")
+            ax.plot(a, [m.mean_detection_time for m in ms], ":", color="tab:blue", label="detection time / length")
+    for a in result.top_alphas:
+        ax.axvline(a, color="gray", lw=0.8)
+    ax.axvline(result.alpha, color="tab:orange", lw=2, label=f"chosen α={result.alpha}")
+    ax.set_xlabel("α")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out / "alpha_selection.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(4, 4))
+    failed = [int(not r.success) for r in result.val]
+    fpr, tpr, _ = roc_curve(failed, [float(np.max(c)) for c in result.val_scores])
+    ax.plot(fpr, tpr, color="black", label=f"AUC {result.val_auc:.3f}")
+    ax.plot([0, 1], [0, 1], ":", color="gray")
+    ax.set_xlabel("false positive rate")
+    ax.set_ylabel("true positive rate")
+    ax.set_title("validation rollouts (max score)", fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out / "roc.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths

@@ -1,0 +1,274 @@
+"""Where the detector's data comes from: policy rollouts in a LeRobot env, recorded with per-step latents.
+
+:func:`collect_rollouts` runs an :class:`~lerobot_rl2.modeling_rl2.RL2Policy` (any mode; ``vanilla`` is the
+base VLA alone) in vectorised LeRobot envs and writes a LeRobotDataset, one frame per env step:
+
+=================================  ======================================================================
+column                             content
+=================================  ======================================================================
+``observation.state``, ``action``  as the env gives / receives them
+``observation.rl2.latent``         the steering head's latent of the current prompt at the last replanning
+``observation.rl2.per_step``       the same probe's latent reduced over tokens only, (denoising steps, F)
+                                   flattened: any step aggregation can be recomputed from it
+``rl2.replan``                     1 on frames where the policy replanned (one inference step)
+``rl2.inference_step``             index of the last replanning step in the episode
+``next.reward`` / ``next.done``    from the env; ``next.success`` = ``info["is_success"]``
+``rl2.episode_success``            the episode's label (success at any step), on every frame
+``rl2.seed``, ``rl2.episode``      the collection seed and episode number within it
+``rl2.env_task_index``             index into ``env_tasks`` of ``meta/rl2_rollouts.json``
+=================================  ======================================================================
+
+Episodes are written one by one; re-running with the same arguments resumes after the last complete
+episode (the episode list is read back from the data, so the record cannot drift from it). An interrupt or
+an exception closes the dataset cleanly; a SIGKILL can lose the episode file being written.
+:func:`load_rollouts` reads the inference-step sequences back for :mod:`lerobot_rl2.detector_training`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .latent_extraction import LATENT, RL2_PREFIX
+
+META = "rl2_rollouts.json"
+PER_STEP = f"{RL2_PREFIX}per_step"
+REPLAN, INFERENCE_STEP = "rl2.replan", "rl2.inference_step"
+EPISODE_SUCCESS, SEED, EPISODE, ENV_TASK = "rl2.episode_success", "rl2.seed", "rl2.episode", "rl2.env_task_index"
+
+log = logging.getLogger(__name__)
+
+
+class RolloutError(RuntimeError):
+    """Rollouts cannot be collected or used as asked (the message says what to change)."""
+
+
+@dataclass
+class Rollout:
+    """One episode at inference-step resolution."""
+
+    episode_index: int
+    env_task: str
+    task: str  # the instruction
+    seed: int
+    episode: int
+    success: bool
+    length: int  # env steps
+    latents: np.ndarray  # (T_inf, D) the steering head's latent
+    per_step: np.ndarray  # (T_inf, steps, F) token-aggregated, for re-aggregating over denoising steps
+
+
+def _features(state_dim: int, action_dim: int, latent_dim: int, per_step_dim: int) -> dict:
+    def f(dtype: str, n: int) -> dict:
+        return {"dtype": dtype, "shape": (n,), "names": None}
+
+    return {
+        "observation.state": f("float32", state_dim), "action": f("float32", action_dim),
+        LATENT: f("float32", latent_dim), PER_STEP: f("float32", per_step_dim),
+        REPLAN: f("int64", 1), INFERENCE_STEP: f("int64", 1), "next.reward": f("float32", 1),
+        "next.done": f("bool", 1), "next.success": f("bool", 1), EPISODE_SUCCESS: f("bool", 1),
+        SEED: f("int64", 1), EPISODE: f("int64", 1), ENV_TASK: f("int64", 1),
+    }  # fmt: skip
+
+
+def _read_frames(root: Path, columns: list[str]) -> Any:
+    import pandas as pd
+
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        return pd.DataFrame(columns=columns)
+    return pd.concat([pd.read_parquet(f, columns=columns) for f in files], ignore_index=True)
+
+
+def _scalar(col: Any) -> np.ndarray:
+    return np.asarray([np.asarray(v).reshape(-1)[0] for v in col])
+
+
+def episodes_done(root: Path) -> set[tuple[int, int, int]]:
+    """(env task index, seed, episode) of every complete episode already in the dataset."""
+    df = _read_frames(root, [ENV_TASK, SEED, EPISODE])
+    return {tuple(int(x) for x in row) for row in zip(_scalar(df[ENV_TASK]), _scalar(df[SEED]), _scalar(df[EPISODE]),
+                                                      strict=True)}  # fmt: skip
+
+
+def env_seed(seed: int, episode: int) -> int:
+    """The env's reset seed for episode ``episode`` of collection seed ``seed`` (disjoint per seed)."""
+    return seed * 1_000_000 + episode
+
+
+def _check_success_key(info: dict, env_name: str) -> None:
+    if "is_success" not in info and "final_info" not in info:
+        raise RolloutError(
+            f"The env {env_name!r} does not report info['is_success'], so rollouts cannot be labelled (LeRobot's eval "
+            "would silently count them as failures). Add is_success to the env's step() info."
+        )
+
+
+def collect_rollouts(
+    policy: Any, env_cfg: Any, env_tasks: list[str], root: Path, episodes_per_seed: int, seeds: list[int],
+    batch_size: int = 10, repo_id: str = "local/rl2_rollouts", preprocessor: Any = None, postprocessor: Any = None,
+) -> Any:  # fmt: skip
+    """Run ``policy`` on every (task, seed, episode) not yet in ``root`` and record it (see the module doc)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+
+    from .processor_rl2 import make_rl2_pre_post_processors
+
+    root = Path(root)
+    if preprocessor is None:
+        preprocessor, postprocessor = make_rl2_pre_post_processors(policy.config)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
+    meta_file = root / "meta" / META
+    static = {
+        "env_type": env_cfg.type, "env_tasks": list(env_tasks), "mode": policy.config.mode,
+        "base_policy_path": str(policy.config.base_policy_path), "latent": dataclasses.asdict(policy.config.latent),
+        "n_action_steps": policy.config.n_action_steps, "per_step_shape": None,
+    }  # fmt: skip
+    ds = None
+    if meta_file.is_file():
+        old = json.loads(meta_file.read_text())
+        diff = {k: (old.get(k), v) for k, v in static.items() if k != "per_step_shape" and old.get(k) != v}
+        if diff:
+            raise RolloutError(
+                f"{root} holds rollouts collected with other settings ({diff}: stored vs now). Use another --root, "
+                "or the same policy, mode and tasks to resume."
+            )
+        static["per_step_shape"] = old["per_step_shape"]
+        ds = LeRobotDataset.resume(repo_id, root=root)
+    elif (root / "meta" / "info.json").exists() or (root.exists() and any(root.iterdir())):
+        raise RolloutError(f"{root} exists and is not an rl2 rollout dataset; choose an empty --root.")
+    done = episodes_done(root) if ds is not None else set()
+    plan = [(ti, s, e) for ti in range(len(env_tasks)) for s in seeds for e in range(episodes_per_seed)]
+    todo = [k for k in plan if k not in done]
+    bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="rollouts", unit="ep")
+    policy.record_latents = True
+    try:
+        for ti in range(len(env_tasks)):
+            mine = [k for k in todo if k[0] == ti]
+            cfg = dataclasses.replace(env_cfg, task=env_tasks[ti]) if hasattr(env_cfg, "task") else env_cfg
+            for start in range(0, len(mine), batch_size):
+                group = mine[start : start + batch_size]
+                vec = _one_vec_env(make_env(cfg, n_envs=len(group)))
+                torch.manual_seed(env_seed(group[0][1], group[0][2]) + 7919 * ti)
+                procs = (preprocessor, postprocessor, env_pre, env_post)
+                episodes = _run_group(policy, vec, [env_seed(s, e) for _, s, e in group], procs, cfg.type)
+                vec.close()
+                for (_, s, e), ep in zip(group, episodes, strict=True):
+                    if ds is None:
+                        static["per_step_shape"] = list(ep["per_step_shape"])
+                        feats = {k: len(ep["frames"][0][k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
+                        ds = LeRobotDataset.create(repo_id=repo_id, fps=getattr(env_cfg, "fps", 10), root=root,
+                                                   features=_features(*feats.values()), use_videos=False)  # fmt: skip
+                        meta_file.write_text(json.dumps(static, indent=2))
+                    for fr in ep["frames"]:
+                        ds.add_frame({**fr, EPISODE_SUCCESS: np.array([ep["success"]]), SEED: np.array([s]),
+                                      EPISODE: np.array([e]), ENV_TASK: np.array([ti])})  # fmt: skip
+                    ds.save_episode()
+                    bar.update(1)
+    finally:
+        policy.record_latents = False
+        bar.close()
+        if ds is not None:
+            ds.finalize()
+    if ds is None:
+        raise RolloutError(f"nothing to collect: {root} already holds all {len(plan)} episodes")
+    return ds
+
+
+def _one_vec_env(envs: dict) -> Any:
+    """make_env returns {suite: {task_id: VectorEnv}}; rollouts run one task at a time."""
+    vecs = [v for suite in envs.values() for v in suite.values()]
+    if len(vecs) != 1:
+        raise RolloutError(
+            f"expected one vector env per task, the env config made {len(vecs)}; pass one --tasks entry each"
+        )
+    return vecs[0]
+
+
+@torch.no_grad()
+def _run_group(policy: Any, vec: Any, reset_seeds: list[int], procs: tuple, env_name: str) -> list[dict]:
+    """One batch of episodes (one per sub-env) until each is done; frames kept per episode. ``procs``: the policy's
+    and the env's pre/post-processors, applied as lerobot-eval does."""
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot.utils.constants import ACTION, OBS_STATE
+
+    pre, post, env_pre, env_post = procs
+    n = len(reset_seeds)
+    obs, _ = vec.reset(seed=reset_seeds)
+    policy.reset()
+    max_steps = int(vec.call("_max_episode_steps")[0])
+    done = np.zeros(n, dtype=bool)
+    success = np.zeros(n, dtype=bool)
+    frames: list[list[dict]] = [[] for _ in range(n)]
+    latent = per_step = None
+    for _ in range(max_steps):
+        batch = preprocess_observation(obs)
+        batch["task"] = list(vec.call("task_description"))
+        state = batch[OBS_STATE].float().numpy()
+        batch = pre(env_pre(batch))
+        before = policy.inference_step
+        with torch.inference_mode():
+            action = policy.select_action(batch)
+        replanned = policy.inference_step != before
+        if replanned:
+            lat = policy.last_latents
+            latent = lat["latent"].float().cpu().numpy()
+            ps = lat["per_step"].float().cpu()  # (steps, B, F)
+            per_step_shape = (ps.shape[0], ps.shape[2])
+            per_step = ps.transpose(0, 1).reshape(n, -1).numpy()
+        action = env_post({ACTION: post(action)})[ACTION]
+        act = action.to("cpu").numpy()
+        obs, reward, terminated, truncated, info = vec.step(act)
+        _check_success_key(info, env_name)
+        step_success = np.asarray(info.get("is_success", np.zeros(n)), dtype=bool).reshape(n)
+        for i in np.flatnonzero(~done):
+            frames[i].append({
+                "observation.state": state[i], "action": act[i].astype(np.float32), LATENT: latent[i],
+                PER_STEP: per_step[i], REPLAN: np.array([int(replanned)]),
+                INFERENCE_STEP: np.array([policy.inference_step - 1]),
+                "next.reward": np.array([reward[i]], dtype=np.float32),
+                "next.done": np.array([bool(terminated[i] or truncated[i])]),
+                "next.success": np.array([bool(step_success[i])]), "task": batch["task"][i],
+            })  # fmt: skip
+            success[i] |= step_success[i]
+        done |= np.asarray(terminated) | np.asarray(truncated)
+        if done.all():
+            break
+    return [{"frames": frames[i], "success": bool(success[i]), "per_step_shape": per_step_shape} for i in range(n)]
+
+
+def load_rollouts(root: str | Path) -> tuple[list[Rollout], dict]:
+    """Inference-step sequences of every episode in an ``rl2-collect-rollouts`` dataset, and its metadata."""
+    root = Path(root)
+    meta_file = root / "meta" / META
+    if not meta_file.is_file():
+        raise RolloutError(
+            f"{root} is not an rl2 rollout dataset (no meta/{META}); write one with rl2-collect-rollouts."
+        )
+    meta = json.loads(meta_file.read_text())
+    cols = ["episode_index", "task_index", LATENT, PER_STEP, REPLAN, EPISODE_SUCCESS, SEED, EPISODE, ENV_TASK]
+    df = _read_frames(root, cols)
+    import pandas as pd
+
+    task_names = pd.read_parquet(root / "meta" / "tasks.parquet")
+    index_to_task = {int(i): str(t) for t, i in zip(task_names.index, task_names["task_index"], strict=True)}
+    steps, feat = meta["per_step_shape"]
+    out = []
+    for ep, g in df.groupby("episode_index", sort=True):
+        rows = g[_scalar(g[REPLAN]) == 1]
+        out.append(Rollout(
+            episode_index=int(ep), env_task=meta["env_tasks"][int(_scalar(g[ENV_TASK])[0])],
+            task=index_to_task[int(_scalar(g["task_index"])[0])], seed=int(_scalar(g[SEED])[0]),
+            episode=int(_scalar(g[EPISODE])[0]), success=bool(_scalar(g[EPISODE_SUCCESS])[0]), length=len(g),
+            latents=np.stack(rows[LATENT].to_numpy()).astype(np.float32),
+            per_step=np.stack(rows[PER_STEP].to_numpy()).astype(np.float32).reshape(len(rows), steps, feat),
+        ))  # fmt: skip
+    return out, meta

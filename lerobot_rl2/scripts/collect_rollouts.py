@@ -1,0 +1,76 @@
+"""``rl2-collect-rollouts``: run a policy in a LeRobot env and record rollouts with per-step latents, for
+training the failure detector (``rl2-train-detector``). See :mod:`lerobot_rl2.rollouts` for the columns.
+
+    rl2-collect-rollouts --policy.path=<base VLA dir / Hub id, or rl2 checkpoint> [--policy.mode=vanilla] \\
+        --env.type=piperx --tasks='[cube_in_toolbox,carrot_on_plate]' --episodes_per_seed=100 --seeds='[0,1,2]' \\
+        --root=data/rl2_rollouts
+
+A base VLA runs alone (``vanilla``); an rl2 checkpoint runs in its mode (``--policy.mode=...`` to change it).
+Re-running the same command resumes after the last complete episode.
+"""
+
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from lerobot import envs
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+
+
+@dataclass
+class CollectRolloutsConfig:
+    env: envs.EnvConfig
+    policy: PreTrainedConfig | None = None  # --policy.path=..., plus --policy.* overrides
+    tasks: list[str] = field(default_factory=list)  # env tasks to run (default: --env.task)
+    episodes_per_seed: int = 100
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    batch_size: int = 10  # vectorised envs per policy call
+    root: str = "data/rl2_rollouts"
+    repo_id: str = "local/rl2_rollouts"
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from lerobot_rl2.scripts.common import policy_path_from_cli, rl2_config_from_path
+
+        path, overrides = policy_path_from_cli()
+        if not path:
+            raise ValueError("give the policy to run: --policy.path=<base VLA or rl2 checkpoint>")
+        self.policy = rl2_config_from_path(path, [*overrides, f"--device={self.device}"])
+        if not self.tasks:
+            task = getattr(self.env, "task", None)
+            if not task:
+                raise ValueError("give --tasks='[task_a,task_b]' or --env.task=<task>")
+            self.tasks = [task]
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+@parser.wrap()
+def collect(cfg: CollectRolloutsConfig):
+    from pathlib import Path
+
+    from lerobot_rl2.rollouts import collect_rollouts
+    from lerobot_rl2.scripts.common import load_rl2_policy
+
+    policy = load_rl2_policy(cfg.policy).eval()
+    ds = collect_rollouts(policy, cfg.env, cfg.tasks, Path(cfg.root), cfg.episodes_per_seed, cfg.seeds,
+                          batch_size=cfg.batch_size, repo_id=cfg.repo_id)  # fmt: skip
+    print(f"{ds.meta.total_episodes} rollouts, {ds.meta.total_frames} frames in {ds.root}")
+    return ds
+
+
+def main() -> None:
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    import lerobot_rl2  # noqa: F401 - registers rl2 and piperx
+
+    register_third_party_plugins()
+    collect()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,136 @@
+"""``rl2-train-detector``: train the SAFE failure detector on collected rollouts, calibrate its conformal bands
+per task and combined for every α, pick α (the paper's heuristic), and write an rl2 checkpoint holding it all.
+
+    rl2-train-detector --rollouts='[data/rl2_rollouts]' --policy.path=<rl2 checkpoint or base VLA> \\
+        --output_dir=outputs/rl2_detector [--detector.type=lstm] [--steering_beats_base=true]
+
+Writes ``<output_dir>/pretrained_model`` (the rl2 checkpoint: steering head as given, detector weights, bands,
+chosen α; evaluate it with ``lerobot-eval --policy.path=... --policy.mode=compose_adaptive``), ``plots/``
+(score curves with bands, balanced accuracy vs α, ROC) and ``detector_report.json`` (grid, metrics, bands).
+Without ``--policy.path`` the rollouts' base VLA is wrapped (a fresh, untrained steering head).
+"""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+
+from lerobot_rl2.configuration_rl2 import DetectorConfig
+from lerobot_rl2.conformal import DEFAULT_ALPHAS
+from lerobot_rl2.detector_training import DetectorGrid
+
+
+@dataclass
+class TrainDetectorConfig:
+    rollouts: list[str] = field(default_factory=list)  # rl2-collect-rollouts roots (same policy and tasks family)
+    policy: PreTrainedConfig | None = None  # --policy.path=<rl2 checkpoint or base>; default: the rollouts' base
+    output_dir: str = "outputs/rl2_detector"
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    grid: DetectorGrid = field(default_factory=DetectorGrid)
+    epochs: int = 300
+    alphas: list[float] = field(default_factory=lambda: list(DEFAULT_ALPHAS))
+    top_k: int = 3
+    # The paper's tie rule: prefer larger α (steer more) if the steering head alone beats the base, else smaller.
+    steering_beats_base: bool = True
+    train_fraction: float = 0.6
+    band: str = "per_task"  # which bands α is selected on: per_task | combined
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from lerobot_rl2.scripts.common import policy_path_from_cli
+
+        if not self.rollouts:
+            raise ValueError("give the rollouts to train on: --rollouts='[data/rl2_rollouts]' (rl2-collect-rollouts)")
+        self._policy_path, self._policy_overrides = policy_path_from_cli()
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+def _same_base(a: str, b: str) -> bool:
+    pa, pb = Path(a), Path(b)
+    return pa.resolve() == pb.resolve() if pa.exists() and pb.exists() else a == b
+
+
+def run(cfg: TrainDetectorConfig) -> dict:
+    from lerobot_rl2 import make_rl2_pre_post_processors
+    from lerobot_rl2.detector_training import train_and_calibrate
+    from lerobot_rl2.plotting import plot_detector
+    from lerobot_rl2.rollouts import RolloutError, load_rollouts
+    from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
+
+    rollouts, metas = [], []
+    for root in cfg.rollouts:
+        r, m = load_rollouts(root)
+        rollouts += r
+        metas.append(m)
+    for m in metas[1:]:
+        if (m["base_policy_path"], m["latent"], m["n_action_steps"]) != (
+            metas[0]["base_policy_path"], metas[0]["latent"], metas[0]["n_action_steps"]):  # fmt: skip
+            raise RolloutError("the rollout datasets were collected with different bases / latents / replanning rates")
+    meta = metas[0]
+    path = cfg._policy_path or meta["base_policy_path"]
+    pcfg = rl2_config_from_path(path, [*cfg._policy_overrides, f"--device={cfg.device}"])
+    if not _same_base(str(pcfg.base_policy_path), meta["base_policy_path"]):
+        raise RolloutError(
+            f"the rollouts hold latents of the base {meta['base_policy_path']!r}, the policy wraps "
+            f"{pcfg.base_policy_path!r}: a detector only reads the latents of the base it was trained on."
+        )
+    lat = pcfg.latent
+    if (lat.token_agg, lat.drop_state_token) != (meta["latent"]["token_agg"], meta["latent"]["drop_state_token"]):
+        raise RolloutError(
+            f"the rollouts' latents were reduced over tokens with {meta['latent']}, the policy uses "
+            f"{{'token_agg': {lat.token_agg!r}, 'drop_state_token': {lat.drop_state_token}}}; re-collect the rollouts "
+            "with this policy, or set --policy.latent.* to match."
+        )
+    for name in ("type", "hidden_dim", "num_layers"):
+        setattr(pcfg.detector, name, getattr(cfg.detector, name))
+    result = train_and_calibrate(
+        rollouts, cfg.detector, cfg.grid, epochs=cfg.epochs, alphas=cfg.alphas, top_k=cfg.top_k,
+        steering_beats_base=cfg.steering_beats_base, train_fraction=cfg.train_fraction, band_mode=cfg.band,
+    )  # fmt: skip
+    policy = load_rl2_policy(pcfg)
+    pcfg.detector.lr, pcfg.detector.lambda_reg, pcfg.detector.band = result.lr, result.lambda_reg, cfg.band
+    policy.set_detector(result.model, step_agg=result.step_agg)
+    policy.set_detector_bands({t: {a: b.upper for a, b in per.items()} for t, per in result.bands.items()},
+                              alpha=result.alpha, replan_steps=meta["n_action_steps"])  # fmt: skip
+    out = Path(cfg.output_dir)
+    ckpt = out / "pretrained_model"
+    policy.save_pretrained(ckpt)
+    for proc in make_rl2_pre_post_processors(policy.config):
+        proc.save_pretrained(ckpt)
+    report = result.report() | {"checkpoint": str(ckpt), "rollouts": cfg.rollouts, "n_rollouts": len(rollouts)}
+    report["plots"] = [str(p) for p in plot_detector(result, out / "plots", meta["n_action_steps"])]
+    (out / "detector_report.json").write_text(json.dumps(report, indent=2))
+    _print_summary(result, ckpt)
+    return report
+
+
+def _print_summary(result, ckpt: Path) -> None:
+    print(f"detector: step_agg={result.step_agg} lr={result.lr} lambda_reg={result.lambda_reg} "
+          f"val ROC-AUC={result.val_auc:.3f}")  # fmt: skip
+    print(f"{'alpha':>6} {'bal.acc':>8} {'TPR':>6} {'TNR':>6} {'det.time':>9}")
+    for m in result.metrics["per_task"]:
+        mark = " <- chosen" if m.alpha == result.alpha else (" (top-k)" if m.alpha in result.top_alphas else "")
+        m_time = m.mean_detection_time
+        print(f"{m.alpha:>6.2f} {m.balanced_accuracy:>8.3f} {m.tpr:>6.2f} {m.tnr:>6.2f} {m_time:>9.2f}{mark}")
+    print(f"checkpoint: {ckpt}")
+
+
+@parser.wrap()
+def _main(cfg: TrainDetectorConfig) -> dict:
+    return run(cfg)
+
+
+def main() -> None:
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    _main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,148 @@
+"""rl2-collect-rollouts -> rl2-train-detector on the bundled sim with a tiny base, and the band lookup."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+from unittest import mock
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_rl2.conformal import COMBINED_BAND
+from lerobot_rl2.detector_training import DetectorGrid, check_labels, train_and_calibrate
+from lerobot_rl2.rollouts import Rollout, RolloutError, load_rollouts
+
+TASK_FILE = str(Path(__file__).parent / "data" / "detector_tasks.yaml")
+TASKS = ["cube_on_towel_or_not", "carrot_on_plate_or_not"]
+
+
+def _cli(module: str, *args: str) -> None:
+    """Run an rl2-* console script in this process, with its own argument parsing."""
+    import importlib
+
+    mod = importlib.import_module(f"lerobot_rl2.scripts.{module}")
+    with mock.patch.object(sys, "argv", [module, *args]):
+        mod.main()
+
+
+def _collect(base: Path, root: Path, episodes: int) -> None:
+    _cli("collect_rollouts", f"--policy.path={base}", "--policy.n_action_steps=5", "--env.type=piperx",
+         f"--env.task_file={TASK_FILE}", "--env.terminate_on_success=false", "--env.episode_length=20",
+         "--env.image_size=32", f"--tasks=[{','.join(TASKS)}]", f"--episodes_per_seed={episodes}", "--seeds=[0,1]",
+         "--batch_size=8", f"--root={root}")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def rollouts_root(tiny_base_dirs, tmp_path_factory):
+    root = tmp_path_factory.mktemp("rollouts") / "ds"
+    _collect(tiny_base_dirs["smolvla"], root, episodes=4)
+    first, _ = load_rollouts(root)
+    _collect(tiny_base_dirs["smolvla"], root, episodes=16)  # resumes: only the missing episodes run
+    return root, first
+
+
+def test_collect_rollouts_writes_a_resumable_lerobot_dataset(rollouts_root, tiny_base_dirs):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root, first = rollouts_root
+    rollouts, meta = load_rollouts(root)
+    assert len(rollouts) == 2 * 2 * 16 and len(first) == 2 * 2 * 4
+    keys = Counter((r.env_task, r.seed, r.episode) for r in rollouts)
+    assert max(keys.values()) == 1  # no episode recorded twice across the resume
+    by_key = {(r.env_task, r.seed, r.episode): r for r in rollouts}
+    for r in first:  # the first run's episodes are kept as they were
+        np.testing.assert_array_equal(by_key[(r.env_task, r.seed, r.episode)].latents, r.latents)
+    assert meta["n_action_steps"] == 5 and meta["mode"] == "vanilla"
+    assert {r.length for r in rollouts} == {20} and {len(r.latents) for r in rollouts} == {4}  # 20 steps / 5
+    steps, feat = meta["per_step_shape"]
+    assert rollouts[0].per_step.shape == (4, steps, feat)
+    # the stored latent is the per-step latent aggregated as the policy does (mean tokens, first step)
+    np.testing.assert_allclose(rollouts[0].latents, rollouts[0].per_step[:, 0], atol=1e-6)
+    assert {r.task for r in rollouts} == {"put the red cube on the towel", "put the carrot on the plate"}
+    outcomes = Counter(r.success for r in rollouts)
+    assert outcomes[True] >= 8 and outcomes[False] >= 8  # the task file makes both outcomes likely
+    ds = LeRobotDataset("local/rl2_rollouts", root=root)
+    assert ds.meta.total_episodes == 64 and ds[0]["observation.rl2.latent"].shape == (feat,)
+
+
+def test_collect_rollouts_refuses_a_different_policy_setup_on_resume(rollouts_root, tiny_base_dirs):
+    root, _ = rollouts_root
+    with pytest.raises(RolloutError, match="other settings"):
+        _cli("collect_rollouts", f"--policy.path={tiny_base_dirs['pi0']}", "--env.type=piperx",
+             f"--env.task_file={TASK_FILE}", f"--tasks=[{','.join(TASKS)}]", f"--root={root}")  # fmt: skip
+
+
+def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_path):
+    from eval_helpers import lerobot_eval
+
+    from lerobot_rl2 import RL2Policy
+
+    root, _ = rollouts_root
+    out = tmp_path / "det"
+    _cli("train_detector", f"--rollouts=[{root}]", f"--output_dir={out}", "--grid.lrs=[1e-3]",
+         "--grid.lambda_regs=[1e-3,1e-1]", "--grid.step_aggs=[first,mean]", "--grid.seeds=[0,1]", "--epochs=60",
+         "--detector.hidden_dim=32", "--alphas=[0.05,0.1,0.2,0.3]")  # fmt: skip
+    report = json.loads((out / "detector_report.json").read_text())
+    assert len(report["grid"]) == 4 and all(len(g["val_auc"]) == 2 for g in report["grid"])
+    best = max(report["grid"], key=lambda g: g["mean_val_auc"])
+    assert (report["step_agg"], report["lambda_reg"]) == (best["step_agg"], best["lambda_reg"])
+    assert report["chosen_alpha"] == report["top_alphas"][0] and len(report["top_alphas"]) == 3
+    for name in ("scores_and_bands.png", "alpha_selection.png", "roc.png"):
+        assert (out / "plots" / name).stat().st_size > 5000
+
+    ckpt = out / "pretrained_model"
+    policy = RL2Policy.from_pretrained(ckpt)
+    dc = policy.config.detector
+    assert dc.alpha == report["chosen_alpha"] and dc.hidden_dim == 32 and dc.band_replan_steps == 5
+    assert COMBINED_BAND in dc.band_tasks and dc.band_alphas == [0.05, 0.1, 0.2, 0.3]
+    i = dc.band_alphas.index(dc.alpha)
+    for task, per_alpha in report["bands"].items():  # the checkpoint holds exactly the calibrated bands
+        stored = policy.detector_bands[dc.band_tasks.index(task), i, : len(per_alpha[str(dc.alpha)])]
+        np.testing.assert_allclose(stored.numpy(), per_alpha[str(dc.alpha)], rtol=1e-6)
+    # and it runs adaptive steering under lerobot-eval on the same tasks
+    info = lerobot_eval(ckpt, tmp_path / "eval", "--policy.mode=compose_adaptive", "--policy.sampling.num_prompts=1",
+                        "--policy.sampling.samples_per_prompt=2", f"--env.task_file={TASK_FILE}",
+                        task=TASKS[0], episodes=2, episode_length=10)  # fmt: skip
+    assert info["overall"]["n_episodes"] == 2
+
+
+def _synthetic(n: int, success: bool, task: str = "t") -> list[Rollout]:
+    rng = np.random.default_rng(0 if success else 1)
+    return [Rollout(i, task, task, 0, i, success, 10, rng.normal(size=(5, 3)).astype(np.float32),
+                    rng.normal(size=(5, 2, 3)).astype(np.float32)) for i in range(n)]  # fmt: skip
+
+
+@pytest.mark.parametrize("success", [True, False])
+def test_rollouts_with_one_outcome_only_get_a_clear_error(success):
+    with pytest.raises(RolloutError, match="needs both"):
+        check_labels(_synthetic(10, success))
+    with pytest.raises(RolloutError, match="needs both"):
+        train_and_calibrate(_synthetic(10, success), _det_cfg(), DetectorGrid([1e-3], [1e-3], ["first"], [0]), epochs=2)
+
+
+def _det_cfg():
+    from lerobot_rl2.configuration_rl2 import DetectorConfig
+
+    return DetectorConfig(hidden_dim=8)
+
+
+def test_band_lookup_per_task_combined_fallback_and_env_time(tiny_base_dirs):
+    from lerobot_rl2 import RL2Config, RL2Policy
+
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False, n_action_steps=10)
+    policy = RL2Policy(cfg)
+    ramp = np.arange(6, dtype=np.float32)
+    policy.set_detector_bands({"*": {0.1: ramp, 0.2: ramp + 10}, "seen task": {0.1: ramp + 100, 0.2: ramp + 200}},
+                              alpha=0.2, replan_steps=5)  # fmt: skip
+    # replanning every 10 env steps = every 2 calibration steps; unknown tasks use the combined band
+    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [202.0, 12.0]
+    assert policy.band_limits(9, ["seen task"]).tolist() == [205.0]  # held past the calibrated horizon
+    policy.config.detector.band = "combined"
+    assert policy.band_limits(1, ["seen task"]).tolist() == [12.0]
+    with pytest.raises(Exception, match="no calibrated band"):
+        policy.set_detector_bands({"*": {0.1: ramp}}, alpha=0.3)
+    assert torch.isfinite(policy.detector_bands).all()
