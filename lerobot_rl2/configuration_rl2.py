@@ -216,6 +216,9 @@ class RL2Config(PreTrainedConfig):
 
     mode: str = "vanilla"
     rephrases_path: str | None = None  # YAML/JSON: instruction -> list of rephrases
+    # Where inference telemetry goes (e.g. <lerobot-eval output_dir>/rl2_telemetry): one JSON line per replanning
+    # step and observation, and a plot per episode batch. None: kept in memory only (policy.telemetry).
+    telemetry_dir: str | None = None
 
     # Training the steering head: latents from the dataset's rl2.* columns (written by rl2-extract-latents)
     # or computed on the fly with the frozen base ("base": slower, same values).

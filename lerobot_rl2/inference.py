@@ -202,6 +202,7 @@ class RL2Planner:
         ctx = adapter.expand(ctx, s)
         e_rows = e.repeat_interleave(s, dim=0)
         velocity_fn = None
+        w = torch.ones(m)  # per-candidate VLA weight (1 = the base's own velocity), for the telemetry
         if self.mode in ("compose_always", "rl", "concat") or (self.mode == "compose_adaptive" and flagged.any()):
             if self.mode == "rl":
                 w = torch.zeros(m, device=noise.device)
@@ -238,7 +239,8 @@ class RL2Planner:
             step=step, branch=branch, detector_score=det_scores, band=band_vals,
             prompt=[prompts[i][int(p_idx[i])] for i in range(b)], prompt_index=p_idx.tolist(),
             sample_index=s_idx.tolist(), spread=_spread(actions),
-            extra={"prompts": prompts},
+            extra={"prompts": prompts, "weights": w.reshape(b, p * s).cpu().tolist(),
+                   "candidates_obs0": actions[0].flatten(0, 1).cpu().tolist()},
         )  # fmt: skip
         return chosen, p_idx.tolist(), telemetry
 

@@ -10,6 +10,7 @@ pass-through.
 from __future__ import annotations
 
 import logging
+import weakref
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from .latent_extraction import (
 from .latents import latent_dim
 from .rephrases import load_rephrases, prompts_for
 from .steering import SteeringBatch, make_steering_head
+from .telemetry import TelemetryWriter
 from .verifiers import make_verifier
 
 PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
@@ -264,6 +266,8 @@ class RL2Policy(PreTrainedPolicy):
         self.steering.update_targets()
 
     def reset(self) -> None:
+        if getattr(self, "_telemetry_writer", None) is not None:
+            self._telemetry_writer.end_batch()
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._step = 0
         self._current_prompts: list[str] | None = None
@@ -427,6 +431,11 @@ class RL2Policy(PreTrainedPolicy):
         self.last_latents = self._planner.last_latents
         self._current_prompts = [prompts[i][w] for i, w in enumerate(winners)]
         self.telemetry.append(telemetry)
+        if self.config.telemetry_dir:
+            if getattr(self, "_telemetry_writer", None) is None:
+                self._telemetry_writer = TelemetryWriter(self.config.telemetry_dir, self.config.n_action_steps)
+                weakref.finalize(self, self._telemetry_writer.close)  # last batch plotted at exit / when freed
+            self._telemetry_writer.write(telemetry)
         self._step += 1
         return chunk
 

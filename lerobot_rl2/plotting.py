@@ -80,3 +80,40 @@ def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = N
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
     return paths
+
+
+def plot_telemetry(steps: list[Any], path: str | Path, n_action_steps: int = 1, env: int = 0) -> Path:
+    """One episode (env ``env`` of a batch): detector score vs band with the branch per replanning step, and the
+    candidate chunks (first action dim) at each step, base candidates (w = 1) grey, steered ones coloured by w."""
+    path = Path(path)
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    t = np.array([s.step for s in steps]) * n_action_steps
+    score = [s.detector_score[env] for s in steps]
+    band = [s.band[env] for s in steps]
+    if any(v is not None for v in score):
+        ax0.plot(t, [np.nan if v is None else v for v in score], "o-", color="black", label="detector score")
+        ax0.plot(t, [np.nan if v is None else v for v in band], "--", color="tab:orange", label="band")
+    fired = [s.branch[env] == "compose" or s.branch[env] in ("compose_always", "rl", "concat") for s in steps]
+    for x, f in zip(t, fired, strict=True):
+        ax0.axvspan(x, x + n_action_steps, color="tab:red" if f else "tab:green", alpha=0.12, lw=0)
+    ax0.set_ylabel("failure score")
+    ax0.set_title("shaded red: steering ran at that replanning step, green: base sampling", fontsize=9)
+    if ax0.lines:
+        ax0.legend(fontsize=8)
+    cmap = plt.get_cmap("coolwarm_r")
+    for x, s in zip(t, steps, strict=True):
+        cands = s.extra.get("candidates_obs0")
+        if env != 0 or not cands:
+            continue
+        w = s.extra.get("weights", [[1.0] * len(cands)])[0]
+        for c, wi in zip(cands, w, strict=True):
+            c = np.asarray(c)
+            xs = x + np.arange(len(c)) * (n_action_steps / max(len(c), 1))
+            ax1.plot(xs, c[:, 0], color="lightgray" if wi >= 1.0 else cmap(wi), lw=0.8, alpha=0.8)
+    ax1.set_xlabel("env step")
+    ax1.set_ylabel("candidate chunks, dim 0")
+    ax1.set_title("grey: base candidates (w = 1); coloured by w, red = more steering (w -> 0)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

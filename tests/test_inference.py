@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +14,9 @@ from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.inference import composed_velocity, gripper_vote, select
 from lerobot_rl2.latents import aggregate_latents
-from lerobot_rl2.rephrases import RephraseError
+from lerobot_rl2.rephrases import RephraseError, load_rephrases
 
+REPO = Path(__file__).resolve().parents[1]
 TASK = "pick up the red cube and put it in the toolbox"
 REPHRASES = {TASK: ["grab the red block and drop it into the toolbox", "move the red cube to the toolbox",
                     "put the red cube inside the tool box"]}  # fmt: skip
@@ -145,3 +147,56 @@ def test_heads_trained_for_another_latent_fail_at_load_with_what_to_do(pi0, tmp_
             base_policy_path=str(pi0), latent=type(policy.config.latent)(token_agg="concat:2"), push_to_hub=False,
             steering=policy.config.steering))  # fmt: skip
     assert "--policy.latent" in str(e.value)
+
+
+@pytest.fixture(scope="module")
+def rl2_checkpoint(pi0, tmp_path_factory):
+    """A small rl2 checkpoint over the tiny pi0 with a finite combined band (adaptive steering can fire)."""
+    from eval_helpers import save_rl2
+
+    cfg = RL2Config(base_policy_path=str(pi0), push_to_hub=False)
+    cfg.steering.hidden_dim, cfg.steering.num_critics, cfg.steering.flow_steps = 16, 2, 4
+    policy = RL2Policy(cfg)
+    policy.set_detector_band(np.full(4, 0.5))
+    return save_rl2(policy, tmp_path_factory.mktemp("rl2_ckpt"))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_lerobot_eval_runs_every_mode_and_writes_telemetry(mode, rl2_checkpoint, tmp_path):
+    """lerobot-eval --policy.path=<rl2 dir> --env.type=piperx --policy.mode=<m>, offline, with the shipped
+    rephrases; non-vanilla modes write telemetry (one line per replanning step and env) and an episode plot."""
+    import gc
+
+    from eval_helpers import lerobot_eval
+
+    tel = tmp_path / "telemetry"
+    reph = REPO / "configs" / "rephrases_piperx.yaml"
+    info = lerobot_eval(rl2_checkpoint, tmp_path / "eval", f"--policy.mode={mode}", f"--policy.rephrases_path={reph}",
+                        "--policy.sampling.num_prompts=3", "--policy.sampling.samples_per_prompt=2",
+                        f"--policy.telemetry_dir={tel}", task="cube_in_toolbox", episode_length=12)  # fmt: skip
+    assert info["overall"]["n_episodes"] == 2
+    gc.collect()  # the policy is gone: its telemetry writer plotted the last batch
+    if mode == "vanilla":
+        assert not tel.exists()
+        return
+    lines = [json.loads(x) for x in (tel / "telemetry.jsonl").read_text().splitlines()]
+    assert len(lines) == 2 * 2  # 12 steps / 10 per chunk -> 2 replanning steps, 2 envs
+    assert {x["env"] for x in lines} == {0, 1} and (tel / "episode_batch_0.png").is_file()
+    if mode in ("rephrase", "rbf", "compose_always", "compose_adaptive"):
+        rephrases = set(load_rephrases(REPO / "configs" / "rephrases_piperx.yaml")["put the red cube in the toolbox"])
+        assert {x["prompt"] for x in lines} <= rephrases
+    if mode == "compose_adaptive":
+        assert all(x["band"] == 0.5 and x["detector_score"] is not None for x in lines)
+        assert {x["branch"] for x in lines} <= {"compose", "rephrase"}
+        assert all((x["branch"] == "compose") == (x["detector_score"] >= 0.5) for x in lines)
+    if mode == "compose_always":
+        assert any(w < 1.0 for x in lines for w in x["weights"])
+
+
+def test_shipped_rephrases_cover_every_bundled_task():
+    from lerobot_rl2.rephrases import prompts_for
+    from lerobot_rl2.sim.tasks import TASKS
+
+    reph = load_rephrases(REPO / "configs" / "rephrases_piperx.yaml")
+    for t in TASKS.values():
+        assert len(set(prompts_for(reph, t.instruction, t.instruction, 8))) == 8
