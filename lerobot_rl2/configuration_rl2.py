@@ -172,6 +172,13 @@ class VerifierConfig:
     remote_retries: int = 2
     fallback: str | None = None  # e.g. "critic": used (and logged) when the remote server fails
     remote_action_format: str = "first"  # first: each candidate's first action (RoboMonkey); chunk: all of it
+    # contrastive (CoVer-style, trained by rl2-train-verifier): sizes of the model stored in the checkpoint
+    contrastive_trained: bool = False  # set by rl2-train-verifier once the weights are in the checkpoint
+    contrastive_dim: int = 128
+    contrastive_image_size: int = 64
+    contrastive_history: int = 6  # executed actions before the candidate (RL2-VLA passes <= 6)
+    chunk: int = 4  # candidate actions the contrastive verifier looks at
+    camera: str = "observation.images.front"
 
     def __post_init__(self) -> None:
         _choice("verifier.type", self.type, VERIFIER_TYPES)

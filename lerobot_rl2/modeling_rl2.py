@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from .base_loading import load_base_policy, load_base_processors
 from .configuration_rl2 import RL2Config
 from .conformal import COMBINED_BAND
+from .contrastive import ContrastiveVerifierModel
 from .detector import make_detector
 from .inference import RL2Planner, StepTelemetry
 from .latent_extraction import (
@@ -80,6 +81,7 @@ class RL2Policy(PreTrainedPolicy):
         extractor = LatentExtractor(base, base_pre, base_post, config.latent)
         object.__setattr__(self, "_extractor", extractor)
         self._check_steering_fits_base()
+        base_act = base.config.output_features[ACTION].shape
         self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
         a = extractor.sampler.adapter
         tokens = a.chunk_size + (1 if getattr(a, "keep_state_token", False) else 0)
@@ -92,9 +94,17 @@ class RL2Policy(PreTrainedPolicy):
             "detector_bands", torch.full((len(dc.band_tasks), len(dc.band_alphas), dc.band_length), float("inf"))
         )
         self._warned_tasks: set[str] = set()
-        planner = RL2Planner(config, extractor.sampler, self.steering,
-                             make_verifier(config.verifier, self.steering, config.steering.horizon,
-                                           config.steering.action_dims), self.detector)  # fmt: skip
+        vc = config.verifier
+        if vc.type == "contrastive":
+            if not vc.contrastive_trained:
+                raise ValueError(
+                    "--policy.verifier.type=contrastive needs a trained contrastive verifier in the checkpoint and "
+                    "this one has none: train it on demos with rl2-train-verifier --policy.path=<this checkpoint>."
+                )
+            self.contrastive = ContrastiveVerifierModel(vc, base_act[0])
+        verifier = make_verifier(vc, self.steering, config.steering.horizon, config.steering.action_dims,
+                                 self._modules.get("contrastive"))  # fmt: skip
+        planner = RL2Planner(config, extractor.sampler, self.steering, verifier, self.detector)
         object.__setattr__(self, "_planner", planner)
         if dataset_meta is not None and config.latent_source == "dataset":
             self._check_latent_columns(dataset_meta)
@@ -273,6 +283,7 @@ class RL2Policy(PreTrainedPolicy):
         self._current_prompts: list[str] | None = None
         self.telemetry: list[StepTelemetry] = []
         self.last_latents: dict[str, Tensor] | None = None
+        self._history: deque[Tensor] = deque(maxlen=max(1, self.config.verifier.contrastive_history))
         if "_base" in self.__dict__:
             self._base.reset()
         if "detector" in self._modules:
@@ -427,7 +438,10 @@ class RL2Policy(PreTrainedPolicy):
         p = self.config.sampling.num_prompts if self.config.mode in PROMPT_MODES else 1
         prompts = [prompts_for(self._rephrases, t, cur, p) for t, cur in zip(tasks, self._current_prompts, strict=True)]
         limits = self.band_limits(self._step, tasks) if self.config.mode == "compose_adaptive" else None
-        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step, band=limits)
+        history = torch.stack(list(self._history), 1) if self._history else None  # (B, h, A) executed actions
+        if history is not None and history.shape[0] != b:
+            history = None
+        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step, history=history, band=limits)
         self.last_latents = self._planner.last_latents
         self._current_prompts = [prompts[i][w] for i, w in enumerate(winners)]
         self.telemetry.append(telemetry)
@@ -445,4 +459,6 @@ class RL2Policy(PreTrainedPolicy):
         if len(self._action_queue) == 0:
             chunk = self.predict_action_chunk(batch, noise=noise)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
-        return self._action_queue.popleft()
+        action = self._action_queue.popleft()
+        self._history.append(action)
+        return action

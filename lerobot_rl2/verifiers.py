@@ -8,6 +8,9 @@ score per candidate, (B, P, S), higher is better, on the policy's device.
 - ``random`` — i.i.d. uniform scores: the control for ablations.
 - ``oracle`` — minus the distance to a ground-truth chunk (offline analysis on datasets); an error where
   the batch carries no ground truth.
+- ``contrastive`` — a CoVer-style model trained on demonstrations (:mod:`lerobot_rl2.contrastive`,
+  ``rl2-train-verifier``): cosine of the image + instruction embedding and the executed-history + candidate
+  embedding.
 - ``remote`` — an HTTP client for verifier servers in RoboMonkey's format (``POST /process`` with
   ``instruction``, ``image`` / ``image_path`` and ``action`` → ``{"rewards": [...]}``): timeouts, retries, a
   clear error when the server is down, slow or answers with the wrong number of scores — or, with
@@ -178,7 +181,34 @@ class RemoteVerifier(Verifier):
             return self.fallback.score(inp)
 
 
-def make_verifier(cfg: VerifierConfig, steering_head: Any, horizon: int, action_dims: int) -> Verifier:
+class ContrastiveVerifier(Verifier):
+    """cos(image + instruction, executed history + candidate) of a trained
+    :class:`~lerobot_rl2.contrastive.ContrastiveVerifierModel` (each candidate scored with its own prompt)."""
+
+    name = "contrastive"
+
+    def __init__(self, model: Any, camera: str):
+        self.model, self.camera = model, camera
+
+    @torch.no_grad()
+    def score(self, inp: VerifierInput) -> Tensor:
+        if self.camera not in inp.observation:
+            have = sorted(k for k in inp.observation if k.startswith("observation.images"))
+            raise KeyError(f"the contrastive verifier reads {self.camera!r}, the observation has {have}; set "
+                           "--policy.verifier.camera")  # fmt: skip
+        b, p, s = inp.actions.shape[:3]
+        dev = next(self.model.parameters()).device
+        img = inp.observation[self.camera].to(dev)
+        obs = self.model.embed_observation(img.repeat_interleave(p, 0), [x for ps in inp.prompts for x in ps[:p]])
+        hist = None if inp.history is None else inp.history.to(dev).repeat_interleave(p * s, 0)
+        act = self.model.embed_actions(hist, inp.actions.reshape(b * p * s, *inp.actions.shape[3:]).to(dev))
+        return (obs.reshape(b, p, 1, -1) * act.reshape(b, p, s, -1)).sum(-1)
+
+
+def make_verifier(cfg: VerifierConfig, steering_head: Any, horizon: int, action_dims: int,
+                  contrastive_model: Any = None) -> Verifier:  # fmt: skip
+    if cfg.type == "contrastive":
+        return ContrastiveVerifier(contrastive_model, cfg.camera)
     if cfg.type == "critic":
         return CriticVerifier(steering_head, horizon, action_dims)
     if cfg.type == "random":
@@ -189,6 +219,4 @@ def make_verifier(cfg: VerifierConfig, steering_head: Any, horizon: int, action_
         fallback = make_verifier(VerifierConfig(type=cfg.fallback), steering_head, horizon, action_dims) if (
             cfg.fallback) else None  # fmt: skip
         return RemoteVerifier(cfg, fallback=fallback)
-    raise NotImplementedError(
-        f"--policy.verifier.type={cfg.type} is not available in this version (critic, random, oracle, remote are)."
-    )
+    raise NotImplementedError(f"--policy.verifier.type={cfg.type} is not available")

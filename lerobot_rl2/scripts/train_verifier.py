@@ -1,0 +1,137 @@
+"""``rl2-train-verifier``: train the CoVer-style contrastive verifier on demonstrations (a LeRobotDataset, e.g.
+``rl2-make-demos``), report its held-out top-1 accuracy, and install it in an rl2 checkpoint.
+
+    rl2-train-verifier --dataset_root=data/piperx_demos --policy.path=<rl2 checkpoint or base VLA> \\
+        --rephrases_path=configs/rephrases_piperx.yaml --steps=2000 --output_dir=outputs/rl2_verifier
+
+This is a policy-free entry point (not a ``lerobot-train`` target): the verifier learns from images, instructions
+and action sequences, never from the base's latents. Writes ``<output_dir>/pretrained_model`` (the rl2
+checkpoint with ``--policy.verifier.type=contrastive``; evaluate it with lerobot-eval), ``verifier_report.json``
+(top-1 accuracy on held-out episodes vs chance, per negative kind) and ``plots/verifier_loss.png``.
+"""
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+
+from lerobot_rl2.configuration_rl2 import VerifierConfig
+
+
+@dataclass
+class TrainVerifierConfig:
+    dataset_root: str = "data/piperx_demos"
+    dataset_repo_id: str = "local/piperx_demos"
+    policy: PreTrainedConfig | None = None  # --policy.path=<rl2 checkpoint or base VLA> to install the verifier in
+    output_dir: str = "outputs/rl2_verifier"
+    verifier: VerifierConfig = field(default_factory=lambda: VerifierConfig(type="contrastive"))
+    rephrases_path: str | None = None  # instruction augmentation
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-3
+    val_fraction: float = 0.2  # held-out episodes per task
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from lerobot_rl2.scripts.common import policy_path_from_cli
+
+        self._policy_path, self._policy_overrides = policy_path_from_cli()
+        if not self._policy_path:
+            raise ValueError("give the rl2 checkpoint (or base VLA) to install the verifier in: --policy.path=...")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+def _split(ex, val_fraction: float):
+    """Whole episodes held out: the last ``val_fraction`` of each instruction's episodes."""
+    import numpy as np
+
+    from lerobot_rl2.contrastive import VerifierExamples
+
+    val_eps = set()
+    instr = np.array(ex.instructions)
+    for t in sorted(set(ex.instructions)):
+        eps = sorted(set(ex.episode[instr == t].tolist()))
+        n_val = max(1, round(val_fraction * len(eps))) if len(eps) > 1 else 0
+        val_eps |= set(eps[len(eps) - n_val :])
+    is_val = np.array([e in val_eps for e in ex.episode])
+
+    def take(mask):
+        idx = np.flatnonzero(mask)
+        return VerifierExamples(images=ex.images[idx], instructions=[ex.instructions[i] for i in idx],
+                                history=ex.history[idx], history_len=ex.history_len[idx], chunks=ex.chunks[idx],
+                                episode=ex.episode[idx])  # fmt: skip
+
+    return take(~is_val), take(is_val)
+
+
+def run(cfg: TrainVerifierConfig) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2 import make_rl2_pre_post_processors
+    from lerobot_rl2.contrastive import ContrastiveVerifierModel, examples_from_dataset, top1_accuracy, train_verifier
+    from lerobot_rl2.rephrases import load_rephrases
+    from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
+
+    vc = cfg.verifier
+    ds = LeRobotDataset(cfg.dataset_repo_id, root=cfg.dataset_root)
+    if vc.camera not in ds.meta.features:
+        cams = [k for k in ds.meta.features if k.startswith("observation.images")]
+        raise ValueError(f"the dataset has no {vc.camera!r} (it has {cams}); set --verifier.camera")
+    ex = examples_from_dataset(ds, vc.camera, vc.contrastive_history, vc.chunk)
+    train, val = _split(ex, cfg.val_fraction)
+    if len(set(ex.instructions)) < 2:
+        raise ValueError("the verifier learns which actions fit which instruction: give demos of at least two tasks")
+    model = ContrastiveVerifierModel(vc, ex.chunks.shape[-1])
+    rephrases = load_rephrases(cfg.rephrases_path) if cfg.rephrases_path else None
+    losses = train_verifier(model, train, cfg.steps, cfg.batch_size, cfg.lr, rephrases, cfg.seed)
+    metrics = top1_accuracy(model, val, seed=cfg.seed)
+
+    pcfg = rl2_config_from_path(cfg._policy_path, [*cfg._policy_overrides, f"--device={cfg.device}"])
+    pcfg.verifier = VerifierConfig(**{**asdict(vc), "type": "contrastive", "contrastive_trained": True})
+    policy = load_rl2_policy(pcfg)
+    policy.contrastive.load_state_dict(model.state_dict())
+    out = Path(cfg.output_dir)
+    ckpt = out / "pretrained_model"
+    policy.save_pretrained(ckpt)
+    for proc in make_rl2_pre_post_processors(policy.config):
+        proc.save_pretrained(ckpt)
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(losses, lw=0.8)
+    ax.set_xlabel("step")
+    ax.set_ylabel("InfoNCE loss")
+    ax.set_title(f"held-out top-1 {metrics['top1_all']:.2f} (chance {metrics['chance_all']:.2f})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "plots" / "verifier_loss.png", dpi=110)
+    plt.close(fig)
+    report = {"checkpoint": str(ckpt), "n_train": len(train), "n_val": len(val), "final_loss": losses[-1],
+              **metrics}  # fmt: skip
+    (out / "verifier_report.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
+    return report
+
+
+@parser.wrap()
+def _main(cfg: TrainVerifierConfig) -> dict:
+    return run(cfg)
+
+
+def main() -> None:
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    _main()
+
+
+if __name__ == "__main__":
+    main()

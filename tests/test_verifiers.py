@@ -1,0 +1,139 @@
+"""Verifiers: the critic ranks by return on a toy MDP; the contrastive verifier learns from sim demos and ships
+in the checkpoint; lerobot-eval runs with each verifier type."""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+from http.server import ThreadingHTTPServer
+from pathlib import Path
+from unittest import mock
+
+import pytest
+import torch
+
+from lerobot_rl2.configuration_rl2 import SteeringConfig
+from lerobot_rl2.steering import SteeringBatch, SteeringHead
+from lerobot_rl2.verifiers import CriticVerifier, VerifierInput
+
+
+def test_critic_verifier_scores_correlate_with_return_on_a_toy_mdp():
+    """One-step MDP: in state s (one-hot of 4) action a in R^2 pays −‖a − g_s‖². Trained on random actions, the
+    critic verifier must rank fresh candidates like the true return (Spearman > 0.9 in every state)."""
+    from scipy.stats import spearmanr
+
+    torch.manual_seed(0)
+    goals = torch.tensor([[0.5, -0.5], [-0.5, 0.5], [0.0, 0.8], [-0.8, 0.0]])
+    cfg = SteeringConfig(horizon=1, action_dims=2, hidden_dim=64, num_layers=2, num_critics=4, target_tau=0.05,
+                         inv_temperature=0.0, flow_steps=4)  # fmt: skip
+    head = SteeringHead(cfg, obs_dim=4)
+    opt = torch.optim.Adam(head.critic.parameters(), lr=3e-3)
+    for _ in range(1500):
+        s = torch.randint(0, 4, (256,))
+        a = torch.rand(256, 2) * 2 - 1
+        r = -((a - goals[s]) ** 2).sum(-1)
+        loss, _ = head.critic_loss(SteeringBatch(obs=torch.eye(4)[s], actions=a, chunk_reward=r,
+                                                 next_obs=torch.eye(4)[s], next_mask=torch.zeros(256)))  # fmt: skip
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        head.update_targets()
+    verifier = CriticVerifier(head, horizon=1, action_dims=2)
+    cands = torch.rand(4, 2, 10, 1, 2) * 2 - 1  # (B = states, P, S, chunk, A)
+    scores = verifier.score(VerifierInput(observation={}, prompts=[["x", "y"]] * 4, actions=cands, actions_norm=cands,
+                                          latents=torch.eye(4).unsqueeze(1).expand(4, 2, 4)))  # fmt: skip
+    true_return = -((cands[:, :, :, 0] - goals.view(4, 1, 1, 2)) ** 2).sum(-1)
+    for b in range(4):
+        rho = spearmanr(scores[b].flatten().numpy(), true_return[b].flatten().numpy()).statistic
+        assert rho > 0.9, (b, rho)
+
+
+def _cli(module: str, *args: str) -> None:
+    import importlib
+
+    mod = importlib.import_module(f"lerobot_rl2.scripts.{module}")
+    with mock.patch.object(sys, "argv", [module, *args]):
+        mod.main()
+
+
+@pytest.fixture(scope="module")
+def trained_contrastive(tiny_base_dirs, tmp_path_factory):
+    """rl2-make-demos (3 tasks, PNG frames) -> rl2-train-verifier into an rl2 checkpoint over the tiny pi0."""
+    work = tmp_path_factory.mktemp("verifier")
+    _cli("make_demos", f"--root={work / 'demos'}", "--tasks=[cube_in_toolbox,carrot_on_plate,cube_on_towel]",
+         "--episodes_per_task=6", "--image_size=32", "--use_videos=false")  # fmt: skip
+    reph = Path(__file__).resolve().parents[1] / "configs" / "rephrases_piperx.yaml"
+    _cli("train_verifier", f"--dataset_root={work / 'demos'}", f"--policy.path={tiny_base_dirs['pi0']}",
+         "--policy.steering.hidden_dim=16", "--policy.steering.num_critics=2", f"--rephrases_path={reph}",
+         "--steps=300", "--verifier.contrastive_image_size=32", f"--output_dir={work / 'out'}")  # fmt: skip
+    return work / "out"
+
+
+def test_contrastive_verifier_ranks_the_true_chunk_on_held_out_demos(trained_contrastive):
+    report = json.loads((trained_contrastive / "verifier_report.json").read_text())
+    # true chunk vs 4 noisy copies + 3 chunks of other tasks, on held-out episodes: chance is 1/8
+    assert report["top1_all"] >= 3 * report["chance_all"], report
+    assert report["top1_perturbed"] > report["chance_perturbed"] + 0.2, report
+    assert report["top1_wrong_task"] > report["chance_wrong_task"] + 0.2, report
+    assert (trained_contrastive / "plots" / "verifier_loss.png").is_file()
+
+
+def test_contrastive_verifier_round_trips_in_the_checkpoint(trained_contrastive, tiny_base_dirs):
+    from safetensors.torch import load_file
+
+    from lerobot_rl2 import RL2Config, RL2Policy
+
+    ckpt = trained_contrastive / "pretrained_model"
+    policy = RL2Policy.from_pretrained(ckpt)
+    assert policy.config.verifier.type == "contrastive" and policy.config.verifier.contrastive_trained
+    saved = load_file(ckpt / "model.safetensors")
+    for k, v in policy.contrastive.state_dict().items():
+        assert torch.equal(saved[f"contrastive.{k}"], v)
+    assert not torch.equal(policy.contrastive.action_std, torch.ones_like(policy.contrastive.action_std))
+    # asking for a contrastive verifier that was never trained is a load-time error that says what to run
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False)
+    cfg.verifier.type = "contrastive"
+    with pytest.raises(ValueError, match="rl2-train-verifier"):
+        RL2Policy(cfg)
+
+
+@pytest.fixture
+def remote_server():
+    from test_remote_verifier import _Handler
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    _Handler.behaviour, _Handler.requests = "ok", []
+    yield f"http://127.0.0.1:{srv.server_address[1]}", _Handler
+    srv.shutdown()
+    srv.server_close()
+
+
+@pytest.mark.parametrize("verifier", ["critic", "random", "contrastive", "remote", "remote_down_fallback"])
+def test_lerobot_eval_runs_with_each_verifier(verifier, trained_contrastive, remote_server, tmp_path):
+    from eval_helpers import lerobot_eval
+
+    url, handler = remote_server
+    args = {"critic": ["--policy.verifier.type=critic"], "random": ["--policy.verifier.type=random"],
+            "contrastive": [], "remote": ["--policy.verifier.type=remote", f"--policy.verifier.remote_url={url}"],
+            "remote_down_fallback": ["--policy.verifier.type=remote", "--policy.verifier.remote_url=http://127.0.0.1:9",
+                                     "--policy.verifier.fallback=critic", "--policy.verifier.remote_retries=0",
+                                     "--policy.verifier.remote_timeout_s=0.5"]}[verifier]  # fmt: skip
+    tel = tmp_path / "tel"
+    info = lerobot_eval(trained_contrastive / "pretrained_model", tmp_path / "eval", "--policy.mode=repeated",
+                        "--policy.sampling.num_prompts=2", "--policy.sampling.samples_per_prompt=2",
+                        f"--policy.telemetry_dir={tel}", *args, episode_length=12)  # fmt: skip
+    assert info["overall"]["n_episodes"] == 2
+    lines = [json.loads(x) for x in (tel / "telemetry.jsonl").read_text().splitlines()]
+    assert len(lines) == 4 and all(0 <= x["sample_index"] < 4 for x in lines)
+    if verifier == "remote":
+        assert len(handler.requests) == 4  # one request (all candidates) per replanning step and env
+
+
+def test_oracle_verifier_under_lerobot_eval_is_a_clear_error(trained_contrastive, tmp_path):
+    from eval_helpers import lerobot_eval
+
+    with pytest.raises(Exception, match="ground"):
+        lerobot_eval(trained_contrastive / "pretrained_model", tmp_path / "eval", "--policy.mode=repeated",
+                     "--policy.verifier.type=oracle", "--policy.sampling.num_prompts=2", episode_length=4)  # fmt: skip
