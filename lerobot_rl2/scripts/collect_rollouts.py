@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from lerobot import envs
-from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
 
@@ -49,7 +48,6 @@ class CollectRolloutsConfig:
         return ["policy"]
 
 
-@parser.wrap()
 def collect(cfg: CollectRolloutsConfig):
     from pathlib import Path
 
@@ -64,12 +62,9 @@ def collect(cfg: CollectRolloutsConfig):
 
 
 def main() -> None:
-    from lerobot.utils.import_utils import register_third_party_plugins
+    from lerobot_rl2.scripts.common import run_cli
 
-    import lerobot_rl2  # noqa: F401 - registers rl2 and piperx
-
-    register_third_party_plugins()
-    collect()
+    run_cli(CollectRolloutsConfig, collect)
 
 
 if __name__ == "__main__":

@@ -39,3 +39,19 @@ def policy_path_from_cli(field: str = "policy") -> tuple[str | None, list[str]]:
     from lerobot.configs import parser
 
     return parser.get_path_arg(field), parser.get_cli_overrides(field) or []
+
+
+def run_cli(config_class: type, run: Any) -> Any:
+    """Parse this process's command line into ``config_class`` with LeRobot's parser (``--policy.path`` handling,
+    plugin loading) and call ``run(cfg)``; rl2 and piperx are registered first."""
+    from lerobot.configs import parser
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    import lerobot_rl2  # noqa: F401 - registers rl2 and piperx
+
+    def entry(cfg):
+        return run(cfg)
+
+    entry.__annotations__ = {"cfg": config_class}  # parser.wrap reads the config class from the annotation
+    register_third_party_plugins()
+    return parser.wrap()(entry)()

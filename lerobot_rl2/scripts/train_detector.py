@@ -14,7 +14,6 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_rl2.configuration_rl2 import DetectorConfig
@@ -120,16 +119,10 @@ def _print_summary(result, ckpt: Path) -> None:
     print(f"checkpoint: {ckpt}")
 
 
-@parser.wrap()
-def _main(cfg: TrainDetectorConfig) -> dict:
-    return run(cfg)
-
-
 def main() -> None:
-    from lerobot.utils.import_utils import register_third_party_plugins
+    from lerobot_rl2.scripts.common import run_cli
 
-    register_third_party_plugins()
-    _main()
+    run_cli(TrainDetectorConfig, run)
 
 
 if __name__ == "__main__":

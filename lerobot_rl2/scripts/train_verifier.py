@@ -14,7 +14,6 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_rl2.configuration_rl2 import VerifierConfig
@@ -121,16 +120,10 @@ def run(cfg: TrainVerifierConfig) -> dict:
     return report
 
 
-@parser.wrap()
-def _main(cfg: TrainVerifierConfig) -> dict:
-    return run(cfg)
-
-
 def main() -> None:
-    from lerobot.utils.import_utils import register_third_party_plugins
+    from lerobot_rl2.scripts.common import run_cli
 
-    register_third_party_plugins()
-    _main()
+    run_cli(TrainVerifierConfig, run)
 
 
 if __name__ == "__main__":
