@@ -111,7 +111,14 @@ class DetectionMetrics:
 
 def evaluate_band(band: ConformalBand, curves: list[np.ndarray], failed: list[bool]) -> DetectionMetrics:
     """TPR (failed rollouts flagged anywhere), TNR (successful ones never flagged), their mean, timeliness."""
-    flags = [band.first_flag(c) for c in curves]
+    return metrics_from_flags(band.alpha, [band.first_flag(c) for c in curves], [len(c) for c in curves], failed)
+
+
+def metrics_from_flags(
+    alpha: float, flags: list[int | None], lengths: list[int], failed: list[bool]
+) -> DetectionMetrics:
+    """:func:`evaluate_band` from each rollout's first flagged step (None: never flagged), e.g. when every rollout
+    is checked against its own task's band."""
     fail_idx = [i for i, f in enumerate(failed) if f]
     succ_idx = [i for i, f in enumerate(failed) if not f]
     if not fail_idx or not succ_idx:
@@ -121,8 +128,8 @@ def evaluate_band(band: ConformalBand, curves: list[np.ndarray], failed: list[bo
         )
     tpr = np.mean([flags[i] is not None for i in fail_idx])
     tnr = np.mean([flags[i] is None for i in succ_idx])
-    times = [flags[i] / len(curves[i]) for i in fail_idx if flags[i] is not None]
-    return DetectionMetrics(alpha=band.alpha, tpr=float(tpr), tnr=float(tnr), balanced_accuracy=float((tpr + tnr) / 2),
+    times = [flags[i] / lengths[i] for i in fail_idx if flags[i] is not None]
+    return DetectionMetrics(alpha=alpha, tpr=float(tpr), tnr=float(tnr), balanced_accuracy=float((tpr + tnr) / 2),
                             mean_detection_time=float(np.mean(times)) if times else 1.0)  # fmt: skip
 
 

@@ -27,6 +27,7 @@ from .conformal import (
     DetectionMetrics,
     calibrate_band,
     evaluate_band,
+    metrics_from_flags,
     select_alphas,
 )
 from .detector import FailureDetector, detector_loss, make_detector
@@ -175,18 +176,8 @@ def evaluate_alphas(bands: dict, val: list[Rollout], curves: list[np.ndarray], a
         out["combined"].append(evaluate_band(bands[COMBINED_BAND][a], curves, failed))
         upper = [bands.get(r.task, bands[COMBINED_BAND])[a] for r in val]
         flags = [u.first_flag(c) for u, c in zip(upper, curves, strict=True)]
-        out["per_task"].append(_metrics_from_flags(a, flags, curves, failed))
+        out["per_task"].append(metrics_from_flags(a, flags, [len(c) for c in curves], failed))
     return out
-
-
-def _metrics_from_flags(alpha: float, flags: list, curves: list[np.ndarray], failed: list[bool]) -> DetectionMetrics:
-    fail = [i for i, f in enumerate(failed) if f]
-    succ = [i for i, f in enumerate(failed) if not f]
-    tpr = float(np.mean([flags[i] is not None for i in fail]))
-    tnr = float(np.mean([flags[i] is None for i in succ]))
-    times = [flags[i] / len(curves[i]) for i in fail if flags[i] is not None]
-    return DetectionMetrics(alpha=alpha, tpr=tpr, tnr=tnr, balanced_accuracy=(tpr + tnr) / 2,
-                            mean_detection_time=float(np.mean(times)) if times else 1.0)  # fmt: skip
 
 
 def train_and_calibrate(
@@ -213,13 +204,12 @@ def train_and_calibrate(
         row = {"step_agg": step_agg, "lr": lr, "lambda_reg": lam, "val_auc": aucs, "mean_val_auc": float(np.mean(aucs))}
         rows.append(row)
         if best is None or row["mean_val_auc"] > best[0]["mean_val_auc"]:
-            best = (row, models[int(np.argmax(aucs))], va)
-    row, model, va = best
+            best = (row, models[int(np.argmax(aucs))], va, max(aucs))
+    row, model, va, auc = best
     curves = score_curves(model, va)
     bands = calibrate_all(val, curves, alphas)
     metrics = evaluate_alphas(bands, val, curves, alphas)
     top = select_alphas(metrics[band_mode], k=top_k, steering_beats_base=steering_beats_base)
-    auc = rollout_auc(curves, [not r.success for r in val])
     return DetectorTrainingResult(
         model=model, lr=row["lr"], lambda_reg=row["lambda_reg"], step_agg=row["step_agg"], grid=rows, bands=bands,
         metrics=metrics, top_alphas=top, val=val, val_scores=curves, val_auc=auc,

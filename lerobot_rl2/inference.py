@@ -123,6 +123,8 @@ class StepTelemetry:
     prompt_index: list[int]
     sample_index: list[int]
     spread: list[float]  # mean per-dim std of the candidate chunks
+    # "prompts" per observation; tensors "weights" (B, P·S) per-candidate VLA weight w and "candidates_obs0"
+    # (P·S, chunk, A) observation 0's candidates (converted only where telemetry is written / plotted)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -239,8 +241,7 @@ class RL2Planner:
             step=step, branch=branch, detector_score=det_scores, band=band_vals,
             prompt=[prompts[i][int(p_idx[i])] for i in range(b)], prompt_index=p_idx.tolist(),
             sample_index=s_idx.tolist(), spread=_spread(actions),
-            extra={"prompts": prompts, "weights": w.reshape(b, p * s).cpu().tolist(),
-                   "candidates_obs0": actions[0].flatten(0, 1).cpu().tolist()},
+            extra={"prompts": prompts, "weights": w.reshape(b, p * s), "candidates_obs0": actions[0].flatten(0, 1)},
         )  # fmt: skip
         return chosen, p_idx.tolist(), telemetry
 

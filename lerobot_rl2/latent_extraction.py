@@ -57,9 +57,13 @@ class LatentExtractor:
         )
         self.cfg = latent_cfg
         self.seed = seed
+        self.latent_dim = self.feature_dim(latent_cfg)
+
+    def feature_dim(self, cfg: LatentConfig) -> int:
+        """Size of this base's latent aggregated with ``cfg`` (e.g. the detector's own step aggregation)."""
         a = self.sampler.adapter
         tokens = a.chunk_size + (1 if getattr(a, "keep_state_token", False) else 0)
-        self.latent_dim = latent_dim(latent_cfg, a.latent_width, a.num_steps, tokens)
+        return latent_dim(cfg, a.latent_width, a.num_steps, tokens)
 
     @torch.no_grad()
     def __call__(self, batch: dict[str, Any], indices: Tensor | list[int]) -> tuple[Tensor, Tensor]:

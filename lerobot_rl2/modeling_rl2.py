@@ -38,7 +38,6 @@ from .latent_extraction import (
     LatentExtractor,
     RewardConvention,
 )
-from .latents import latent_dim
 from .rephrases import load_rephrases, prompts_for
 from .steering import SteeringBatch, make_steering_head
 from .telemetry import TelemetryWriter
@@ -83,11 +82,7 @@ class RL2Policy(PreTrainedPolicy):
         self._check_steering_fits_base()
         base_act = base.config.output_features[ACTION].shape
         self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
-        a = extractor.sampler.adapter
-        tokens = a.chunk_size + (1 if getattr(a, "keep_state_token", False) else 0)
-        self.detector = make_detector(
-            config.detector, latent_dim(config.detector_latent, a.latent_width, a.num_steps, tokens)
-        )
+        self.detector = make_detector(config.detector, extractor.feature_dim(config.detector_latent))
         dc = config.detector
         # (tasks, alphas, inference steps); "*" is the combined band (rl2-train-detector fills them)
         self.register_buffer(

@@ -103,11 +103,11 @@ def plot_telemetry(steps: list[Any], path: str | Path, n_action_steps: int = 1, 
     cmap = plt.get_cmap("coolwarm_r")
     for x, s in zip(t, steps, strict=True):
         cands = s.extra.get("candidates_obs0")
-        if env != 0 or not cands:
+        if env != 0 or cands is None or len(cands) == 0:
             continue
-        w = s.extra.get("weights", [[1.0] * len(cands)])[0]
+        cands = cands.float().cpu().numpy()
+        w = s.extra["weights"][0].float().cpu().numpy() if "weights" in s.extra else np.ones(len(cands))
         for c, wi in zip(cands, w, strict=True):
-            c = np.asarray(c)
             xs = x + np.arange(len(c)) * (n_action_steps / max(len(c), 1))
             ax1.plot(xs, c[:, 0], color="lightgray" if wi >= 1.0 else cmap(wi), lw=0.8, alpha=0.8)
     ax1.set_xlabel("env step")

@@ -34,7 +34,7 @@ class TelemetryWriter:
                 "episode_batch": self.batch, "env": i, "step": t.step, "branch": t.branch[i],
                 "detector_score": t.detector_score[i], "band": t.band[i], "prompt": t.prompt[i],
                 "prompt_index": t.prompt_index[i], "sample_index": t.sample_index[i], "spread": t.spread[i],
-                "weights": t.extra.get("weights", [[]] * len(t.branch))[i],
+                "weights": t.extra["weights"][i].tolist() if "weights" in t.extra else [],
             }) + "\n")  # fmt: skip
         self._file.flush()
 

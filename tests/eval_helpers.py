@@ -33,3 +33,13 @@ def lerobot_eval(policy_dir: Path, out: Path, *args: str, task: str = "carrot_on
     with mock.patch.object(sys, "argv", argv):
         cli.main()
     return json.loads((out / "eval_info.json").read_text())
+
+
+def run_script(module: str, *args: str) -> None:
+    """Run an rl2-* console script (``lerobot_rl2.scripts.<module>:main``) in this process, with its own
+    argument parsing."""
+    import importlib
+
+    mod = importlib.import_module(f"lerobot_rl2.scripts.{module}")
+    with mock.patch.object(sys, "argv", [module, *args]):
+        mod.main()

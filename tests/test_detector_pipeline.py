@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import sys
 from collections import Counter
 from pathlib import Path
-from unittest import mock
 
 import numpy as np
 import pytest
 import torch
+from eval_helpers import run_script
 
 from lerobot_rl2.conformal import COMBINED_BAND
 from lerobot_rl2.detector_training import DetectorGrid, check_labels, train_and_calibrate
@@ -20,20 +19,11 @@ TASK_FILE = str(Path(__file__).parent / "data" / "detector_tasks.yaml")
 TASKS = ["cube_on_towel_or_not", "carrot_on_plate_or_not"]
 
 
-def _cli(module: str, *args: str) -> None:
-    """Run an rl2-* console script in this process, with its own argument parsing."""
-    import importlib
-
-    mod = importlib.import_module(f"lerobot_rl2.scripts.{module}")
-    with mock.patch.object(sys, "argv", [module, *args]):
-        mod.main()
-
-
 def _collect(base: Path, root: Path, episodes: int) -> None:
-    _cli("collect_rollouts", f"--policy.path={base}", "--policy.n_action_steps=5", "--env.type=piperx",
-         f"--env.task_file={TASK_FILE}", "--env.terminate_on_success=false", "--env.episode_length=20",
-         "--env.image_size=32", f"--tasks=[{','.join(TASKS)}]", f"--episodes_per_seed={episodes}", "--seeds=[0,1]",
-         "--batch_size=8", f"--root={root}")  # fmt: skip
+    run_script("collect_rollouts", f"--policy.path={base}", "--policy.n_action_steps=5", "--env.type=piperx",
+               f"--env.task_file={TASK_FILE}", "--env.terminate_on_success=false", "--env.episode_length=20",
+               "--env.image_size=32", f"--tasks=[{','.join(TASKS)}]", f"--episodes_per_seed={episodes}",
+               "--seeds=[0,1]", "--batch_size=8", f"--root={root}")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +62,8 @@ def test_collect_rollouts_writes_a_resumable_lerobot_dataset(rollouts_root, tiny
 def test_collect_rollouts_refuses_a_different_policy_setup_on_resume(rollouts_root, tiny_base_dirs):
     root, _ = rollouts_root
     with pytest.raises(RolloutError, match="other settings"):
-        _cli("collect_rollouts", f"--policy.path={tiny_base_dirs['pi0']}", "--env.type=piperx",
-             f"--env.task_file={TASK_FILE}", f"--tasks=[{','.join(TASKS)}]", f"--root={root}")  # fmt: skip
+        run_script("collect_rollouts", f"--policy.path={tiny_base_dirs['pi0']}", "--env.type=piperx",
+                   f"--env.task_file={TASK_FILE}", f"--tasks=[{','.join(TASKS)}]", f"--root={root}")  # fmt: skip
 
 
 def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_path):
@@ -83,9 +73,9 @@ def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_pat
 
     root, _ = rollouts_root
     out = tmp_path / "det"
-    _cli("train_detector", f"--rollouts=[{root}]", f"--output_dir={out}", "--grid.lrs=[1e-3]",
-         "--grid.lambda_regs=[1e-3,1e-1]", "--grid.step_aggs=[first,mean]", "--grid.seeds=[0,1]", "--epochs=60",
-         "--detector.hidden_dim=32", "--alphas=[0.05,0.1,0.2,0.3]")  # fmt: skip
+    run_script("train_detector", f"--rollouts=[{root}]", f"--output_dir={out}", "--grid.lrs=[1e-3]",
+               "--grid.lambda_regs=[1e-3,1e-1]", "--grid.step_aggs=[first,mean]", "--grid.seeds=[0,1]",
+               "--epochs=60", "--detector.hidden_dim=32", "--alphas=[0.05,0.1,0.2,0.3]")  # fmt: skip
     report = json.loads((out / "detector_report.json").read_text())
     assert len(report["grid"]) == 4 and all(len(g["val_auc"]) == 2 for g in report["grid"])
     best = max(report["grid"], key=lambda g: g["mean_val_auc"])

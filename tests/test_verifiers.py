@@ -4,14 +4,13 @@ in the checkpoint; lerobot-eval runs with each verifier type."""
 from __future__ import annotations
 
 import json
-import sys
 import threading
 from http.server import ThreadingHTTPServer
 from pathlib import Path
-from unittest import mock
 
 import pytest
 import torch
+from eval_helpers import run_script
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
 from lerobot_rl2.steering import SteeringBatch, SteeringHead
@@ -49,24 +48,16 @@ def test_critic_verifier_scores_correlate_with_return_on_a_toy_mdp():
         assert rho > 0.9, (b, rho)
 
 
-def _cli(module: str, *args: str) -> None:
-    import importlib
-
-    mod = importlib.import_module(f"lerobot_rl2.scripts.{module}")
-    with mock.patch.object(sys, "argv", [module, *args]):
-        mod.main()
-
-
 @pytest.fixture(scope="module")
 def trained_contrastive(tiny_base_dirs, tmp_path_factory):
     """rl2-make-demos (3 tasks, PNG frames) -> rl2-train-verifier into an rl2 checkpoint over the tiny pi0."""
     work = tmp_path_factory.mktemp("verifier")
-    _cli("make_demos", f"--root={work / 'demos'}", "--tasks=[cube_in_toolbox,carrot_on_plate,cube_on_towel]",
-         "--episodes_per_task=6", "--image_size=32", "--use_videos=false")  # fmt: skip
+    run_script("make_demos", f"--root={work / 'demos'}", "--tasks=[cube_in_toolbox,carrot_on_plate,cube_on_towel]",
+               "--episodes_per_task=6", "--image_size=32", "--use_videos=false")  # fmt: skip
     reph = Path(__file__).resolve().parents[1] / "configs" / "rephrases_piperx.yaml"
-    _cli("train_verifier", f"--dataset_root={work / 'demos'}", f"--policy.path={tiny_base_dirs['pi0']}",
-         "--policy.steering.hidden_dim=16", "--policy.steering.num_critics=2", f"--rephrases_path={reph}",
-         "--steps=300", "--verifier.contrastive_image_size=32", f"--output_dir={work / 'out'}")  # fmt: skip
+    run_script("train_verifier", f"--dataset_root={work / 'demos'}", f"--policy.path={tiny_base_dirs['pi0']}",
+               "--policy.steering.hidden_dim=16", "--policy.steering.num_critics=2", f"--rephrases_path={reph}",
+               "--steps=300", "--verifier.contrastive_image_size=32", f"--output_dir={work / 'out'}")  # fmt: skip
     return work / "out"
 
 
