@@ -59,13 +59,17 @@ class ConformalBand:
                    modulation=np.asarray(d["modulation"]), bandwidth=d["bandwidth"])  # fmt: skip
 
 
+MIN_CALIBRATION_SUCCESSES = 4  # successful rollouts a band is calibrated from (30 % fit it, 70 % score it)
+
+
 def calibrate_band(
     success_curves: list[np.ndarray], alpha: float, fit_fraction: float = 0.3, seed: int = 0
 ) -> ConformalBand:
     """Functional CP band from successful rollouts' score curves (see the module docstring)."""
-    if len(success_curves) < 4:
+    if len(success_curves) < MIN_CALIBRATION_SUCCESSES:
         raise ValueError(
-            f"calibrating a conformal band needs successful rollouts; got {len(success_curves)} (need >= 4). "
+            f"calibrating a conformal band needs successful rollouts; got {len(success_curves)} "
+            f"(need >= {MIN_CALIBRATION_SUCCESSES}). "
             "Collect more rollouts, or check that the env reports is_success."
         )
     s = pad_curves(success_curves)

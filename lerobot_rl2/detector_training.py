@@ -23,6 +23,7 @@ from .configuration_rl2 import DetectorConfig
 from .conformal import (
     COMBINED_BAND,
     DEFAULT_ALPHAS,
+    MIN_CALIBRATION_SUCCESSES,
     ConformalBand,
     DetectionMetrics,
     calibrate_band,
@@ -86,6 +87,26 @@ def check_labels(rollouts: list[Rollout], where: str = "the rollouts") -> None:
             f"conformal band needs successful ones. Collect rollouts that include {missing} episodes (more episodes, "
             "harder / easier tasks, or another policy mode) with rl2-collect-rollouts."
         )
+
+
+def check_trainable(
+    rollouts: list[Rollout], train_fraction: float = 0.6, split_seed: int = 0
+) -> tuple[list[Rollout], list[Rollout]]:
+    """The train / validation split, after checking a detector can be trained on it and a band calibrated (both
+    outcomes in each split, >= ``MIN_CALIBRATION_SUCCESSES`` successful validation rollouts); a RolloutError says
+    what is missing."""
+    check_labels(rollouts)
+    train, val = split_rollouts(rollouts, train_fraction, split_seed)
+    check_labels(train, "the training split")
+    check_labels(val, "the validation split")
+    n_succ = sum(r.success for r in val)
+    if n_succ < MIN_CALIBRATION_SUCCESSES:
+        raise RolloutError(
+            f"the validation split holds {n_succ} successful rollouts of {sum(r.success for r in rollouts)} in all; "
+            f"calibrating the conformal band needs >= {MIN_CALIBRATION_SUCCESSES}. Collect more rollouts (or with a "
+            "stronger policy) with rl2-collect-rollouts."
+        )
+    return train, val
 
 
 def split_rollouts(rollouts: list[Rollout], train_fraction: float = 0.6, seed: int = 0) -> tuple[list, list]:
@@ -153,7 +174,8 @@ def rollout_auc(curves: list[np.ndarray], failed: list[bool]) -> float:
 
 
 def calibrate_all(val: list[Rollout], curves: list[np.ndarray], alphas: list[float]) -> dict:
-    """Bands per task instruction (≥ 4 successful validation rollouts each) and combined, for every α."""
+    """Bands per task instruction (≥ MIN_CALIBRATION_SUCCESSES successful validation rollouts each) and combined,
+    for every α."""
     by_task: dict[str, list[np.ndarray]] = {}
     for r, c in zip(val, curves, strict=True):
         if r.success:
@@ -161,8 +183,9 @@ def calibrate_all(val: list[Rollout], curves: list[np.ndarray], alphas: list[flo
     all_succ = [c for cs in by_task.values() for c in cs]
     bands = {COMBINED_BAND: {a: calibrate_band(all_succ, a) for a in alphas}}
     for task, cs in sorted(by_task.items()):
-        if len(cs) < 4:
-            log.warning("task %r has %d successful validation rollouts (< 4): it uses the combined band", task, len(cs))
+        if len(cs) < MIN_CALIBRATION_SUCCESSES:
+            log.warning("task %r has %d successful validation rollouts (< %d): it uses the combined band", task,
+                        len(cs), MIN_CALIBRATION_SUCCESSES)  # fmt: skip
             continue
         bands[task] = {a: calibrate_band(cs, a) for a in alphas}
     return bands
@@ -187,10 +210,7 @@ def train_and_calibrate(
 ) -> DetectorTrainingResult:  # fmt: skip
     """Grid search by validation ROC-AUC, then bands and α selection (see the module docstring)."""
     grid = grid or DetectorGrid()
-    check_labels(rollouts)
-    train, val = split_rollouts(rollouts, train_fraction, split_seed)
-    check_labels(train, "the training split")
-    check_labels(val, "the validation split")
+    train, val = check_trainable(rollouts, train_fraction, split_seed)
     alphas = [float(a) for a in alphas]
     rows, best = [], None
     combos = list(itertools.product(grid.step_aggs, grid.lrs, grid.lambda_regs))

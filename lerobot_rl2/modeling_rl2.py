@@ -72,7 +72,9 @@ class RL2Policy(PreTrainedPolicy):
                 "--policy.sampling.num_prompts=1."
             )
         # offline-RL columns (rl2-extract-latents) are data, not observations the policy consumes
-        config.input_features = {k: v for k, v in (config.input_features or {}).items() if not k.startswith(RL2_PREFIX)}
+        given = config.input_features or {}
+        self._from_stored_latents = config.latent_source == "dataset" and any(k.startswith(RL2_PREFIX) for k in given)
+        config.input_features = {k: v for k, v in given.items() if not k.startswith(RL2_PREFIX)}
         base_dir = resolve_base_dir(config.base_policy_path, config.base_policy_revision)
         object.__setattr__(self, "_base_kind", base_kind(base_dir))
         if self._base_kind == OPENVLA:
@@ -186,6 +188,11 @@ class RL2Policy(PreTrainedPolicy):
         if not self.config.output_features:
             self.config.output_features = dict(base_cfg.output_features)
         for key, ft in base_cfg.input_features.items():
+            if key not in self.config.input_features and ft.type is FeatureType.VISUAL and self._from_stored_latents:
+                # a latents dataset written with --keep_images=false: training never reads the cameras; the
+                # checkpoint keeps the base's camera features, which eval / deployment must provide
+                self.config.input_features[key] = ft
+                continue
             if key not in self.config.input_features:
                 raise ValueError(
                     f"The base VLA at {str(self._base_dir)!r} needs input {key!r} {tuple(ft.shape)}, which the "

@@ -48,6 +48,7 @@ class Scale:
     image_size: int
     base_steps: int
     base_batch: int
+    base_lr: float  # peak; cosine decay to 1 % of it over base_steps after a short warm-up
     chunk_size: int
     steering_steps: int
     steering_batch: int
@@ -68,25 +69,29 @@ class Scale:
 
 
 SCALES = {
-    "smoke": Scale(demos_per_task=2, image_size=32, base_steps=4, base_batch=4, chunk_size=10, steering_steps=4,
-                   steering_batch=8, head_hidden=32, head_critics=2, rollout_episodes=12, rollout_seeds=[0],
-                   detector_epochs=5, detector_grid_seeds=[0], eval_episodes=1, eval_seeds=[0], episode_length=20,
-                   num_prompts=2, samples_per_prompt=2, in_domain=["cube_in_toolbox"],
-                   ood=["cube_in_toolbox_ood_prompt"],
+    "smoke": Scale(demos_per_task=2, image_size=32,
+                   base_steps=4, base_batch=4, base_lr=1e-3, chunk_size=10,
+                   steering_steps=4, steering_batch=8, head_hidden=32, head_critics=2,
+                   rollout_episodes=12, rollout_seeds=[0], detector_epochs=5, detector_grid_seeds=[0],
+                   eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
+                   in_domain=["cube_in_toolbox"], ood=["cube_in_toolbox_ood_prompt"],
                    detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml")),
-    # small: sized for 2 CPU cores from measured costs — base ~2 steps/s at batch 32, 64 px (2000 steps ≈ 17 min);
-    # lerobot-train reads ~110 samples/s here (data-bound), so the steering head gets 300 steps at batch 128
-    # (≈ 8 epochs of the latents); env ~6.5 ms/step with both cameras
-    "small": Scale(demos_per_task=50, image_size=64, base_steps=2000, base_batch=32, chunk_size=10,
-                   steering_steps=300, steering_batch=128, head_hidden=256, head_critics=4, rollout_episodes=20,
-                   rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0], eval_episodes=20,
-                   eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
+    # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
+    # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts
+    # from random weights). The latents are written without images, so the steering head trains at ~2 steps/s at
+    # batch 128; env ~6.5 ms/step with both cameras
+    "small": Scale(demos_per_task=50, image_size=64,
+                   base_steps=2000, base_batch=32, base_lr=1e-3, chunk_size=10,
+                   steering_steps=1000, steering_batch=128, head_hidden=256, head_critics=4,
+                   rollout_episodes=20, rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0],
+                   eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"]),
-    "paper": Scale(demos_per_task=200, image_size=224, base_steps=30000, base_batch=32, chunk_size=50,
-                   steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, rollout_episodes=100,
-                   rollout_seeds=[0, 1, 2], detector_epochs=300, detector_grid_seeds=[0, 1, 2], eval_episodes=50,
-                   eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
+    "paper": Scale(demos_per_task=200, image_size=224,
+                   base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
+                   steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10,
+                   rollout_episodes=100, rollout_seeds=[0, 1, 2], detector_epochs=300, detector_grid_seeds=[0, 1, 2],
+                   eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"]),
 }  # fmt: skip
@@ -137,8 +142,16 @@ class Pipeline:
         return self.out / "steering" / "checkpoints" / "last" / "pretrained_model"
 
     @property
+    def detector_problem(self) -> str | None:
+        """Why no detector could be trained (too few successful rollouts, ...), or None."""
+        done = self.done_file("detector")
+        return json.loads(done.read_text()).get("detector_problem") if done.is_file() else None
+
+    @property
     def final_ckpt(self) -> Path:
-        return self.out / "detector" / "pretrained_model"
+        """The rl2 checkpoint every mode is evaluated with: the detector stage's, or the steering head's alone when
+        no detector could be trained (``compose_adaptive`` then is not evaluated, and the report says why)."""
+        return self.steering_ckpt if self.detector_problem else self.out / "detector" / "pretrained_model"
 
     def done_file(self, stage: str) -> Path:
         return self.out / f"{stage}.done.json"
@@ -165,9 +178,9 @@ class Pipeline:
                 logger.info("stage %s already done", stage)
                 continue
             t0 = time.time()
-            getattr(self, f"stage_{stage}")()
+            extra = getattr(self, f"stage_{stage}")() or {}
             self.done_file(stage).write_text(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1),
-                                                         "scale": asdict(self.s)}, indent=2))  # fmt: skip
+                                                         "scale": asdict(self.s), **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
 
     # ------------------------------------------------------------------------------------ stages
@@ -194,13 +207,15 @@ class Pipeline:
         self.sh("base", "lerobot-train", f"--policy.path={init}", f"--dataset.repo_id={DEMOS_REPO}",
                 f"--dataset.root={self.demos}", f"--steps={s.base_steps}", f"--batch_size={s.base_batch}",
                 f"--save_freq={max(1, s.base_steps // 4)}", "--num_workers=0", "--policy.push_to_hub=false",
+                f"--policy.optimizer_lr={s.base_lr}", f"--policy.scheduler_warmup_steps={min(100, s.base_steps // 10)}",
+                f"--policy.scheduler_decay_steps={s.base_steps}", f"--policy.scheduler_decay_lr={s.base_lr / 100}",
                 f"--policy.device={self.cfg.device}", f"--output_dir={train_dir}", "--wandb.enable=false",
                 "--log_freq=50")  # fmt: skip
 
     def stage_latents(self) -> None:
         self.sh("latents", "rl2-extract-latents", f"--repo_id={DEMOS_REPO}", f"--root={self.demos}",
                 f"--base_policy_path={self.base_ckpt}", f"--output_dir={self.out / 'latents'}", "--horizon=4",
-                f"--device={self.cfg.device}")  # fmt: skip
+                "--keep_images=false", f"--device={self.cfg.device}")  # fmt: skip
 
     def _head_args(self) -> list[str]:
         s = self.s
@@ -226,7 +241,7 @@ class Pipeline:
         return [f"--policy.rephrases_path={self.cfg.rephrases_path}", f"--policy.sampling.num_prompts={s.num_prompts}",
                 f"--policy.sampling.samples_per_prompt={s.samples_per_prompt}"]  # fmt: skip
 
-    def stage_detector(self) -> None:
+    def stage_detector(self) -> dict[str, Any] | None:
         s = self.s
         tasks = s.in_domain
         task_args = []
@@ -241,6 +256,16 @@ class Pipeline:
                 "--env.terminate_on_success=false", f"--tasks=[{','.join(tasks)}]",
                 f"--episodes_per_seed={s.rollout_episodes}", f"--seeds=[{','.join(map(str, s.rollout_seeds))}]",
                 f"--root={self.out / 'rollouts'}", f"--device={self.cfg.device}")  # fmt: skip
+        from .detector_training import check_trainable
+        from .rollouts import RolloutError, load_rollouts
+
+        try:
+            check_trainable(load_rollouts(self.out / "rollouts")[0])
+        except RolloutError as e:  # a weak base: report compose_adaptive as not evaluated, say why, go on
+            logger.warning("no failure detector: %s", e)
+            with (self.out / "logs" / "detector.log").open("a") as f:
+                f.write(f"\nno failure detector: {e}\n")
+            return {"detector_problem": str(e)}
         self.sh("detector", "rl2-train-detector", f"--rollouts=[{self.out / 'rollouts'}]",
                 f"--policy.path={self.steering_ckpt}", f"--output_dir={self.out / 'detector'}",
                 f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
@@ -249,9 +274,13 @@ class Pipeline:
     def eval_dir(self, mode: str, task: str, seed: int) -> Path:
         return self.out / "eval" / mode / task / f"seed{seed}"
 
+    def eval_modes(self) -> list[str]:
+        """The modes evaluated: ``compose_adaptive`` needs a calibrated detector."""
+        return [m for m in self.cfg.modes if not (m == "compose_adaptive" and self.detector_problem)]
+
     def stage_eval(self) -> None:
         s = self.s
-        runs = [(m, t, k) for m in self.cfg.modes for t in s.in_domain + s.ood for k in s.eval_seeds]
+        runs = [(m, t, k) for m in self.eval_modes() for t in s.in_domain + s.ood for k in s.eval_seeds]
         for mode, task, seed in tqdm(runs, desc="lerobot-eval", unit="run"):
             out = self.eval_dir(mode, task, seed)
             if (out / "eval_info.json").is_file():
@@ -313,8 +342,10 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
         for mode in p.cfg.modes:
             means = [per_task[t][mode]["mean"] for t in tasks if per_task[t][mode]["mean"] is not None]
             averages[split][mode] = float(np.mean(means)) if means else None
+    not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
     return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": p.cfg.modes,
-            "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages}  # fmt: skip
+            "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
+            "not_evaluated": not_evaluated}  # fmt: skip
 
 
 def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
@@ -332,5 +363,7 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
         avg = r["averages"][split]
         lines.append(f"| **average** | {split} | "
                      + " | ".join("n/a" if avg[m] is None else f"**{avg[m]:.1f}**" for m in modes) + " |")  # fmt: skip
+    for mode, why in r.get("not_evaluated", {}).items():
+        lines += ["", f"`{mode}` was not evaluated ({why})."]
     lines += ["", f"Command: `rl2-pipeline --scale={cfg.scale} --output_dir={cfg.output_dir}`", ""]
     return "\n".join(lines)

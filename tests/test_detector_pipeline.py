@@ -114,6 +114,19 @@ def test_rollouts_with_one_outcome_only_get_a_clear_error(success):
         train_and_calibrate(_synthetic(10, success), _det_cfg(), DetectorGrid([1e-3], [1e-3], ["first"], [0]), epochs=2)
 
 
+def test_too_few_successes_to_calibrate_are_refused_before_training():
+    """2 successes of 32 split 60/40 leave < 4 in validation: no band can be calibrated, and training says so first."""
+    from lerobot_rl2.detector_training import check_trainable
+
+    few = _synthetic(2, True) + _synthetic(30, False)
+    with pytest.raises(RolloutError, match="needs >= 4"):
+        check_trainable(few)
+    with pytest.raises(RolloutError, match="needs >= 4"):
+        train_and_calibrate(few, _det_cfg(), DetectorGrid([1e-3], [1e-3], ["first"], [0]), epochs=2)
+    train, val = check_trainable(_synthetic(12, True) + _synthetic(30, False))  # 12 -> 5 in validation: enough
+    assert sum(r.success for r in val) >= 4 and len(train) + len(val) == 42
+
+
 def _det_cfg():
     from lerobot_rl2.configuration_rl2 import DetectorConfig
 

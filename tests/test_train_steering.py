@@ -148,3 +148,33 @@ def test_two_process_training_through_accelerate(latent_dataset, tiny_base_dirs,
     assert r.returncode == 0, r.stderr[-4000:]
     with safe_open(str(out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors"), framework="pt") as f:
         assert all(k.startswith(HEADS) for k in f.keys())  # noqa: SIM118
+
+
+def test_latents_without_images_train_and_the_checkpoint_keeps_the_base_cameras(tiny_base_dirs, tmp_path):
+    """--keep_images=false: the derived dataset has no camera columns (fast data loading), lerobot-train trains the
+    head from it, and the saved policy still declares the base's cameras and acts in the env from images."""
+    from eval_helpers import lerobot_eval
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.scripts.extract_latents import ExtractLatentsConfig, run
+
+    write_toy_dataset(tmp_path / "src", episodes=3, length=12)
+    lat = run(ExtractLatentsConfig(repo_id="local/toy", root=str(tmp_path / "src"), keep_images=False,
+                                   base_policy_path=str(tiny_base_dirs["smolvla"]), output_dir=str(tmp_path / "lat"),
+                                   batch_size=6))  # fmt: skip
+    ds = LeRobotDataset("local/toy_rl2_latents", root=lat)
+    assert not [k for k in ds.features if k.startswith("observation.images.")]
+    assert len(ds) == 36 and "observation.rl2.latent" in ds[0]
+    assert json.loads((lat / "meta" / "rl2_latents.json").read_text())["cameras_dropped"] == [
+        "observation.images.front", "observation.images.wrist"]  # fmt: skip
+
+    out = tmp_path / "run"
+    _train(["--policy.type=rl2", f"--policy.base_policy_path={tiny_base_dirs['smolvla']}", *HEAD,
+            "--dataset.repo_id=local/toy_rl2_latents", f"--dataset.root={lat}", "--steps=2", "--batch_size=4",
+            "--save_freq=2", "--num_workers=0", "--policy.push_to_hub=false", f"--output_dir={out}",
+            "--wandb.enable=false"])  # fmt: skip
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    features = json.loads((ckpt / "config.json").read_text())["input_features"]
+    assert {"observation.images.front", "observation.images.wrist", "observation.state"} <= set(features)
+    info = lerobot_eval(ckpt, tmp_path / "eval", "--env.image_size=32", episodes=1, episode_length=4)
+    assert info["overall"]["n_episodes"] == 1

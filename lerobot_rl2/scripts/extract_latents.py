@@ -67,6 +67,9 @@ class ExtractLatentsConfig:
     num_workers: int = 0
     seed: int = 0
     device: str | None = None
+    # false: leave the camera columns out of the derived dataset. Training the steering head from stored latents
+    # never reads images, and LeRobot decodes every camera of every queried row (~10x slower data loading)
+    keep_images: bool = True
     stop_after_batches: int | None = None  # testing aid: SIGKILL this process after N new batches
 
 
@@ -132,7 +135,7 @@ def compute_batches(cfg: ExtractLatentsConfig, dataset, extractor: LatentExtract
 
 def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, out: Path) -> Path:
     """Gather all batches (each frame exactly once) and write the derived dataset with recomputed stats."""
-    from lerobot.datasets.dataset_tools import add_features, recompute_stats
+    from lerobot.datasets.dataset_tools import modify_features, recompute_stats
     from lerobot.utils.constants import DONE, REWARD
 
     n = len(dataset)
@@ -180,7 +183,10 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
         **extra,
     }
     repo_id = cfg.output_repo_id or f"{cfg.repo_id}_rl2_latents"
-    new_ds = add_features(dataset, new_features, output_dir=out, repo_id=repo_id)
+    cameras = [k for k, ft in features.items() if ft.get("dtype") in ("image", "video")]
+    dropped = [] if cfg.keep_images else cameras
+    new_ds = modify_features(dataset, add_features=new_features, remove_features=dropped or None, output_dir=out,
+                             repo_id=repo_id)  # fmt: skip
     recompute_stats(new_ds)
     meta = {
         "source_repo_id": cfg.repo_id,
@@ -193,6 +199,7 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
         "discount": cfg.discount,
         "reward_source": source,
         "seed": cfg.seed,
+        "cameras_dropped": dropped,
     }
     (out / "meta" / META_FILE).write_text(json.dumps(meta, indent=2))
     return out
