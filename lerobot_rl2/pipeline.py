@@ -26,7 +26,7 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -106,8 +106,11 @@ class PipelineConfig:
     modes: list[str] = field(default_factory=lambda: list(MODES))
     rephrases_path: str = str(DEFAULT_REPHRASES)
     device: str = "cpu"
+    eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
 
     def __post_init__(self) -> None:
+        if self.eval_episodes is not None and self.eval_episodes < 1:
+            raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
         if self.scale not in SCALES:
             raise ValueError(f"--scale={self.scale!r}: choose one of {sorted(SCALES)}")
         bad = [s for s in self.stages if s not in STAGES]
@@ -116,7 +119,13 @@ class PipelineConfig:
 
     @property
     def sizes(self) -> Scale:
-        return SCALES[self.scale]
+        s = SCALES[self.scale]
+        return s if self.eval_episodes is None else replace(s, eval_episodes=self.eval_episodes)
+
+    def command(self) -> str:
+        """The rl2-pipeline command line of this run (for the report)."""
+        extra = "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
+        return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"
 
 
 class Pipeline:
@@ -174,7 +183,7 @@ class Pipeline:
         todo = [s for s in STAGES if s in self.cfg.stages]
         for stage in (bar := tqdm(todo, desc="rl2-pipeline", unit="stage")):
             bar.set_postfix_str(stage)
-            if self.done_file(stage).is_file() and stage != "report":
+            if self.done_file(stage).is_file() and stage != "report" and not self._eval_resized(stage):
                 logger.info("stage %s already done", stage)
                 continue
             t0 = time.time()
@@ -182,6 +191,12 @@ class Pipeline:
             self.done_file(stage).write_text(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1),
                                                          "scale": asdict(self.s), **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
+
+    def _eval_resized(self, stage: str) -> bool:
+        """A finished eval stage ran another number of episodes (``--eval_episodes``): run it again."""
+        if stage != "eval":
+            return False
+        return json.loads(self.done_file(stage).read_text())["scale"]["eval_episodes"] != self.s.eval_episodes
 
     # ------------------------------------------------------------------------------------ stages
     def stage_demos(self) -> None:
@@ -283,7 +298,8 @@ class Pipeline:
         runs = [(m, t, k) for m in self.eval_modes() for t in s.in_domain + s.ood for k in s.eval_seeds]
         for mode, task, seed in tqdm(runs, desc="lerobot-eval", unit="run"):
             out = self.eval_dir(mode, task, seed)
-            if (out / "eval_info.json").is_file():
+            info = out / "eval_info.json"
+            if info.is_file() and json.loads(info.read_text())["overall"]["n_episodes"] == s.eval_episodes:
                 continue
             if out.exists():  # an interrupted run: lerobot-eval refuses an existing output dir
                 import shutil
@@ -325,13 +341,15 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
 
     s = p.s
     per_task: dict[str, dict[str, dict[str, Any]]] = {}
+    evaluated = p.eval_modes()
     for task in s.in_domain + s.ood:
         for mode in p.cfg.modes:
             rates = []
             for seed in s.eval_seeds:
                 f = p.eval_dir(mode, task, seed) / "eval_info.json"
-                if f.is_file():
-                    rates.append(float(json.loads(f.read_text())["overall"]["pc_success"]))
+                overall = json.loads(f.read_text())["overall"] if f.is_file() else None
+                if mode in evaluated and overall and overall["n_episodes"] == s.eval_episodes:  # this run's size
+                    rates.append(float(overall["pc_success"]))
             per_task.setdefault(task, {})[mode] = {
                 "mean": float(np.mean(rates)) if rates else None, "std": float(np.std(rates)) if rates else None,
                 "seeds": rates,
@@ -365,5 +383,5 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
                      + " | ".join("n/a" if avg[m] is None else f"**{avg[m]:.1f}**" for m in modes) + " |")  # fmt: skip
     for mode, why in r.get("not_evaluated", {}).items():
         lines += ["", f"`{mode}` was not evaluated ({why})."]
-    lines += ["", f"Command: `rl2-pipeline --scale={cfg.scale} --output_dir={cfg.output_dir}`", ""]
+    lines += ["", f"Command: `{cfg.command()}`", ""]
     return "\n".join(lines)

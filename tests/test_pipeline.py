@@ -74,6 +74,28 @@ def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(smoke):
     assert redone == [missing / "eval_info.json"]
 
 
+def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reported(smoke, tmp_path):
+    """--eval_episodes re-runs the (finished) eval stage at the new size; a detector stage that could not calibrate
+    a band leaves compose_adaptive out of the table, with the reason, and evaluates the rest with the head alone."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos"))
+    done = json.loads((out / "detector.done.json").read_text())
+    (out / "detector.done.json").write_text(json.dumps({**done, "detector_problem": "too few successes (test)"}))
+    r = _pipeline(out, "--eval_episodes=2", "--modes=[vanilla,compose_adaptive]")
+    for f in (out / "eval" / "vanilla").rglob("eval_info.json"):
+        assert json.loads(f.read_text())["overall"]["n_episodes"] == 2
+    assert len(list((out / "eval" / "vanilla").rglob("eval_info.json"))) == 2
+    assert all(json.loads(f.read_text())["overall"]["n_episodes"] == 1  # left from the smoke run, not re-run
+               for f in (out / "eval" / "compose_adaptive").rglob("eval_info.json"))  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["episodes_per_seed"] == 2 and list(res["not_evaluated"]) == ["compose_adaptive"]
+    assert res["per_task"]["cube_in_toolbox"]["compose_adaptive"]["mean"] is None  # not the stale 1-episode runs
+    table = (out / "results.md").read_text()
+    assert "too few successes (test)" in table and "--eval_episodes=2" in table and table in r.stdout
+
+
 def test_scaling_law_and_its_plot_on_the_smoke_run(smoke):
     out, _ = smoke
     ckpt = out / "steering" / "checkpoints" / "last" / "pretrained_model"
