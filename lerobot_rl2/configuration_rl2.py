@@ -13,11 +13,12 @@ frozen base sees.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
+import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamConfig
+from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
 
 MODES = (
     "vanilla",  # 1 sample, original prompt
@@ -92,7 +93,7 @@ class SteeringConfig:
     flow_steps: int = 10
     inv_temperature: float = 0.1  # paper: 0.1 for pi0, 0.02 for pi0.5
     lr: float = 3e-4
-    grad_clip_norm: float = 1.0
+    grad_clip_norm: float = 1.0  # per network (critic, prior, actor, ...): see NetworkClippedAdamConfig
     # Clip sampled / scored actions to [-c, c] in the base's normalized space (QAM clips to 1 for
     # bound-normalized actions); None for mean/std-normalized bases.
     action_clip: float | None = None
@@ -326,11 +327,43 @@ class RL2Config(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
-    def get_optimizer_preset(self) -> AdamConfig:
-        return AdamConfig(lr=self.steering.lr, grad_clip_norm=self.steering.grad_clip_norm)
+    def get_optimizer_preset(self) -> NetworkClippedAdamConfig:
+        return NetworkClippedAdamConfig(lr=self.steering.lr, network_clip_norm=self.steering.grad_clip_norm)
 
     def get_scheduler_preset(self) -> None:
         return None
 
     def validate_features(self) -> None:
         """Features come from the dataset/env; the policy checks them against the base at load time."""
+
+
+def clip_each_group(optimizer: torch.optim.Optimizer, max_norm: float) -> None:
+    """Clip the gradient of every parameter group (one per network of the steering head) to ``max_norm``."""
+    for group in optimizer.param_groups:
+        torch.nn.utils.clip_grad_norm_(group["params"], max_norm)
+
+
+@OptimizerConfig.register_subclass("rl2_adam")
+@dataclass
+class NetworkClippedAdamConfig(AdamConfig):
+    """Adam with each network's gradient clipped on its own (``network_clip_norm``) just before the step.
+
+    QAM clips the global norm of critic + flow + adjoint gradients. In a short run the critic's gradients grow with
+    |Q| and dominate that norm, so a global clip shrinks the flow networks' steps with them (measured on the small
+    pipeline's latents, 1000 steps: BC prior sample MSE 0.60 with the global clip vs 0.20 with none). The losses
+    already move disjoint networks, so each gets its own clip. LeRobot's global clip stays off
+    (``grad_clip_norm=0``: the train loop then only logs the norm); the param groups come from
+    :func:`lerobot_rl2.steering.network_param_groups`.
+    """
+
+    grad_clip_norm: float = 0.0
+    network_clip_norm: float = 1.0
+
+    def build(self, params) -> torch.optim.Optimizer:
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        max_norm = kwargs.pop("network_clip_norm")
+        optimizer = torch.optim.Adam(params, **kwargs)
+        if max_norm > 0:
+            optimizer.register_step_pre_hook(lambda opt, args, kw: clip_each_group(opt, max_norm))
+        return optimizer

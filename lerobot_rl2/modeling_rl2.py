@@ -41,7 +41,7 @@ from .latent_extraction import (
 )
 from .openvla import OpenVLABase, OpenVLAExtractor
 from .rephrases import load_rephrases, prompts_for
-from .steering import SteeringBatch, make_steering_head
+from .steering import SteeringBatch, make_steering_head, network_param_groups
 from .telemetry import TelemetryWriter
 from .verifiers import make_verifier
 
@@ -327,10 +327,10 @@ class RL2Policy(PreTrainedPolicy):
         return self
 
     # --------------------------------------------------------------------------------- LeRobot API
-    def get_optim_params(self) -> list[nn.Parameter]:
-        """The steering head's online networks (targets are EMA copies, the base is frozen, the detector has
-        its own trainer)."""
-        return [p for p in self.steering.parameters() if p.requires_grad]
+    def get_optim_params(self) -> list[dict]:
+        """The steering head's online networks, one parameter group each (targets are EMA copies, the base is
+        frozen, the detector has its own trainer)."""
+        return network_param_groups(self.steering)
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: EMA target updates."""

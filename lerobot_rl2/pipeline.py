@@ -7,7 +7,9 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    ``lerobot-train`` (resumed from its last checkpoint when interrupted);
 3. ``latents``  — the base's action-expert latents and chunked-TD targets (``rl2-extract-latents``);
 4. ``steering`` — the steering head (``lerobot-train --policy.type=rl2``);
-5. ``detector`` — rollouts of the rl2 policy in ``rephrase`` mode (``rl2-collect-rollouts``), then the SAFE detector and
+5. ``detector`` — rollouts of the base alone (the rl2 policy in ``vanilla`` mode, ``rl2-collect-rollouts``): the
+   detector predicts *the base's* failure, and its band is calibrated on the base's successes (rollouts in
+   ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band); then the SAFE detector and
    its conformal bands (``rl2-train-detector``), giving the final rl2 checkpoint;
 6. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run);
 7. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
@@ -37,6 +39,7 @@ logger = logging.getLogger(__name__)
 STAGES = ("demos", "base", "latents", "steering", "detector", "eval", "report")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_REPHRASES = REPO_ROOT / "configs" / "rephrases_piperx.yaml"
+DEFAULT_INSTRUCTIONS = REPO_ROOT / "configs" / "instructions_piperx_train.yaml"  # the demos' language augmentation
 DEMOS_REPO = "local/rl2_pipeline_demos"
 
 
@@ -105,6 +108,7 @@ class PipelineConfig:
     stages: list[str] = field(default_factory=lambda: list(STAGES))
     modes: list[str] = field(default_factory=lambda: list(MODES))
     rephrases_path: str = str(DEFAULT_REPHRASES)
+    instructions_path: str | None = str(DEFAULT_INSTRUCTIONS)  # phrasings the demos are recorded with
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
 
@@ -203,7 +207,9 @@ class Pipeline:
         s = self.s
         self.sh("demos", "rl2-make-demos", f"--root={self.demos}", f"--repo_id={DEMOS_REPO}",
                 f"--tasks=[{','.join(s.in_domain)}]", f"--episodes_per_task={s.demos_per_task}",
-                f"--image_size={s.image_size}", "--use_videos=false")  # fmt: skip
+                f"--image_size={s.image_size}", "--use_videos=false",
+                *([f"--instructions_path={self.cfg.instructions_path}"] if self.cfg.instructions_path else []),
+                )  # fmt: skip
 
     def stage_base(self) -> None:
         from .tiny_bases import default_features, make_tiny_base
@@ -265,7 +271,7 @@ class Pipeline:
 
             tasks = list(load_task_file(s.detector_task_file))
             task_args = [f"--env.task_file={s.detector_task_file}"]
-        self.sh("detector", "rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=rephrase",
+        self.sh("detector", "rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
                 *self._sampling_args(), "--env.type=piperx", f"--env.task={tasks[0]}", *task_args,
                 f"--env.image_size={s.image_size}", f"--env.episode_length={s.episode_length}",
                 "--env.terminate_on_success=false", f"--tasks=[{','.join(tasks)}]",

@@ -34,6 +34,12 @@ def load_rephrases(path: str | Path) -> dict[str, list[str]]:
     return {_key(k): [k, *[x for x in v if x != k]] for k, v in data.items()}
 
 
+def phrasings(table: dict[str, list[str]], instruction: str) -> list[str]:
+    """``instruction`` followed by its phrasings in ``table`` (a :func:`load_rephrases` result), in file order;
+    just ``[instruction]`` when the table does not cover it."""
+    return [instruction, *table.get(_key(instruction), [instruction])[1:]]
+
+
 def _key(s: str) -> str:
     return " ".join(s.lower().split()).rstrip(".")
 

@@ -278,6 +278,16 @@ class SteeringHead(nn.Module):
                 tp.lerp_(p, tau)
 
 
+def network_param_groups(head: nn.Module) -> list[dict]:
+    """One optimizer parameter group per trainable network of a steering head (critic, prior, actor / policy;
+    loose parameters such as CQL's temperature form one more), for per-network gradient clipping."""
+    groups = [{"name": n, "params": [p for p in m.parameters() if p.requires_grad]} for n, m in head.named_children()]
+    loose = [p for p in head.parameters(recurse=False) if p.requires_grad]
+    if loose:
+        groups.append({"name": "other", "params": loose})
+    return [g for g in groups if g["params"]]
+
+
 # ---------------------------------------------------------------------------------- CQL (V-GPS style)
 class TanhGaussianActor(nn.Module):
     """π(a|e): a tanh-squashed diagonal Gaussian on [−scale, scale]^d (SAC / CQL actor)."""

@@ -207,7 +207,8 @@ def test_base_stays_out_of_registry_but_follows_device_and_mode(tiny_base_dirs):
     assert all(k.startswith(HEADS) for k in policy.state_dict())
     base_ids = {id(p) for p in policy.base.parameters()}
     assert not any(id(p) in base_ids for p in policy.parameters())
-    assert {id(p) for p in policy.get_optim_params()} <= {id(p) for p in policy.steering.parameters()}
+    optimized = {id(p) for g in policy.get_optim_params() for p in g["params"]}
+    assert optimized and optimized <= {id(p) for p in policy.steering.parameters()}
     policy.train()
     assert policy.training and not policy.base.training
     policy.to(torch.float64)

@@ -214,3 +214,23 @@ def test_make_demos_writes_a_resumable_dataset_that_lerobot_trains_on(tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "act" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_make_demos_cycles_instruction_phrasings_and_resumes_across_them(tmp_path):
+    """--instructions_path: episode k of a task gets phrasing k mod n (the instruction first); resuming counts the
+    episodes of every phrasing, so nothing is re-recorded."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.scripts.make_demos import MakeDemosConfig, run
+
+    table = tmp_path / "phrasings.yaml"
+    instr = TASKS["cube_in_toolbox"].instruction
+    table.write_text(f"{instr}:\n  - drop the red cube into the toolbox\n  - the red cube should go in the toolbox\n")
+    cfg = MakeDemosConfig(root=str(tmp_path / "d"), tasks=["cube_in_toolbox"], episodes_per_task=2, image_size=32,
+                          use_videos=False, instructions_path=str(table))  # fmt: skip
+    run(cfg)
+    cfg.episodes_per_task = 4
+    run(cfg)
+    ds = LeRobotDataset("local/piperx_demos", root=tmp_path / "d")
+    per_episode = [t[0] for t in ds.meta.episodes["tasks"]]
+    assert per_episode == [instr, "drop the red cube into the toolbox", "the red cube should go in the toolbox", instr]

@@ -150,3 +150,36 @@ def test_cql_is_conservative_and_stays_in_the_data_support():
     assert (a.abs() <= 0.7).float().mean() > 0.95, a.abs().max()
     with pytest.raises(NotImplementedError):
         head.velocity(obs, a[:1], 0.0)
+
+
+@pytest.mark.parametrize("algo", ["qam", "cql"])
+def test_each_network_gets_its_own_gradient_clip(algo):
+    """One param group per online network (no EMA targets), and the optimizer clips each group on its own: a
+    critic gradient far over the limit is cut to it while the flow / policy network's gradient is left as is (one
+    global clip would have scaled it down with the critic's)."""
+    from lerobot_rl2.configuration_rl2 import NetworkClippedAdamConfig
+    from lerobot_rl2.steering import make_steering_head, network_param_groups
+
+    torch.manual_seed(0)
+    head = make_steering_head(SteeringConfig(algo=algo, hidden_dim=16, num_layers=2, num_critics=2), obs_dim=4)
+    groups = network_param_groups(head)
+    names = [g["name"] for g in groups]
+    assert names == (["critic", "prior", "actor"] if algo == "qam" else ["critic", "policy", "other"])
+    n_trainable = sum(p.numel() for p in head.parameters() if p.requires_grad)
+    assert sum(p.numel() for g in groups for p in g["params"]) == n_trainable
+    b = SteeringBatch(torch.randn(32, 4), torch.randn(32, 28), torch.randn(32), torch.randn(32, 4), torch.ones(32))
+    head.compute_losses(b)[0].backward()
+    for p in head.critic.parameters():  # a critic with huge gradients
+        p.grad *= 1e4
+    norm = {g["name"]: torch.nn.utils.get_total_norm([p.grad for p in g["params"] if p.grad is not None])
+            for g in groups}  # fmt: skip
+    before = {g["name"]: [p.grad.clone() for p in g["params"] if p.grad is not None] for g in groups}
+    opt = NetworkClippedAdamConfig(lr=0.0, network_clip_norm=1.0).build(groups)
+    opt.step()
+    assert norm["critic"] > 100
+    for g in groups:
+        after = [p.grad for p in g["params"] if p.grad is not None]
+        scale = min(1.0, 1.0 / (float(norm[g["name"]]) + 1e-6))
+        for x, y in zip(before[g["name"]], after, strict=True):
+            torch.testing.assert_close(y, x * scale, rtol=1e-4, atol=1e-7)
+    assert NetworkClippedAdamConfig().grad_clip_norm == 0  # LeRobot's global clip off: it would couple them again

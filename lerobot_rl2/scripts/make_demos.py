@@ -32,6 +32,9 @@ class MakeDemosConfig:
     image_size: int = 64
     use_videos: bool = True
     seed: int = 0
+    # YAML/JSON {instruction: [phrasings]}: episode k of a task is recorded with phrasing k mod (1 + len), the
+    # instruction itself first (language augmentation for the base VLA); None: the instruction only
+    instructions_path: str | None = None
     waypoint_noise: float = 0.003
     action_noise: float = 0.005
     max_attempts_factor: int = 3  # give up on a task after this many attempts per wanted episode
@@ -51,14 +54,16 @@ def _features(image_size: int, use_videos: bool) -> dict:
 def run(cfg: MakeDemosConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_rl2.rephrases import load_rephrases, phrasings
     from lerobot_rl2.sim import CAMERAS
     from lerobot_rl2.sim.env import PiperXEnv
     from lerobot_rl2.sim.expert import ExpertConfig, ScriptedExpert, run_episode
 
+    alternatives = load_rephrases(cfg.instructions_path) if cfg.instructions_path else {}
     root = Path(cfg.root)
     if (root / "meta" / "info.json").is_file():
         ds = LeRobotDataset.resume(cfg.repo_id, root=root)
-        done: dict[str, int] = {}
+        done: dict[str, int] = {}  # episodes per task string
         for t in ds.meta.episodes["tasks"]:
             done[t[0]] = done.get(t[0], 0) + 1
     else:
@@ -72,7 +77,8 @@ def run(cfg: MakeDemosConfig):
     )
     for ti, task in enumerate(cfg.tasks):
         env = PiperXEnv(task, image_size=cfg.image_size)
-        have = done.get(env.task_description, 0)
+        options = phrasings(alternatives, env.task_description)
+        have = sum(done.get(t, 0) for t in set(options))
         bar = tqdm(total=cfg.episodes_per_task, initial=have, desc=task)
         attempt = 0
         while have < cfg.episodes_per_task:
@@ -92,7 +98,7 @@ def run(cfg: MakeDemosConfig):
             if not ok:
                 continue
             for f in frames:
-                ds.add_frame({**f, "task": env.task_description})
+                ds.add_frame({**f, "task": options[have % len(options)]})
             ds.save_episode()
             have += 1
             attempt = 0
