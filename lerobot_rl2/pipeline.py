@@ -11,8 +11,10 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    detector predicts *the base's* failure, and its band is calibrated on the base's successes (rollouts in
    ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band); then the SAFE detector and
    its conformal bands (``rl2-train-detector``), giving the final rl2 checkpoint;
-6. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run);
-7. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
+6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos (``rl2-train-verifier``) and installed
+   in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
+7. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run);
+8. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
    in-domain and OOD) and ``results.png``.
 
 Every external step is the command a user would type; each stage's commands and output go to
@@ -36,7 +38,8 @@ from tqdm import tqdm
 
 logger = logging.getLogger(__name__)
 
-STAGES = ("demos", "base", "latents", "steering", "detector", "eval", "report")
+STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "eval", "report")
+VERIFIERS = ("contrastive", "critic")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_REPHRASES = REPO_ROOT / "configs" / "rephrases_piperx.yaml"
 DEFAULT_INSTRUCTIONS = REPO_ROOT / "configs" / "instructions_piperx_train.yaml"  # the demos' language augmentation
@@ -57,6 +60,7 @@ class Scale:
     steering_batch: int
     head_hidden: int
     head_critics: int
+    verifier_steps: int  # rl2-train-verifier (the contrastive verifier)
     rollout_episodes: int  # per seed and task
     rollout_seeds: list[int]
     detector_epochs: int
@@ -72,12 +76,12 @@ class Scale:
 
 
 SCALES = {
-    "smoke": Scale(demos_per_task=2, image_size=32,
+    "smoke": Scale(demos_per_task=7, image_size=32,
                    base_steps=4, base_batch=4, base_lr=1e-3, chunk_size=10,
-                   steering_steps=4, steering_batch=8, head_hidden=32, head_critics=2,
+                   steering_steps=4, steering_batch=8, head_hidden=32, head_critics=2, verifier_steps=10,
                    rollout_episodes=12, rollout_seeds=[0], detector_epochs=5, detector_grid_seeds=[0],
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
-                   in_domain=["cube_in_toolbox"], ood=["cube_in_toolbox_ood_prompt"],
+                   in_domain=["cube_in_toolbox", "carrot_on_plate"], ood=["cube_in_toolbox_ood_prompt"],
                    detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml")),
     # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
     # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts
@@ -85,14 +89,14 @@ SCALES = {
     # batch 128; env ~6.5 ms/step with both cameras
     "small": Scale(demos_per_task=50, image_size=64,
                    base_steps=2000, base_batch=32, base_lr=1e-3, chunk_size=10,
-                   steering_steps=1000, steering_batch=128, head_hidden=256, head_critics=4,
+                   steering_steps=1000, steering_batch=128, head_hidden=256, head_critics=4, verifier_steps=600,
                    rollout_episodes=20, rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0],
                    eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"]),
     "paper": Scale(demos_per_task=200, image_size=224,
                    base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
-                   steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10,
+                   steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, verifier_steps=20000,
                    rollout_episodes=100, rollout_seeds=[0, 1, 2], detector_epochs=300, detector_grid_seeds=[0, 1, 2],
                    eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
@@ -109,6 +113,9 @@ class PipelineConfig:
     modes: list[str] = field(default_factory=lambda: list(MODES))
     rephrases_path: str = str(DEFAULT_REPHRASES)
     instructions_path: str | None = str(DEFAULT_INSTRUCTIONS)  # phrasings the demos are recorded with
+    # which verifier scores the candidates: contrastive (CoVer-style, trained on the demos: the paper's) or critic
+    # (the steering head's Q; trained on expert data only it cannot tell good actions from bad ones)
+    verifier: str = "contrastive"
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
 
@@ -117,6 +124,8 @@ class PipelineConfig:
             raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
         if self.scale not in SCALES:
             raise ValueError(f"--scale={self.scale!r}: choose one of {sorted(SCALES)}")
+        if self.verifier not in VERIFIERS:
+            raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
         bad = [s for s in self.stages if s not in STAGES]
         if bad:
             raise ValueError(f"unknown --stages {bad}; stages are {list(STAGES)}")
@@ -161,10 +170,16 @@ class Pipeline:
         return json.loads(done.read_text()).get("detector_problem") if done.is_file() else None
 
     @property
-    def final_ckpt(self) -> Path:
-        """The rl2 checkpoint every mode is evaluated with: the detector stage's, or the steering head's alone when
-        no detector could be trained (``compose_adaptive`` then is not evaluated, and the report says why)."""
+    def detector_ckpt(self) -> Path:
+        """The detector stage's rl2 checkpoint, or the steering head's alone when no detector could be trained
+        (``compose_adaptive`` then is not evaluated, and the report says why)."""
         return self.steering_ckpt if self.detector_problem else self.out / "detector" / "pretrained_model"
+
+    @property
+    def final_ckpt(self) -> Path:
+        """The rl2 checkpoint every mode is evaluated with: the detector stage's, with the contrastive verifier
+        installed (``--verifier=contrastive``)."""
+        return self.out / "verifier" / "pretrained_model" if self.cfg.verifier == "contrastive" else self.detector_ckpt
 
     def done_file(self, stage: str) -> Path:
         return self.out / f"{stage}.done.json"
@@ -295,6 +310,16 @@ class Pipeline:
     def eval_dir(self, mode: str, task: str, seed: int) -> Path:
         return self.out / "eval" / mode / task / f"seed{seed}"
 
+    def stage_verifier(self) -> dict[str, Any]:
+        if self.cfg.verifier != "contrastive":
+            return {"verifier": self.cfg.verifier}
+        self.sh("verifier", "rl2-train-verifier", f"--dataset_root={self.demos}", f"--dataset_repo_id={DEMOS_REPO}",
+                f"--policy.path={self.detector_ckpt}", f"--rephrases_path={self.cfg.rephrases_path}",
+                f"--steps={self.s.verifier_steps}", f"--output_dir={self.out / 'verifier'}",
+                f"--device={self.cfg.device}")  # fmt: skip
+        report = json.loads((self.out / "verifier" / "verifier_report.json").read_text())
+        return {"verifier": "contrastive", **{k: v for k, v in report.items() if k.startswith(("top1", "chance"))}}
+
     def eval_modes(self) -> list[str]:
         """The modes evaluated: ``compose_adaptive`` needs a calibrated detector."""
         return [m for m in self.cfg.modes if not (m == "compose_adaptive" and self.detector_problem)]
@@ -369,7 +394,7 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
     return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": p.cfg.modes,
             "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
-            "not_evaluated": not_evaluated}  # fmt: skip
+            "not_evaluated": not_evaluated, "verifier": p.cfg.verifier}  # fmt: skip
 
 
 def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
@@ -378,7 +403,8 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
 
     modes = r["modes"]
     lines = [f"# RL² on the PiperX sim — success rate (%), `--scale={r['scale']}`", "",
-             f"{r['episodes_per_seed']} episodes × seeds {r['seeds']} per cell (mean ± std over seeds).", "",
+             f"{r['episodes_per_seed']} episodes × seeds {r['seeds']} per cell (mean ± std over seeds); candidates "
+             f"ranked by the {r['verifier']} verifier.", "",
              "| task | split | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]  # fmt: skip
     for split in ("in_domain", "ood"):
         for task in r[split]:

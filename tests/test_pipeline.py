@@ -44,7 +44,11 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     final = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
     assert final.detector.has_bands and final.base_policy_path == str(out / "base" / "checkpoints" / "last" /
                                                                        "pretrained_model")  # fmt: skip
+    verifier = RL2Config.from_pretrained(out / "verifier" / "pretrained_model").verifier
+    assert verifier.type == "contrastive" and verifier.contrastive_trained
+    assert 0.0 <= json.loads((out / "verifier.done.json").read_text())["top1_all"] <= 1.0
     res = json.loads((out / "results.json").read_text())
+    assert res["verifier"] == "contrastive" and "ranked by the contrastive verifier" in (out / "results.md").read_text()
     assert res["modes"] == MODES and res["in_domain"] == s.in_domain and res["ood"] == s.ood
     for task in s.in_domain + s.ood:
         for mode in MODES:
@@ -61,7 +65,7 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
 def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(smoke):
     out, _ = smoke
     infos = sorted((out / "eval").rglob("eval_info.json"))
-    assert len(infos) == len(MODES) * 2
+    assert len(infos) == len(MODES) * len(SCALES["smoke"].in_domain + SCALES["smoke"].ood)
     before = {f: f.stat().st_mtime_ns for f in infos}
     missing = out / "eval" / "rephrase" / "cube_in_toolbox" / "seed0"
     (missing / "eval_info.json").unlink()
@@ -86,7 +90,7 @@ def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reporte
     r = _pipeline(out, "--eval_episodes=2", "--modes=[vanilla,compose_adaptive]")
     for f in (out / "eval" / "vanilla").rglob("eval_info.json"):
         assert json.loads(f.read_text())["overall"]["n_episodes"] == 2
-    assert len(list((out / "eval" / "vanilla").rglob("eval_info.json"))) == 2
+    assert len(list((out / "eval" / "vanilla").rglob("eval_info.json"))) == 3
     assert all(json.loads(f.read_text())["overall"]["n_episodes"] == 1  # left from the smoke run, not re-run
                for f in (out / "eval" / "compose_adaptive").rglob("eval_info.json"))  # fmt: skip
     res = json.loads((out / "results.json").read_text())
@@ -96,12 +100,22 @@ def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reporte
     assert "too few successes (test)" in table and "--eval_episodes=2" in table and table in r.stdout
 
 
-def test_scaling_law_and_its_plot_on_the_smoke_run(smoke):
+def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
+    import yaml
+
+    from lerobot_rl2.pipeline import DEFAULT_INSTRUCTIONS, DEFAULT_REPHRASES
+    from lerobot_rl2.rephrases import load_rephrases, phrasings
+
     out, _ = smoke
     ckpt = out / "steering" / "checkpoints" / "last" / "pretrained_model"
+    # the demos were recorded with several phrasings per task: give each of them its task's test-time rephrases
+    rephrases, trained = load_rephrases(DEFAULT_REPHRASES), load_rephrases(DEFAULT_INSTRUCTIONS)
+    table = {p: phrasings(rephrases, ps[0])[1:] for ps in trained.values() for p in ps}
+    (tmp_path / "rephrases.yaml").write_text(yaml.safe_dump(table))
     r = subprocess.run([str(BIN / "rl2-scaling-law"), f"--policy_path={ckpt}",
-                        "--repo_id=local/rl2_pipeline_demos", f"--root={out / 'demos'}", "--tuples=16", "--k=4",
-                        "--samples=[1,2,4]", f"--output_dir={out / 'scaling'}"],
+                        f"--rephrases_path={tmp_path / 'rephrases.yaml'}", "--repo_id=local/rl2_pipeline_demos",
+                        f"--root={out / 'demos'}", "--tuples=16", "--k=4", "--samples=[1,2,4]",
+                        f"--output_dir={out / 'scaling'}"],
                        capture_output=True, text=True, env=ENV, timeout=900)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "scaling" / "scaling_law.json").read_text())
