@@ -198,7 +198,17 @@ class Pipeline:
             raise RuntimeError(f"stage {stage!r} failed: `{shlex.join(argv)}` exited {r.returncode}; last lines of "
                                f"{log}:\n" + "\n".join(tail))  # fmt: skip
 
+    def _check_same_scale(self) -> None:
+        """A finished stage of another scale in this output dir would be silently re-used: refuse."""
+        for stage in STAGES:
+            done = self.done_file(stage)
+            other = json.loads(done.read_text()).get("scale_name") if done.is_file() else None
+            if other is not None and other != self.cfg.scale:
+                raise ValueError(f"{self.out} holds a --scale={other} run ({done.name}); this is --scale="
+                                 f"{self.cfg.scale}: give another --output_dir")  # fmt: skip
+
     def run(self) -> Path:
+        self._check_same_scale()
         todo = [s for s in STAGES if s in self.cfg.stages]
         for stage in (bar := tqdm(todo, desc="rl2-pipeline", unit="stage")):
             bar.set_postfix_str(stage)
@@ -208,7 +218,8 @@ class Pipeline:
             t0 = time.time()
             extra = getattr(self, f"stage_{stage}")() or {}
             self.done_file(stage).write_text(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1),
-                                                         "scale": asdict(self.s), **extra}, indent=2))  # fmt: skip
+                                                         "scale_name": self.cfg.scale, "scale": asdict(self.s),
+                                                         **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
 
     def _eval_resized(self, stage: str) -> bool:
