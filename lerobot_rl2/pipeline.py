@@ -138,6 +138,7 @@ class PipelineConfig:
     def command(self) -> str:
         """The rl2-pipeline command line of this run (for the report)."""
         extra = "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
+        extra += "" if self.verifier == "contrastive" else f" --verifier={self.verifier}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"
 
 
