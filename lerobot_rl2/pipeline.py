@@ -73,6 +73,10 @@ class Scale:
     in_domain: list[str]
     ood: list[str]
     detector_task_file: str | None = None  # rollout tasks for the detector (default: the in-domain tasks)
+    # episodes per rephrase of each detector task's instruction (the --rephrases_path table the deployment samples
+    # prompts from; the OOD prompts stay unseen), one seed: the detector learns that wording alone is no failure
+    # signal and the combined band (the OOD tasks') is calibrated on successes under varied prompts. 0: none
+    detector_rephrase_episodes: int = 0
 
 
 SCALES = {
@@ -82,7 +86,8 @@ SCALES = {
                    rollout_episodes=12, rollout_seeds=[0], detector_epochs=5, detector_grid_seeds=[0],
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"], ood=["cube_in_toolbox_ood_prompt"],
-                   detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml")),
+                   detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml"),
+                   detector_rephrase_episodes=1),
     # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
     # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts
     # from random weights). The latents are written without images, so the steering head trains at ~2 steps/s at
@@ -93,14 +98,14 @@ SCALES = {
                    rollout_episodes=20, rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0],
                    eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
-                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"]),
+                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=10),
     "paper": Scale(demos_per_task=200, image_size=224,
                    base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
                    steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, verifier_steps=20000,
                    rollout_episodes=100, rollout_seeds=[0, 1, 2], detector_epochs=300, detector_grid_seeds=[0, 1, 2],
                    eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
-                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"]),
+                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=25),
 }  # fmt: skip
 MODES = ["vanilla", "repeated", "rephrase", "compose_always", "compose_adaptive"]
 
@@ -292,32 +297,47 @@ class Pipeline:
     def stage_detector(self) -> dict[str, Any] | None:
         s = self.s
         tasks = s.in_domain
-        task_args = []
-        if s.detector_task_file:
+        task_file = s.detector_task_file
+        if task_file:
             from .sim.tasks import load_task_file
 
-            tasks = list(load_task_file(s.detector_task_file))
-            task_args = [f"--env.task_file={s.detector_task_file}"]
-        self.sh("detector", "rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
-                *self._sampling_args(), "--env.type=piperx", f"--env.task={tasks[0]}", *task_args,
-                f"--env.image_size={s.image_size}", f"--env.episode_length={s.episode_length}",
-                "--env.terminate_on_success=false", f"--tasks=[{','.join(tasks)}]",
-                f"--episodes_per_seed={s.rollout_episodes}", f"--seeds=[{','.join(map(str, s.rollout_seeds))}]",
-                f"--root={self.out / 'rollouts'}", f"--device={self.cfg.device}")  # fmt: skip
+            tasks = list(load_task_file(task_file))
+        roots = [self.out / "rollouts"]
+        self._collect_rollouts(tasks, task_file, s.rollout_episodes, s.rollout_seeds, roots[0])
+        if s.detector_rephrase_episodes:
+            from .rephrases import load_rephrases
+            from .sim.tasks import rephrased_tasks, save_task_file
+
+            variants = rephrased_tasks(tasks, load_rephrases(self.cfg.rephrases_path), task_file)
+            path = save_task_file(variants, self.out / "detector_rephrased_tasks.yaml")
+            roots.append(self.out / "rollouts_rephrased")
+            self._collect_rollouts(list(variants), str(path), s.detector_rephrase_episodes,
+                                   [max(s.rollout_seeds) + 1], roots[1])  # fmt: skip
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
 
         try:
-            check_trainable(load_rollouts(self.out / "rollouts")[0])
+            check_trainable([r for root in roots for r in load_rollouts(root)[0]])
         except RolloutError as e:  # a weak base: report compose_adaptive as not evaluated, say why, go on
             logger.warning("no failure detector: %s", e)
             with (self.out / "logs" / "detector.log").open("a") as f:
                 f.write(f"\nno failure detector: {e}\n")
             return {"detector_problem": str(e)}
-        self.sh("detector", "rl2-train-detector", f"--rollouts=[{self.out / 'rollouts'}]",
+        self.sh("detector", "rl2-train-detector", f"--rollouts=[{','.join(map(str, roots))}]",
                 f"--policy.path={self.steering_ckpt}", f"--output_dir={self.out / 'detector'}",
                 f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
                 f"--device={self.cfg.device}")  # fmt: skip
+
+    def _collect_rollouts(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
+                          root: Path) -> None:  # fmt: skip
+        """The base's own rollouts (``vanilla``) on ``tasks``, with latents, for the detector."""
+        s = self.s
+        self.sh("detector", "rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
+                *self._sampling_args(), "--env.type=piperx", f"--env.task={tasks[0]}",
+                *([f"--env.task_file={task_file}"] if task_file else []), f"--env.image_size={s.image_size}",
+                f"--env.episode_length={s.episode_length}", "--env.terminate_on_success=false",
+                f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
+                f"--seeds=[{','.join(map(str, seeds))}]", f"--root={root}", f"--device={self.cfg.device}")  # fmt: skip
 
     def eval_dir(self, mode: str, task: str, seed: int) -> Path:
         return self.out / "eval" / mode / task / f"seed{seed}"

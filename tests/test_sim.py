@@ -10,7 +10,7 @@ import pytest
 
 from lerobot_rl2.sim.env import PiperXEnv
 from lerobot_rl2.sim.scene import JOINT_LIMITS
-from lerobot_rl2.sim.tasks import TASKS, load_task_file
+from lerobot_rl2.sim.tasks import TASKS, load_task_file, rephrased_tasks, save_task_file
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +100,24 @@ def test_tasks_as_data_from_a_file(tmp_path):
                  "  container: toolbox\n  colour: red\n")  # fmt: skip
     with pytest.raises(ValueError, match="unknown task fields"):
         load_task_file(f)
+
+
+def test_rephrased_tasks_round_trip_through_a_task_file(tmp_path):
+    from lerobot_rl2.rephrases import RephraseError, load_rephrases
+
+    table = load_rephrases(Path(__file__).parents[1] / "configs" / "rephrases_piperx.yaml")
+    variants = rephrased_tasks(["cube_in_toolbox", "carrot_on_plate"], table)
+    cube = [v for k, v in variants.items() if k.startswith("cube_in_toolbox_rephrase")]
+    assert [v.instruction for v in cube] == table["put the red cube in the toolbox"][1:]  # every rephrase, not itself
+    assert all(v.object == TASKS["cube_in_toolbox"].object and v.container == "toolbox" for v in cube)
+    back = load_task_file(save_task_file(variants, tmp_path / "t.yaml"))
+    assert back == variants
+    e = PiperXEnv("carrot_on_plate_rephrase3", image_size=32, task_file=str(tmp_path / "t.yaml"))
+    e.reset(seed=0)
+    assert e.task_description == table["put the carrot on the plate"][3]
+    e.close()
+    with pytest.raises(RephraseError, match="no rephrases of task 'tape_in_toolbox'"):
+        rephrased_tasks(["tape_in_toolbox"], {k: v for k, v in table.items() if "tape" not in k})
 
 
 def test_lerobot_env_config_builds_vector_envs():

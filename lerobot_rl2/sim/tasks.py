@@ -107,3 +107,37 @@ def get_task(name: str, task_file: str | Path | None = None) -> TaskSpec:
     if name not in tasks:
         raise KeyError(f"unknown piperx task {name!r}; known: {sorted(tasks)} (or define it in --env.task_file)")
     return tasks[name]
+
+
+def save_task_file(tasks: dict[str, TaskSpec], path: str | Path) -> Path:
+    """Write tasks as a YAML file :func:`load_task_file` (and ``--env.task_file``) reads back."""
+    import yaml
+
+    data = {}
+    for name, t in tasks.items():
+        d = t.to_dict()
+        d.pop("name")
+        data[name] = d
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    return p
+
+
+def rephrased_tasks(names: list[str], rephrases: dict[str, list[str]], task_file: str | Path | None = None,
+                    ) -> dict[str, TaskSpec]:  # fmt: skip
+    """Each task once per rephrase of its instruction in ``rephrases`` (a :func:`~lerobot_rl2.rephrases.
+    load_rephrases` table), named ``<task>_rephrase<k>``: the same scene, told in the deployment's other words."""
+    from ..rephrases import RephraseError, phrasings
+
+    out = {}
+    for name in names:
+        task = get_task(name, task_file)
+        others = phrasings(rephrases, task.instruction)[1:]
+        if not others:
+            raise RephraseError(f"the rephrases table has no rephrases of task {name!r} ({task.instruction!r}): add "
+                                "them to --rephrases_path")  # fmt: skip
+        for k, instruction in enumerate(others, 1):
+            out[f"{name}_rephrase{k}"] = replace(task, name=f"{name}_rephrase{k}", instruction=instruction,
+                                                 split="custom")  # fmt: skip
+    return out
