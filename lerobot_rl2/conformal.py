@@ -113,16 +113,24 @@ class DetectionMetrics:
     mean_detection_time: float  # first flag / length, averaged over detected failures (1.0 when none)
 
 
-def evaluate_band(band: ConformalBand, curves: list[np.ndarray], failed: list[bool]) -> DetectionMetrics:
-    """TPR (failed rollouts flagged anywhere), TNR (successful ones never flagged), their mean, timeliness."""
-    return metrics_from_flags(band.alpha, [band.first_flag(c) for c in curves], [len(c) for c in curves], failed)
+def evaluate_band(band: ConformalBand, curves: list[np.ndarray], failed: list[bool], detect_by: float = 1.0,
+                  ) -> DetectionMetrics:  # fmt: skip
+    """TPR (failed rollouts flagged in time), TNR (successful ones never flagged), their mean, timeliness."""
+    return metrics_from_flags(band.alpha, [band.first_flag(c) for c in curves], [len(c) for c in curves], failed,
+                              detect_by)  # fmt: skip
 
 
 def metrics_from_flags(
-    alpha: float, flags: list[int | None], lengths: list[int], failed: list[bool]
+    alpha: float, flags: list[int | None], lengths: list[int], failed: list[bool], detect_by: float = 1.0
 ) -> DetectionMetrics:
     """:func:`evaluate_band` from each rollout's first flagged step (None: never flagged), e.g. when every rollout
-    is checked against its own task's band."""
+    is checked against its own task's band. A failure counts as detected when flagged within the first
+    ``detect_by`` of its steps (1.0: anywhere, SAFE's / the paper's rule; less: only in time for steering to act);
+    a success flagged anywhere is a false alarm either way."""
+    if not 0.0 < detect_by <= 1.0:
+        raise ValueError(f"detect_by must be in (0, 1], got {detect_by}")
+    flags = [f if f is None or ok or f < detect_by * n else None
+             for f, n, ok in zip(flags, lengths, (not x for x in failed), strict=True)]  # fmt: skip
     fail_idx = [i for i, f in enumerate(failed) if f]
     succ_idx = [i for i, f in enumerate(failed) if not f]
     if not fail_idx or not succ_idx:

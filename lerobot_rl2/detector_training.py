@@ -6,7 +6,8 @@
    validation ROC-AUC (rollout level, max score over the episode) averaged over seeds wins;
 3. bands (:func:`lerobot_rl2.conformal.calibrate_band`) are calibrated on the *successful* validation
    rollouts, per task and combined, for every α; balanced accuracy, TPR / TNR and the mean detection time are
-   measured on all validation rollouts; :func:`lerobot_rl2.conformal.select_alphas` keeps the top-k α.
+   measured on all validation rollouts; :func:`lerobot_rl2.conformal.select_alphas` keeps the top-k α. With
+   ``detect_by`` < 1 a failure counts as detected only when flagged early enough for steering to act.
 """
 
 from __future__ import annotations
@@ -191,24 +192,27 @@ def calibrate_all(val: list[Rollout], curves: list[np.ndarray], alphas: list[flo
     return bands
 
 
-def evaluate_alphas(bands: dict, val: list[Rollout], curves: list[np.ndarray], alphas: list[float]) -> dict:
-    """Detection metrics per α with per-task bands (combined where a task has none) and with the combined band."""
+def evaluate_alphas(bands: dict, val: list[Rollout], curves: list[np.ndarray], alphas: list[float],
+                    detect_by: float = 1.0) -> dict:  # fmt: skip
+    """Detection metrics per α with per-task bands (combined where a task has none) and with the combined band
+    (``detect_by``: see :func:`~lerobot_rl2.conformal.metrics_from_flags`)."""
     failed = [not r.success for r in val]
     out: dict[str, list[DetectionMetrics]] = {"per_task": [], "combined": []}
     for a in alphas:
-        out["combined"].append(evaluate_band(bands[COMBINED_BAND][a], curves, failed))
+        out["combined"].append(evaluate_band(bands[COMBINED_BAND][a], curves, failed, detect_by))
         upper = [bands.get(r.task, bands[COMBINED_BAND])[a] for r in val]
         flags = [u.first_flag(c) for u, c in zip(upper, curves, strict=True)]
-        out["per_task"].append(metrics_from_flags(a, flags, [len(c) for c in curves], failed))
+        out["per_task"].append(metrics_from_flags(a, flags, [len(c) for c in curves], failed, detect_by))
     return out
 
 
 def train_and_calibrate(
     rollouts: list[Rollout], cfg: DetectorConfig, grid: DetectorGrid | None = None, epochs: int = 300,
     alphas: list[float] | tuple[float, ...] = DEFAULT_ALPHAS, top_k: int = 3, steering_beats_base: bool = True,
-    train_fraction: float = 0.6, band_mode: str = "per_task", split_seed: int = 0,
+    train_fraction: float = 0.6, band_mode: str = "per_task", split_seed: int = 0, detect_by: float = 1.0,
 ) -> DetectorTrainingResult:  # fmt: skip
-    """Grid search by validation ROC-AUC, then bands and α selection (see the module docstring)."""
+    """Grid search by validation ROC-AUC, then bands and α selection (see the module docstring); ``detect_by``:
+    the fraction of an episode within which a failure must be flagged to count as detected."""
     grid = grid or DetectorGrid()
     train, val = check_trainable(rollouts, train_fraction, split_seed)
     alphas = [float(a) for a in alphas]
@@ -228,7 +232,7 @@ def train_and_calibrate(
     row, model, va, auc = best
     curves = score_curves(model, va)
     bands = calibrate_all(val, curves, alphas)
-    metrics = evaluate_alphas(bands, val, curves, alphas)
+    metrics = evaluate_alphas(bands, val, curves, alphas, detect_by)
     top = select_alphas(metrics[band_mode], k=top_k, steering_beats_base=steering_beats_base)
     return DetectorTrainingResult(
         model=model, lr=row["lr"], lambda_reg=row["lambda_reg"], step_agg=row["step_agg"], grid=rows, bands=bands,

@@ -77,6 +77,9 @@ class Scale:
     # prompts from; the OOD prompts stay unseen), one seed: the detector learns that wording alone is no failure
     # signal and the combined band (the OOD tasks') is calibrated on successes under varied prompts. 0: none
     detector_rephrase_episodes: int = 0
+    # α is chosen by balanced accuracy counting a failure as detected only when flagged in the first half of the
+    # episode (rl2-train-detector --detect_by): flagged anywhere, the surest, latest band wins, too late to steer
+    detector_detect_by: float = 0.5
 
 
 SCALES = {
@@ -326,7 +329,7 @@ class Pipeline:
         self.sh("detector", "rl2-train-detector", f"--rollouts=[{','.join(map(str, roots))}]",
                 f"--policy.path={self.steering_ckpt}", f"--output_dir={self.out / 'detector'}",
                 f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
-                f"--device={self.cfg.device}")  # fmt: skip
+                f"--detect_by={s.detector_detect_by}", f"--device={self.cfg.device}")  # fmt: skip
 
     def _collect_rollouts(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
                           root: Path) -> None:  # fmt: skip

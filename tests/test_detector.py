@@ -133,6 +133,20 @@ def test_evaluate_band_metrics_and_errors():
         calibrate_band([np.zeros(5)] * 2, 0.1)
 
 
+def test_detect_by_counts_only_failures_flagged_in_time():
+    band = ConformalBand(alpha=0.1, upper=np.full(10, 0.5), mean=np.zeros(10), modulation=np.ones(10))
+    late_fail, early_fail = np.r_[np.zeros(7), np.ones(3)], np.r_[np.zeros(2), np.ones(8)]
+    late_false_alarm, clean = np.r_[np.zeros(8), np.ones(2)], np.zeros(10)
+    curves, failed = [late_fail, early_fail, late_false_alarm, clean], [True, True, False, False]
+    anywhere = evaluate_band(band, curves, failed)
+    in_time = evaluate_band(band, curves, failed, detect_by=0.5)
+    assert (anywhere.tpr, anywhere.tnr) == (1.0, 0.5)
+    assert (in_time.tpr, in_time.tnr) == (0.5, 0.5)  # the late detection no longer counts; the false alarm still does
+    assert in_time.mean_detection_time == pytest.approx(0.2) and anywhere.mean_detection_time == pytest.approx(0.45)
+    with pytest.raises(ValueError, match="detect_by"):
+        evaluate_band(band, curves, failed, detect_by=0.0)
+
+
 def test_band_stretched_to_env_steps():
     rng = np.random.default_rng(1)
     band = calibrate_band(_success_curves(rng, 20, t=10), 0.1)

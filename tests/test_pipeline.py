@@ -41,8 +41,9 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert (out / "demos" / "meta" / "info.json").is_file()
     assert (out / "base" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     assert (out / "latents" / "meta" / "rl2_latents.json").is_file()
-    rephrased = json.loads((out / "detector" / "detector_report.json").read_text())["rollouts"]
-    assert rephrased == [str(out / "rollouts"), str(out / "rollouts_rephrased")]  # the detector saw both
+    det = json.loads((out / "detector" / "detector_report.json").read_text())
+    assert det["rollouts"] == [str(out / "rollouts"), str(out / "rollouts_rephrased")]  # the detector saw both
+    assert det["detect_by"] == s.detector_detect_by
     final = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
     assert final.detector.has_bands and final.base_policy_path == str(out / "base" / "checkpoints" / "last" /
                                                                        "pretrained_model")  # fmt: skip

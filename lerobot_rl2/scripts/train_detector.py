@@ -35,11 +35,16 @@ class TrainDetectorConfig:
     steering_beats_base: bool = True
     train_fraction: float = 0.6
     band: str = "per_task"  # which bands α is selected on: per_task | combined
+    # a failed validation rollout counts as detected when flagged within this fraction of its steps (1.0: anywhere,
+    # the paper's rule, which favours late, sure detections; steering needs to start early enough to act)
+    detect_by: float = 1.0
     device: str = "cpu"
 
     def __post_init__(self) -> None:
         from lerobot_rl2.scripts.common import policy_path_from_cli
 
+        if not 0.0 < self.detect_by <= 1.0:
+            raise ValueError(f"--detect_by={self.detect_by}: give a fraction of the episode in (0, 1]")
         if not self.rollouts:
             raise ValueError("give the rollouts to train on: --rollouts='[data/rl2_rollouts]' (rl2-collect-rollouts)")
         self._policy_path, self._policy_overrides = policy_path_from_cli()
@@ -90,6 +95,7 @@ def run(cfg: TrainDetectorConfig) -> dict:
     result = train_and_calibrate(
         rollouts, cfg.detector, cfg.grid, epochs=cfg.epochs, alphas=cfg.alphas, top_k=cfg.top_k,
         steering_beats_base=cfg.steering_beats_base, train_fraction=cfg.train_fraction, band_mode=cfg.band,
+        detect_by=cfg.detect_by,
     )  # fmt: skip
     policy = load_rl2_policy(pcfg)
     pcfg.detector.lr, pcfg.detector.lambda_reg, pcfg.detector.band = result.lr, result.lambda_reg, cfg.band
@@ -101,7 +107,8 @@ def run(cfg: TrainDetectorConfig) -> dict:
     policy.save_pretrained(ckpt)
     for proc in make_rl2_pre_post_processors(policy.config):
         proc.save_pretrained(ckpt)
-    report = result.report() | {"checkpoint": str(ckpt), "rollouts": cfg.rollouts, "n_rollouts": len(rollouts)}
+    report = result.report() | {"checkpoint": str(ckpt), "rollouts": cfg.rollouts, "n_rollouts": len(rollouts),
+                                "detect_by": cfg.detect_by}  # fmt: skip
     report["plots"] = [str(p) for p in plot_detector(result, out / "plots", meta["n_action_steps"])]
     (out / "detector_report.json").write_text(json.dumps(report, indent=2))
     _print_summary(result, ckpt)
