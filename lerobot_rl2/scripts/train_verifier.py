@@ -74,6 +74,7 @@ def run(cfg: TrainVerifierConfig) -> dict:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_rl2 import make_rl2_pre_post_processors
@@ -90,6 +91,7 @@ def run(cfg: TrainVerifierConfig) -> dict:
     train, val = _split(ex, cfg.val_fraction)
     if len(set(ex.instructions)) < 2:
         raise ValueError("the verifier learns which actions fit which instruction: give demos of at least two tasks")
+    torch.manual_seed(cfg.seed)  # the initialisation too: a re-run trains the same verifier
     model = ContrastiveVerifierModel(vc, ex.chunks.shape[-1])
     rephrases = load_rephrases(cfg.rephrases_path) if cfg.rephrases_path else None
     losses = train_verifier(model, train, cfg.steps, cfg.batch_size, cfg.lr, rephrases, cfg.seed)
