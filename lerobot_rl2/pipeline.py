@@ -224,12 +224,39 @@ class Pipeline:
             if self.done_file(stage).is_file() and stage != "report" and not self._eval_resized(stage):
                 logger.info("stage %s already done", stage)
                 continue
+            self._invalidate_after(stage)
             t0 = time.time()
             extra = getattr(self, f"stage_{stage}")() or {}
             self.done_file(stage).write_text(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1),
                                                          "scale_name": self.cfg.scale, "scale": asdict(self.s),
                                                          **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
+
+    def _invalidate_after(self, stage: str) -> None:
+        """A stage that runs makes the later stages' outputs stale: they are no longer marked done (their work
+        inside resumes; eval runs of another checkpoint are redone, see :meth:`finished_run`)."""
+        for later in STAGES[STAGES.index(stage) + 1 :]:
+            if later != "report" and self.done_file(later).is_file():
+                logger.info("stage %s runs again: stage %s will too", stage, later)
+                self.done_file(later).unlink()
+
+    def ckpt_fingerprint(self) -> str:
+        """Identity of the checkpoint the modes are evaluated with (its weights and config)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for name in ("config.json", "model.safetensors"):
+            h.update((self.final_ckpt / name).read_bytes())
+        return h.hexdigest()[:16]
+
+    def finished_run(self, mode: str, task: str, seed: int, fingerprint: str) -> dict[str, Any] | None:
+        """The ``overall`` block of a finished eval run of this size and checkpoint, else None."""
+        out = self.eval_dir(mode, task, seed)
+        info, ckpt = out / "eval_info.json", out / "rl2_checkpoint.json"
+        if not (info.is_file() and ckpt.is_file()) or json.loads(ckpt.read_text())["fingerprint"] != fingerprint:
+            return None
+        overall = json.loads(info.read_text())["overall"]
+        return overall if overall["n_episodes"] == self.s.eval_episodes else None
 
     def _eval_resized(self, stage: str) -> bool:
         """A finished eval stage ran another number of episodes (``--eval_episodes``): run it again."""
@@ -362,12 +389,12 @@ class Pipeline:
     def stage_eval(self) -> None:
         s = self.s
         runs = [(m, t, k) for m in self.eval_modes() for t in s.in_domain + s.ood for k in s.eval_seeds]
+        fingerprint = self.ckpt_fingerprint()
         for mode, task, seed in tqdm(runs, desc="lerobot-eval", unit="run"):
             out = self.eval_dir(mode, task, seed)
-            info = out / "eval_info.json"
-            if info.is_file() and json.loads(info.read_text())["overall"]["n_episodes"] == s.eval_episodes:
+            if self.finished_run(mode, task, seed, fingerprint):
                 continue
-            if out.exists():  # an interrupted run: lerobot-eval refuses an existing output dir
+            if out.exists():  # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 import shutil
 
                 shutil.rmtree(out)
@@ -379,6 +406,8 @@ class Pipeline:
             with (self.out / "logs" / "eval.log").open("a") as f:
                 f.write(f"\n$ {shlex.join(argv)}\n")
             run_lerobot_eval(argv)
+            (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(self.final_ckpt),
+                                                                 "fingerprint": fingerprint}))  # fmt: skip
 
     def stage_report(self) -> None:
         from .plotting import plot_results
@@ -408,13 +437,13 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     s = p.s
     per_task: dict[str, dict[str, dict[str, Any]]] = {}
     evaluated = p.eval_modes()
+    fingerprint = p.ckpt_fingerprint()
     for task in s.in_domain + s.ood:
         for mode in p.cfg.modes:
             rates = []
             for seed in s.eval_seeds:
-                f = p.eval_dir(mode, task, seed) / "eval_info.json"
-                overall = json.loads(f.read_text())["overall"] if f.is_file() else None
-                if mode in evaluated and overall and overall["n_episodes"] == s.eval_episodes:  # this run's size
+                overall = p.finished_run(mode, task, seed, fingerprint)  # this size, this checkpoint
+                if mode in evaluated and overall:
                     rates.append(float(overall["pc_success"]))
             per_task.setdefault(task, {})[mode] = {
                 "mean": float(np.mean(rates)) if rates else None, "std": float(np.std(rates)) if rates else None,

@@ -81,6 +81,26 @@ def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(smoke):
     assert redone == [missing / "eval_info.json"]
 
 
+def test_a_stage_run_again_makes_later_stages_and_other_checkpoints_eval_runs_stale(smoke, tmp_path):
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos"))
+    (out / "verifier.done.json").unlink()
+    _pipeline(out, "--stages=[verifier]")
+    assert (out / "verifier.done.json").is_file() and not (out / "eval.done.json").exists()
+    other = out / "eval" / "vanilla" / "cube_in_toolbox" / "seed0"  # as if run with another checkpoint
+    ckpt = json.loads((other / "rl2_checkpoint.json").read_text())
+    (other / "rl2_checkpoint.json").write_text(json.dumps({**ckpt, "fingerprint": "another"}))
+    infos = sorted((out / "eval").rglob("eval_info.json"))
+    before = {f: f.stat().st_mtime_ns for f in infos}
+    _pipeline(out)
+    redone = [f for f in infos if f.stat().st_mtime_ns != before[f]]
+    # the verifier re-trains to the same weights (seeded), so only the other checkpoint's run is redone
+    assert redone == [other / "eval_info.json"]
+    assert json.loads((other / "rl2_checkpoint.json").read_text())["fingerprint"] == ckpt["fingerprint"]
+
+
 def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reported(smoke, tmp_path):
     """--eval_episodes re-runs the (finished) eval stage at the new size; a detector stage that could not calibrate
     a band leaves compose_adaptive out of the table, with the reason, and evaluates the rest with the head alone."""
