@@ -241,12 +241,14 @@ class Pipeline:
                 self.done_file(later).unlink()
 
     def ckpt_fingerprint(self) -> str:
-        """Identity of the checkpoint the modes are evaluated with (its weights and config)."""
+        """Identity of the checkpoint the modes are evaluated with: its weights and config (less where it was
+        loaded from, which LeRobot writes into the config)."""
         import hashlib
 
-        h = hashlib.sha256()
-        for name in ("config.json", "model.safetensors"):
-            h.update((self.final_ckpt / name).read_bytes())
+        config = json.loads((self.final_ckpt / "config.json").read_text())
+        config.pop("pretrained_path", None)
+        h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
+        h.update((self.final_ckpt / "model.safetensors").read_bytes())
         return h.hexdigest()[:16]
 
     def finished_run(self, mode: str, task: str, seed: int, fingerprint: str) -> dict[str, Any] | None:
