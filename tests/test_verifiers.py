@@ -74,14 +74,11 @@ def test_retraining_the_contrastive_verifier_gives_the_same_weights(trained_cont
     from safetensors.torch import load_file
 
     reph = Path(__file__).resolve().parents[1] / "configs" / "rephrases_piperx.yaml"
-    run_script("train_verifier", f"--dataset_root={trained_contrastive.parent / 'demos'}",
-               f"--policy.path={tiny_base_dirs['pi0']}", "--policy.steering.hidden_dim=16",
-               "--policy.steering.num_critics=2", f"--rephrases_path={reph}", "--steps=20",
-               "--verifier.contrastive_image_size=32", f"--output_dir={tmp_path / 'again'}")  # fmt: skip
-    run_script("train_verifier", f"--dataset_root={trained_contrastive.parent / 'demos'}",
-               f"--policy.path={tiny_base_dirs['pi0']}", "--policy.steering.hidden_dim=16",
-               "--policy.steering.num_critics=2", f"--rephrases_path={reph}", "--steps=20",
-               "--verifier.contrastive_image_size=32", f"--output_dir={tmp_path / 'twice'}")  # fmt: skip
+    for d in ("again", "twice"):
+        run_script("train_verifier", f"--dataset_root={trained_contrastive.parent / 'demos'}",
+                   f"--policy.path={tiny_base_dirs['pi0']}", "--policy.steering.hidden_dim=16",
+                   "--policy.steering.num_critics=2", f"--rephrases_path={reph}", "--steps=20",
+                   "--verifier.contrastive_image_size=32", f"--output_dir={tmp_path / d}")  # fmt: skip
     a, b = (load_file(tmp_path / d / "pretrained_model" / "model.safetensors") for d in ("again", "twice"))
     keys = [k for k in a if k.startswith("contrastive.")]
     assert keys and all(torch.equal(a[k], b[k]) for k in keys)
