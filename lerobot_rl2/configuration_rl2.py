@@ -34,6 +34,7 @@ STEERING_ALGOS = ("qam", "bc", "cql")
 DETECTOR_TYPES = ("lstm", "mlp")
 VERIFIER_TYPES = ("critic", "oracle", "random", "contrastive", "remote")
 SELECTION_RULES = ("hierarchical", "argmax")
+ADAPTIVE_FALLBACKS = ("rephrase", "vanilla")
 
 
 class RL2ConfigError(Exception):
@@ -200,6 +201,11 @@ class SamplingConfig:
     compose_weight_mean: float = 0.5
     compose_weight_std: float = 0.25
     selection: str = "hierarchical"  # best prompt by mean score, then best sample; or flat argmax
+    # compose_adaptive, observations the detector does not flag: "vanilla" (the base's own single sample of the
+    # current instruction, the paper's "falls back to the base VLA action distribution"; no candidates, no verifier)
+    # or "rephrase" (plain candidates under the prompt rephrases, the verifier picks: Algorithm 1's else-branch read
+    # with the selection step applied to both branches)
+    adaptive_fallback: str = "vanilla"
     gripper_dim: int | None = None  # action index of the gripper for the majority vote (None: no vote)
     gripper_threshold: float = 0.0  # gripper values above it count as "closed"
     rbf_scale: float = 20.0  # mode=rbf: strength of the repulsive diversity guidance (VLS)
@@ -211,6 +217,7 @@ class SamplingConfig:
 
     def __post_init__(self) -> None:
         _choice("sampling.selection", self.selection, SELECTION_RULES)
+        _choice("sampling.adaptive_fallback", self.adaptive_fallback, ADAPTIVE_FALLBACKS)
         if self.num_prompts < 1 or self.samples_per_prompt < 1:
             raise RL2ConfigError("--policy.sampling.num_prompts and samples_per_prompt must be >= 1.")
         if self.gaussian_initial < 2 or self.gaussian_samples < 1:

@@ -115,8 +115,8 @@ class GaussianSteeringPlanner:
             draws = gaussian_perturbation(mix.flatten(0, 1), sc.gaussian_samples, self.base.low, self.base.high,
                                           self.gripper_dim, self.gripper_threshold)  # fmt: skip
             return draws.reshape(b, p, sc.gaussian_samples, -1), torch.full((b, p, sc.gaussian_samples), n_vla / k)
-        if self.mode == "vanilla":
-            a = self.base.sample(sub, prompts, 1, temperature=0.0)
+        if self.mode == "vanilla" or self._fallback:  # the base alone: greedy on the current instruction
+            a = self.base.sample(sub, [ps[:1] for ps in prompts], 1, temperature=0.0)
             return a, torch.ones(a.shape[:3])
         if self.mode == "rl":
             a = self._head(latents, s)
@@ -129,6 +129,11 @@ class GaussianSteeringPlanner:
             return a, w
         a = self.base.sample(sub, prompts, s, temp)  # repeated / rephrase / the plain branch of compose_adaptive
         return a, torch.ones(a.shape[:3])
+
+    @property
+    def _fallback(self) -> bool:
+        """compose_adaptive's unflagged observations act as the base alone (``adaptive_fallback=vanilla``)."""
+        return self.mode == "compose_adaptive" and self.cfg.sampling.adaptive_fallback == "vanilla"
 
     @torch.no_grad()
     def plan(
@@ -155,7 +160,7 @@ class GaussianSteeringPlanner:
             det_scores, band_vals = [float(v) for v in score], [float(v) for v in band]
         branch = [self.mode] * b
         if self.mode == "compose_adaptive":
-            branch = ["compose" if f else "rephrase" for f in flagged.tolist()]
+            branch = ["compose" if f else self.cfg.sampling.adaptive_fallback for f in flagged.tolist()]
 
         gt = batch.get("action") if isinstance(batch.get("action"), Tensor) and batch["action"].dim() == 3 else None
         chosen = torch.zeros(b, 1, self.base.action_dim)
@@ -169,11 +174,14 @@ class GaussianSteeringPlanner:
             sub, sub_prompts = _rows(batch, idx, b), [prompts[i] for i in idx]
             actions, w = self._candidates(sub, sub_prompts, latents[idx], s, compose)
             actions = actions.unsqueeze(3)  # (b, p, n, chunk=1, A)
-            scores = self.verifier.score(VerifierInput(
-                observation=sub, prompts=sub_prompts, actions=actions, actions_norm=self.base.normalize(actions),
-                latents=latents[idx], history=None if history is None else history[idx],
-                ground_truth=None if gt is None else gt[idx],
-            ))  # fmt: skip
+            if not compose and self._fallback:  # one candidate, nothing to verify
+                scores = torch.zeros(actions.shape[:3])
+            else:
+                scores = self.verifier.score(VerifierInput(
+                    observation=sub, prompts=sub_prompts, actions=actions, actions_norm=self.base.normalize(actions),
+                    latents=latents[idx], history=None if history is None else history[idx],
+                    ground_truth=None if gt is None else gt[idx],
+                ))  # fmt: skip
             ch, pi, si = choose(scores, actions, self.cfg.sampling.selection, self.gripper_dim, self.gripper_threshold)
             for j, i in enumerate(idx):
                 chosen[i], p_idx[i], s_idx[i], weights[i] = ch[j], int(pi[j]), int(si[j]), w[j].flatten()

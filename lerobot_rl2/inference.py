@@ -13,14 +13,16 @@ One replanning step (:meth:`RL2Planner.plan`), for B observations:
    prompt 0;
 3. candidates: plain (``vanilla``, ``repeated``, ``rephrase``), repulsive (``rbf``), composed with w = 0
    (``rl``), half/half (``concat``), composed (``compose_always``), or — ``compose_adaptive`` — composed only
-   for the observations whose detector score reaches the conformal band at this step;
+   for the observations whose detector score reaches the conformal band at this step; the others get
+   ``rephrase``'s candidates, or with ``--policy.sampling.adaptive_fallback=vanilla`` the probe of the
+   current instruction itself (the base acting alone: no candidates, no verifier);
 4. the verifier scores all candidates; selection picks the best prompt by mean score then its best sample
    (``hierarchical``, CoVer-style) or the flat argmax; the gripper is set by majority vote inside the chosen
    prompt group; the winning prompt becomes the instruction of the next step.
 
 All noise comes from torch's global RNG in a fixed order, so modes that do the same computations draw the
-same numbers: ``compose_adaptive`` with an infinite band reproduces ``rephrase`` exactly, with −∞ it
-reproduces ``compose_always``.
+same numbers: ``compose_adaptive`` with an infinite band reproduces ``rephrase`` exactly (with the fallback
+``vanilla``: the base's own sampler on the probe's noise), with −∞ it reproduces ``compose_always``.
 """
 
 from __future__ import annotations
@@ -144,8 +146,8 @@ class StepTelemetry:
     prompt_index: list[int]
     sample_index: list[int]
     spread: list[float]  # mean per-dim std of the candidate chunks
-    # "prompts" per observation; tensors "weights" (B, P·S) per-candidate VLA weight w and "candidates_obs0"
-    # (P·S, chunk, A) observation 0's candidates (converted only where telemetry is written / plotted)
+    # "prompts" per observation; "weights" per observation, the VLA weight w of each of its candidates;
+    # "candidates_obs0" (N, chunk, A) observation 0's candidates (converted only where telemetry is written / plotted)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -184,7 +186,7 @@ class RL2Planner:
         and the telemetry of this step. ``prompts``: per observation, at least P prompts (current first);
         ``band``: (B,) conformal-band values at this step (``compose_adaptive``)."""
         adapter = self.sampler.adapter
-        sc, st = self.cfg.sampling, self.cfg.steering
+        sc = self.cfg.sampling
         p, s = candidate_shape(self.mode, sc)
         prompts = [ps[:p] for ps in prompts]
         b = len(prompts)
@@ -204,6 +206,7 @@ class RL2Planner:
         det_scores: list[float | None] = [None] * b
         band_vals: list[float | None] = [None] * b
         flagged = torch.zeros(b, dtype=torch.bool)
+        fallback = self.mode == "compose_adaptive" and sc.adaptive_fallback == "vanilla"
         if self.mode == "compose_adaptive":
             if band is None:
                 raise ValueError("compose_adaptive needs the conformal band values of this step")
@@ -211,32 +214,58 @@ class RL2Planner:
             flagged = (score.cpu() >= band.cpu()).reshape(b)
             det_scores = [float(v) for v in score]
             band_vals = [float(v) for v in band]
-            branch = ["compose" if f else "rephrase" for f in flagged.tolist()]
+            branch = ["compose" if f else sc.adaptive_fallback for f in flagged.tolist()]
 
+        w = torch.ones(m)  # per-candidate VLA weight (1 = the base's own velocity), for the telemetry
+        if fallback and not flagged.any():  # nothing to steer or select: each probe is the action
+            actions = self.sampler.unnormalize(probe.actions).reshape(b, p, 1, adapter.chunk_size, -1)[:, :1]
+            chosen, p_idx, s_idx = actions[:, 0, 0], torch.zeros(b, dtype=torch.long), torch.zeros(b, dtype=torch.long)
+            weights = [torch.ones(1)] * b
+        else:
+            actions, scores = self._candidates(batch, prompts, ctx, probe, e, noise, flagged, w, history)
+            chosen, p_idx, s_idx = choose(scores, actions, sc.selection, sc.gripper_dim, sc.gripper_threshold)
+            weights = list(w.reshape(b, -1))
+        cands = [actions[i].flatten(0, 1) for i in range(b)]  # what each observation chose from
+        if fallback and flagged.any():  # the unflagged observations act as the base alone: their probe
+            plain = self.sampler.unnormalize(probe.actions).reshape(b, p, adapter.chunk_size, -1)[:, 0]
+            for i in (~flagged).nonzero().flatten().tolist():
+                chosen[i], p_idx[i], s_idx[i], cands[i], weights[i] = plain[i], 0, 0, plain[i : i + 1], torch.ones(1)
+        telemetry = StepTelemetry(
+            step=step, branch=branch, detector_score=det_scores, band=band_vals,
+            prompt=[prompts[i][int(p_idx[i])] for i in range(b)], prompt_index=p_idx.tolist(),
+            sample_index=s_idx.tolist(), spread=[spread(c[None, None])[0] for c in cands],
+            extra={"prompts": prompts, "weights": weights, "candidates_obs0": cands[0]},
+        )  # fmt: skip
+        return chosen, p_idx.tolist(), telemetry
+
+    def _candidates(self, batch: dict[str, Any], prompts: list[list[str]], ctx: FlowContext, probe: Any, e: Tensor,
+                    noise: Tensor, flagged: Tensor, w: Tensor, history: Tensor | None
+                    ) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """Step 3-4 of :meth:`plan`: the mode's P x S candidates per observation (robot units, (B, P, S, chunk, A))
+        and their verifier scores (B, P, S). ``w`` (M,) is filled in place with the per-candidate VLA weight."""
+        adapter = self.sampler.adapter
+        sc, st = self.cfg.sampling, self.cfg.steering
+        p, s = candidate_shape(self.mode, sc)
+        b, m = len(prompts), noise.shape[0]
         ctx = adapter.expand(ctx, s)
         e_rows = e.repeat_interleave(s, dim=0)
         velocity_fn = None
-        w = torch.ones(m)  # per-candidate VLA weight (1 = the base's own velocity), for the telemetry
         if self.mode in ("compose_always", "rl", "concat") or (self.mode == "compose_adaptive" and flagged.any()):
             if self.mode == "rl":
-                w = torch.zeros(m, device=noise.device)
+                w.zero_()
             elif self.mode == "concat":
-                w = torch.ones(b, p, s, device=noise.device)
-                w[..., s // 2 :] = 0.0
-                w = w.reshape(m)
+                w.copy_(torch.ones(b, p, s).index_fill_(2, torch.arange(s // 2, s), 0.0).reshape(m))
             else:
-                w = draw_weights(m, sc, noise.device)
+                w.copy_(draw_weights(m, sc))
                 if self.mode == "compose_adaptive":
-                    keep_plain = (~flagged).to(noise.device).repeat_interleave(p * s)
-                    w = torch.where(keep_plain, torch.ones_like(w), w)
-            velocity_fn = composed_velocity(self.steering, e_rows, w, st.horizon, st.action_dims)
+                    w[(~flagged).repeat_interleave(p * s)] = 1.0
+            velocity_fn = composed_velocity(self.steering, e_rows, w.to(noise.device), st.horizon, st.action_dims)
         elif self.mode == "rbf":
             velocity_fn = repulsive_velocity(p * s, sc.rbf_scale, sc.rbf_until, st.action_dims)
         if s == 1 and velocity_fn is None:
             out = probe  # one plain sample per prompt with the probe's noise: the probe *is* the candidate
         else:
             out = adapter.sample(ctx, noise=noise, velocity_fn=velocity_fn, return_latents=False)
-
         act_norm = out.actions[..., : adapter.action_dim].reshape(b, p, s, adapter.chunk_size, -1)
         actions = self.sampler.unnormalize(out.actions).reshape(b, p, s, adapter.chunk_size, -1)
         gt = batch.get("action") if isinstance(batch.get("action"), Tensor) and batch["action"].dim() == 3 else None
@@ -244,14 +273,7 @@ class RL2Planner:
             observation=batch, prompts=prompts, actions=actions, actions_norm=act_norm,
             latents=e.reshape(b, p, -1), history=history, ground_truth=gt,
         ))  # fmt: skip
-        chosen, p_idx, s_idx = choose(scores, actions, sc.selection, sc.gripper_dim, sc.gripper_threshold)
-        telemetry = StepTelemetry(
-            step=step, branch=branch, detector_score=det_scores, band=band_vals,
-            prompt=[prompts[i][int(p_idx[i])] for i in range(b)], prompt_index=p_idx.tolist(),
-            sample_index=s_idx.tolist(), spread=spread(actions),
-            extra={"prompts": prompts, "weights": w.reshape(b, p * s), "candidates_obs0": actions[0].flatten(0, 1)},
-        )  # fmt: skip
-        return chosen, p_idx.tolist(), telemetry
+        return actions, scores
 
     def _det_device(self) -> torch.device:
         return next(self.detector.parameters()).device

@@ -18,8 +18,15 @@ from lerobot_rl2.rephrases import RephraseError, load_rephrases
 
 REPO = Path(__file__).resolve().parents[1]
 TASK = "pick up the red cube and put it in the toolbox"
-REPHRASES = {TASK: ["grab the red block and drop it into the toolbox", "move the red cube to the toolbox",
-                    "put the red cube inside the tool box"]}  # fmt: skip
+OTHER = "put the carrot on the plate"
+REPHRASES = {
+    TASK: [
+        "grab the red block and drop it into the toolbox",
+        "move the red cube to the toolbox",
+        "put the red cube inside the tool box",
+    ],
+    OTHER: ["place the carrot onto the plate", "move the carrot to the plate", "the carrot goes on the plate"],
+}
 
 
 @pytest.fixture(scope="module")
@@ -74,15 +81,81 @@ def test_w1_composition_equals_plain_sampling_and_w0_equals_the_head(pi0, rephra
     assert not torch.allclose(w0[:, :4, :7], plain[:, :4, :7])
 
 
-@pytest.mark.parametrize(("band", "reference"), [(float("inf"), "rephrase"), (float("-inf"), "compose_always")])
-def test_adaptive_with_infinite_bands_equals_its_two_branches(pi0, rephrases_file, band, reference):
+@pytest.mark.parametrize(
+    ("band", "reference", "fallback"),
+    [
+        (float("inf"), "rephrase", "rephrase"),
+        (float("-inf"), "compose_always", "rephrase"),
+        (float("-inf"), "compose_always", "vanilla"),
+    ],
+)
+def test_adaptive_with_infinite_bands_equals_its_two_branches(pi0, rephrases_file, band, reference, fallback):
     ref = _policy(pi0, reference, rephrases_file)
     ada = _policy(pi0, "compose_adaptive", rephrases_file)
+    ada.config.sampling.adaptive_fallback = fallback
     ada.load_state_dict(ref.state_dict() | {"detector_bands": ada.detector_bands}, strict=False)
     ada.set_detector_band(np.full(5, band))
     a, b = _rollout(ref), _rollout(ada)
     assert torch.equal(a, b)
     assert {br for t in ada.telemetry for br in t.branch} == {"rephrase" if band > 0 else "compose"}
+
+
+def test_adaptive_vanilla_fallback_is_the_base_alone_where_nothing_is_flagged(pi0, rephrases_file):
+    """``adaptive_fallback=vanilla``, band +∞: every chunk is the base's own sampler (LeRobot's
+    ``predict_action_chunk``) on the current instruction, with the probe's noise."""
+    ada = _policy(pi0, "compose_adaptive", rephrases_file)
+    ada.config.sampling.adaptive_fallback = "vanilla"
+    ada.set_detector_band(np.full(5, float("inf")))
+    got = _rollout(ada)
+    van = _policy(pi0, "vanilla")
+    pre, post = make_rl2_pre_post_processors(van.config)
+    p, s = ada.config.sampling.num_prompts, ada.config.sampling.samples_per_prompt
+    torch.manual_seed(0)
+    for t in range(got.shape[0]):  # the planner draws B·P·S noises per step; prompt 0's probe takes the first
+        noise = torch.randn(2 * p * s, 10, ada._extractor.sampler.adapter.max_action_dim)
+        probe_noise = noise.reshape(2, p, s, *noise.shape[1:])[:, 0, 0]
+        with torch.inference_mode():
+            ref = post(van.predict_action_chunk(pre(make_batch(2, task=TASK, seed=t)), noise=probe_noise))
+        torch.testing.assert_close(got[t], ref, atol=1e-5, rtol=0)
+    assert {br for t in ada.telemetry for br in t.branch} == {"vanilla"}
+    assert all(t.prompt == [TASK, TASK] for t in ada.telemetry)
+
+
+def test_adaptive_vanilla_fallback_mixes_the_branches_per_observation(pi0, rephrases_file):
+    """One flagged and one unflagged observation in a batch: the flagged one gets compose_always's choice, the
+    other the base's own sample, both with the noise they would have had alone."""
+    batch_tasks = [TASK, OTHER]
+
+    def step0(policy):
+        pre, post = make_rl2_pre_post_processors(policy.config)
+        policy.reset()
+        torch.manual_seed(0)
+        batch = make_batch(2, task=TASK)
+        batch["task"] = batch_tasks
+        with torch.inference_mode():
+            return post(policy.predict_action_chunk(pre(batch)))
+
+    always = _policy(pi0, "compose_always", rephrases_file)
+    ada = _policy(pi0, "compose_adaptive", rephrases_file)
+    ada.config.sampling.adaptive_fallback = "vanilla"
+    ada.load_state_dict(always.state_dict() | {"detector_bands": ada.detector_bands}, strict=False)
+    ada.set_detector_bands({TASK: {0.1: np.full(5, np.inf)}, OTHER: {0.1: np.full(5, -np.inf)},
+                            "*": {0.1: np.full(5, np.inf)}})  # fmt: skip
+    got, ref = step0(ada), step0(always)
+    assert ada.telemetry[0].branch == ["vanilla", "compose"]
+    assert [len(w) for w in ada.telemetry[0].extra["weights"]] == [1, ada.config.sampling.num_prompts * 2]
+    assert torch.equal(got[1], ref[1])
+    assert not torch.allclose(got[0], ref[0])
+    p, s = ada.config.sampling.num_prompts, ada.config.sampling.samples_per_prompt
+    torch.manual_seed(0)
+    noise = torch.randn(2 * p * s, 10, ada._extractor.sampler.adapter.max_action_dim)
+    van = _policy(pi0, "vanilla")
+    pre, post = make_rl2_pre_post_processors(van.config)
+    with torch.inference_mode():
+        alone = post(
+            van.predict_action_chunk(pre(make_batch(2, task=TASK)), noise=noise.reshape(2, p, s, 10, -1)[:, 0, 0])
+        )
+    torch.testing.assert_close(got[0], alone[0], atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -183,11 +256,12 @@ def test_lerobot_eval_runs_every_mode_and_writes_telemetry(mode, rl2_checkpoint,
     assert len(lines) == 2 * 2  # 12 steps / 10 per chunk -> 2 replanning steps, 2 envs
     assert {x["env"] for x in lines} == {0, 1} and (tel / "episode_batch_0.png").is_file()
     if mode in ("rephrase", "rbf", "compose_always", "compose_adaptive"):
-        rephrases = set(load_rephrases(REPO / "configs" / "rephrases_piperx.yaml")["put the red cube in the toolbox"])
+        instruction = "put the red cube in the toolbox"
+        rephrases = set(load_rephrases(REPO / "configs" / "rephrases_piperx.yaml")[instruction]) | {instruction}
         assert {x["prompt"] for x in lines} <= rephrases
     if mode == "compose_adaptive":
         assert all(x["band"] == 0.5 and x["detector_score"] is not None for x in lines)
-        assert {x["branch"] for x in lines} <= {"compose", "rephrase"}
+        assert {x["branch"] for x in lines} <= {"compose", "vanilla"}  # the default fallback: the base alone
         assert all((x["branch"] == "compose") == (x["detector_score"] >= 0.5) for x in lines)
     if mode == "compose_always":
         assert any(w < 1.0 for x in lines for w in x["weights"])

@@ -110,26 +110,40 @@ def test_compose_candidates_are_gaussian_draws_of_an_equal_vla_head_mix(openvla_
     assert head.min() >= policy.base.low.min() and torch.all(head <= policy.base.high)
 
 
-@pytest.mark.parametrize(("band", "reference"), [(float("inf"), "rephrase"), (float("-inf"), "compose_always")])
-def test_adaptive_with_infinite_bands_equals_its_two_branches(openvla_dir, rephrases_file, band, reference):
+@pytest.mark.parametrize(
+    ("band", "reference", "fallback"),
+    [
+        (float("inf"), "rephrase", "rephrase"),
+        (float("inf"), "vanilla", "vanilla"),
+        (float("-inf"), "compose_always", "rephrase"),
+    ],
+)
+def test_adaptive_with_infinite_bands_equals_its_two_branches(openvla_dir, rephrases_file, band, reference, fallback):
     adaptive = RL2Policy(_config(openvla_dir, "compose_adaptive", rephrases_file))
+    adaptive.config.sampling.adaptive_fallback = fallback
     adaptive.set_detector_band(np.full(5, band))
     ref = RL2Policy(_config(openvla_dir, reference, rephrases_file))
     ref.steering.load_state_dict(adaptive.steering.state_dict())
     torch.testing.assert_close(_rollout(adaptive), _rollout(ref), rtol=0, atol=0)
-    branch = "rephrase" if band > 0 else "compose"
+    branch = fallback if band > 0 else "compose"
     assert all(b == branch for t in adaptive.telemetry for b in t.branch)
 
 
-def test_mixed_gating_plans_each_observation_with_its_branch(openvla_dir, rephrases_file):
+@pytest.mark.parametrize("fallback", ["rephrase", "vanilla"])
+def test_mixed_gating_plans_each_observation_with_its_branch(openvla_dir, rephrases_file, fallback):
     """Two observations, one flagged (its task's band is −∞, the other's +∞): each gets exactly the candidates of its
-    branch (M = 32 Gaussian draws vs S samples per prompt)."""
+    branch (M = 32 Gaussian draws vs S samples per prompt, or the base's one greedy action)."""
     policy = RL2Policy(_config(openvla_dir, "compose_adaptive", rephrases_file))
+    policy.config.sampling.adaptive_fallback = fallback
     policy.set_detector_bands({TASK: {0.1: np.full(5, -np.inf)}, "*": {0.1: np.full(5, np.inf)}})
     _rollout(policy, steps=1, tasks=[TASK, OTHER])
     t = policy.telemetry[0]
-    assert t.branch == ["compose", "rephrase"]
-    assert len(t.extra["weights"][0]) == 3 * 32 and len(t.extra["weights"][1]) == 3 * 2
+    assert t.branch == ["compose", fallback]
+    assert len(t.extra["weights"][0]) == 3 * 32 and len(t.extra["weights"][1]) == (
+        3 * 2 if fallback == "rephrase" else 1
+    )
+    if fallback == "vanilla":
+        assert t.prompt[1] == OTHER
 
 
 @pytest.mark.parametrize("mode", [m for m in MODES if m != "rbf"])
