@@ -65,6 +65,7 @@ class Scale:
     rollout_seeds: list[int]
     detector_epochs: int
     detector_grid_seeds: list[int]
+    detector_lambda_regs: list[float]  # the grid's λ_reg values (rl2-train-detector --grid.lambda_regs)
     eval_episodes: int
     eval_seeds: list[int]
     episode_length: int
@@ -87,6 +88,7 @@ SCALES = {
                    base_steps=4, base_batch=4, base_lr=1e-3, chunk_size=10,
                    steering_steps=4, steering_batch=8, head_hidden=32, head_critics=2, verifier_steps=10,
                    rollout_episodes=12, rollout_seeds=[0], detector_epochs=5, detector_grid_seeds=[0],
+                   detector_lambda_regs=[1e-3, 1e-2],
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"], ood=["cube_in_toolbox_ood_prompt"],
                    detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml"),
@@ -94,11 +96,13 @@ SCALES = {
     # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
     # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts
     # from random weights). The latents are written without images, so the steering head trains at ~2 steps/s at
-    # batch 128; env ~6.5 ms/step with both cameras
+    # batch 128; env ~6.5 ms/step with both cameras. The detector grid keeps λ_reg 1e-3 / 1e-2: in two runs its nine
+    # best of 24 configs all had one of them (0.1 and 1.0 topped at val AUC 0.78 / 0.72 vs 0.99 / 0.90)
     "small": Scale(demos_per_task=50, image_size=64,
                    base_steps=2000, base_batch=32, base_lr=1e-3, chunk_size=10,
                    steering_steps=1000, steering_batch=128, head_hidden=256, head_critics=4, verifier_steps=600,
                    rollout_episodes=20, rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0],
+                   detector_lambda_regs=[1e-3, 1e-2],
                    eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=10),
@@ -106,6 +110,7 @@ SCALES = {
                    base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
                    steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, verifier_steps=20000,
                    rollout_episodes=100, rollout_seeds=[0, 1, 2], detector_epochs=300, detector_grid_seeds=[0, 1, 2],
+                   detector_lambda_regs=[1e-3, 1e-2, 1e-1, 1.0],
                    eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=25),
@@ -358,6 +363,7 @@ class Pipeline:
         self.sh("detector", "rl2-train-detector", f"--rollouts=[{','.join(map(str, roots))}]",
                 f"--policy.path={self.steering_ckpt}", f"--output_dir={self.out / 'detector'}",
                 f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
+                f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
                 f"--detect_by={s.detector_detect_by}", f"--device={self.cfg.device}")  # fmt: skip
 
     def _collect_rollouts(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],

@@ -44,6 +44,7 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     det = json.loads((out / "detector" / "detector_report.json").read_text())
     assert det["rollouts"] == [str(out / "rollouts"), str(out / "rollouts_rephrased")]  # the detector saw both
     assert det["detect_by"] == s.detector_detect_by
+    assert {g["lambda_reg"] for g in det["grid"]} == set(s.detector_lambda_regs)  # the scale's grid, not the default
     final = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
     assert final.detector.has_bands and final.base_policy_path == str(out / "base" / "checkpoints" / "last" /
                                                                        "pretrained_model")  # fmt: skip
