@@ -2,8 +2,10 @@
 
 Both run P x S candidates with shared prefixes on a pi0-proportioned base (real widths, few layers).
 ``compose_adaptive`` additionally runs the detector and the band check every step; with a band that does not
-fire it does exactly rephrase's sampling, so the ratio is the gating overhead. ``compose_always`` (the branch
-taken when the band fires) is timed too, for reference.
+fire and ``--policy.sampling.adaptive_fallback=rephrase`` it does exactly rephrase's sampling, so the ratio is the
+gating overhead. With the default fallback ``vanilla`` an unflagged step costs only the P probes (the base alone),
+timed as ``compose_adaptive (vanilla fallback)``. ``compose_always`` (the branch taken when the band fires) is timed
+too, for reference.
 
     .venv/bin/python scripts/bench_adaptive_overhead.py --prompts 8 --samples 5 --repeats 3
 """
@@ -45,14 +47,19 @@ def main() -> None:
     reph = work / "rephrases.json"
     reph.write_text(json.dumps({TASK: [f"{TASK} (variant {i})" for i in range(args.prompts)]}))
     policies = {}
-    for mode in ("rephrase", "compose_adaptive", "compose_always"):
+    runs = {"rephrase": ("rephrase", None), "compose_adaptive": ("compose_adaptive", "rephrase"),
+            "compose_adaptive (vanilla fallback)": ("compose_adaptive", "vanilla"),
+            "compose_always": ("compose_always", None)}  # fmt: skip
+    for name, (mode, fallback) in runs.items():
         cfg = RL2Config(base_policy_path=str(base), mode=mode, rephrases_path=str(reph), push_to_hub=False)
         cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = args.prompts, args.samples
         cfg.steering.horizon = 4
-        if mode == "compose_adaptive":
+        if fallback:
+            cfg.sampling.adaptive_fallback = fallback
             cfg.detector.band_tasks, cfg.detector.band_alphas, cfg.detector.band_length = ["*"], [0.1], 100
-        policies[mode] = RL2Policy(cfg).eval()
-    policies["compose_adaptive"].set_detector_band(np.full(100, np.inf))  # never fires: rephrase + gating
+        policies[name] = RL2Policy(cfg).eval()
+        if fallback:
+            policies[name].set_detector_band(np.full(100, np.inf))  # never fires: the fallback + gating
     pre, _ = make_rl2_pre_post_processors(policies["rephrase"].config)
     g = torch.Generator().manual_seed(0)
     raw = {f"observation.images.{c}": torch.rand(1, 3, 224, 224, generator=g) for c in cams}
