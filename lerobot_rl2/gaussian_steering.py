@@ -14,8 +14,9 @@ the mean (RoboMonkey's binarization), and clip every dim to the dataset's action
   ``--policy.openvla.temperature``; ``rl``: the steering head alone; ``concat``: half VLA, half head;
 - ``compose_always``: per prompt, M Gaussian-perturbed candidates of the mixed samples;
 - ``compose_adaptive``: the detector (on the current prompt's latent) vs its band decides, per observation,
-  between ``rephrase`` and ``compose_always`` candidates. Flagged and unflagged observations are planned as two
-  groups (their candidate counts differ), unflagged first, so a band of +∞ reproduces ``rephrase`` and −∞
+  between ``compose_always`` candidates and its fallback: the base alone (greedy, ``adaptive_fallback=vanilla``,
+  the default) or ``rephrase``'s candidates. Flagged and unflagged observations are planned as two groups (their
+  candidate counts differ), unflagged first, so a band of +∞ reproduces the fallback mode and −∞
   reproduces ``compose_always`` draw for draw.
 
 ``rbf`` steers a flow and is refused for autoregressive bases at load time.
@@ -127,7 +128,7 @@ class GaussianSteeringPlanner:
             w = torch.ones(a.shape[:3])
             w[..., s - n_head :] = 0.0
             return a, w
-        a = self.base.sample(sub, prompts, s, temp)  # repeated / rephrase / the plain branch of compose_adaptive
+        a = self.base.sample(sub, prompts, s, temp)  # repeated / rephrase / compose_adaptive's rephrase fallback
         return a, torch.ones(a.shape[:3])
 
     @property
