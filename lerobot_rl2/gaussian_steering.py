@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from .configuration_rl2 import RL2Config
-from .inference import StepTelemetry, candidate_shape, choose, spread
+from .inference import StepTelemetry, candidate_shape, choose, falls_back_to_base, spread
 from .openvla import OpenVLABase
 from .verifiers import Verifier, VerifierInput
 
@@ -116,7 +116,7 @@ class GaussianSteeringPlanner:
             draws = gaussian_perturbation(mix.flatten(0, 1), sc.gaussian_samples, self.base.low, self.base.high,
                                           self.gripper_dim, self.gripper_threshold)  # fmt: skip
             return draws.reshape(b, p, sc.gaussian_samples, -1), torch.full((b, p, sc.gaussian_samples), n_vla / k)
-        if self.mode == "vanilla" or self._fallback:  # the base alone: greedy on the current instruction
+        if self.mode == "vanilla" or falls_back_to_base(self.cfg):  # the base alone: greedy on the current instruction
             a = self.base.sample(sub, [ps[:1] for ps in prompts], 1, temperature=0.0)
             return a, torch.ones(a.shape[:3])
         if self.mode == "rl":
@@ -130,11 +130,6 @@ class GaussianSteeringPlanner:
             return a, w
         a = self.base.sample(sub, prompts, s, temp)  # repeated / rephrase / compose_adaptive's rephrase fallback
         return a, torch.ones(a.shape[:3])
-
-    @property
-    def _fallback(self) -> bool:
-        """compose_adaptive's unflagged observations act as the base alone (``adaptive_fallback=vanilla``)."""
-        return self.mode == "compose_adaptive" and self.cfg.sampling.adaptive_fallback == "vanilla"
 
     @torch.no_grad()
     def plan(
@@ -175,7 +170,7 @@ class GaussianSteeringPlanner:
             sub, sub_prompts = _rows(batch, idx, b), [prompts[i] for i in idx]
             actions, w = self._candidates(sub, sub_prompts, latents[idx], s, compose)
             actions = actions.unsqueeze(3)  # (b, p, n, chunk=1, A)
-            if not compose and self._fallback:  # one candidate, nothing to verify
+            if not compose and falls_back_to_base(self.cfg):  # one candidate, nothing to verify
                 scores = torch.zeros(actions.shape[:3])
             else:
                 scores = self.verifier.score(VerifierInput(

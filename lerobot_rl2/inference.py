@@ -51,6 +51,11 @@ def candidate_shape(mode: str, sc: SamplingConfig) -> tuple[int, int]:
     return sc.num_prompts, sc.samples_per_prompt
 
 
+def falls_back_to_base(cfg: RL2Config) -> bool:
+    """Whether ``compose_adaptive``'s unflagged observations act as the base alone (``adaptive_fallback=vanilla``)."""
+    return cfg.mode == "compose_adaptive" and cfg.sampling.adaptive_fallback == "vanilla"
+
+
 def draw_weights(n: int, cfg: SamplingConfig, device: torch.device | str = "cpu") -> Tensor:
     """Per-candidate composition weights: fixed, or clip(N(mean, std), 0, 1)."""
     if cfg.compose_weight is not None:
@@ -206,7 +211,7 @@ class RL2Planner:
         det_scores: list[float | None] = [None] * b
         band_vals: list[float | None] = [None] * b
         flagged = torch.zeros(b, dtype=torch.bool)
-        fallback = self.mode == "compose_adaptive" and sc.adaptive_fallback == "vanilla"
+        fallback = falls_back_to_base(self.cfg)
         if self.mode == "compose_adaptive":
             if band is None:
                 raise ValueError("compose_adaptive needs the conformal band values of this step")
@@ -217,9 +222,11 @@ class RL2Planner:
             branch = ["compose" if f else sc.adaptive_fallback for f in flagged.tolist()]
 
         w = torch.ones(m)  # per-candidate VLA weight (1 = the base's own velocity), for the telemetry
+        if fallback:  # the base alone: the probe of the current instruction (prompt 0)
+            plain = self.sampler.unnormalize(probe.actions).reshape(b, p, adapter.chunk_size, -1)[:, 0]
         if fallback and not flagged.any():  # nothing to steer or select: each probe is the action
-            actions = self.sampler.unnormalize(probe.actions).reshape(b, p, 1, adapter.chunk_size, -1)[:, :1]
-            chosen, p_idx, s_idx = actions[:, 0, 0], torch.zeros(b, dtype=torch.long), torch.zeros(b, dtype=torch.long)
+            actions = plain[:, None, None]
+            chosen, p_idx, s_idx = plain, torch.zeros(b, dtype=torch.long), torch.zeros(b, dtype=torch.long)
             weights = [torch.ones(1)] * b
         else:
             actions, scores = self._candidates(batch, prompts, ctx, probe, e, noise, flagged, w, history)
@@ -227,7 +234,6 @@ class RL2Planner:
             weights = list(w.reshape(b, -1))
         cands = [actions[i].flatten(0, 1) for i in range(b)]  # what each observation chose from
         if fallback and flagged.any():  # the unflagged observations act as the base alone: their probe
-            plain = self.sampler.unnormalize(probe.actions).reshape(b, p, adapter.chunk_size, -1)[:, 0]
             for i in (~flagged).nonzero().flatten().tolist():
                 chosen[i], p_idx[i], s_idx[i], cands[i], weights[i] = plain[i], 0, 0, plain[i : i + 1], torch.ones(1)
         telemetry = StepTelemetry(
