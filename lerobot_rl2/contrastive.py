@@ -10,10 +10,16 @@ Score = cosine(observation embedding, action embedding) / temperature:
 - training: symmetric InfoNCE with in-batch negatives plus hard negatives that share the positive's history
   (noisy copies of the true chunk and chunks of random other frames: without them the model matches the
   history to the image and ignores the candidate), instructions replaced by a random rephrase half the time
-  (``--rephrases_path``), actions standardised with the dataset's mean / std (stored in the model).
+  (``--rephrases_path``), actions standardised with the dataset's mean / std (stored in the model);
+- ranking (RoboMonkey-style, ``--candidate_frames``): at demo frames the rl2 policy's own P x S candidates of one
+  replanning step (plain and composed; :func:`sample_base_candidates`) are ranked by their distance to the demo
+  chunk, and a listwise loss (:meth:`ContrastiveVerifierModel.ranking_loss`) teaches the order. InfoNCE alone only
+  separates the demo chunk from easy negatives; at inference every candidate is a plausible base sample.
 
-:func:`top1_accuracy` is the held-out test: the true chunk must out-score perturbed copies of itself and
-chunks of other tasks. ``rl2-train-verifier`` trains, reports it and installs the model in an rl2 checkpoint
+:func:`top1_accuracy` is the held-out test of the InfoNCE part: the true chunk must out-score perturbed copies of
+itself and chunks of other tasks. :func:`candidate_ranking` is the test that matters at inference: on held-out
+episodes, how close the verifier's pick among the base's candidates is to the demo chunk, against chance and the
+oracle. ``rl2-train-verifier`` trains, reports it and installs the model in an rl2 checkpoint
 (``--policy.verifier.type=contrastive``), where it is saved / pushed / pulled with the other heads.
 """
 
@@ -120,6 +126,22 @@ class ContrastiveVerifierModel(nn.Module):
             logits = torch.cat([logits, hard], 1)
         return (F.cross_entropy(logits, target) + col_loss) / 2
 
+    def ranking_loss(self, images: Tensor, instructions: list[str], history: Tensor, history_len: Tensor | None,
+                     candidates: Tensor, distances: Tensor, temperature: float = 0.5) -> Tensor:  # fmt: skip
+        """Listwise (ListNet) ranking of the base's own ``candidates`` (B, K, chunk, A) at a demo frame by their
+        ``distances`` (B, K) to the demo chunk: the scores' softmax is fit to ``softmax(-z / temperature)``, z the
+        per-frame standardised distance. The demo chunk itself is not in the list on purpose: it differs from
+        every base sample in style (the expert's jitter), which a model would learn instead of telling good
+        samples from bad ones."""
+        b, k = candidates.shape[:2]
+        obs = self.embed_observation(images, instructions)
+        act = self.embed_actions(history.repeat_interleave(k, 0), candidates.flatten(0, 1),
+                                 None if history_len is None else history_len.repeat_interleave(k, 0))  # fmt: skip
+        scale = self.log_inv_temperature.exp().clamp(max=100.0)
+        pred = F.log_softmax((obs.unsqueeze(1) * act.reshape(b, k, -1)).sum(-1) * scale, -1)
+        z = (distances - distances.mean(1, keepdim=True)) / distances.std(1, keepdim=True).clamp(min=1e-6)
+        return -(F.softmax(-z / temperature, -1) * pred).sum(-1).mean()
+
 
 # ------------------------------------------------------------------------------------------- data
 @dataclass
@@ -133,9 +155,23 @@ class VerifierExamples:
     history_len: Tensor
     chunks: Tensor
     episode: np.ndarray
+    index: np.ndarray | None = None  # dataset row of each example
+    # the base's own candidates at each frame, (N, K, chunk, A) robot units (:func:`sample_base_candidates`), and
+    # their distance to the demo's chunk (N, K); None where not sampled
+    candidates: Tensor | None = None
+    distances: Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.instructions)
+
+    def take(self, idx: np.ndarray) -> VerifierExamples:
+        """The examples at positions ``idx``."""
+        t = torch.as_tensor(idx, dtype=torch.long)
+        opt = lambda x: None if x is None else x[idx if isinstance(x, np.ndarray) else t]  # noqa: E731
+        return VerifierExamples(images=self.images[t], instructions=[self.instructions[i] for i in idx],
+                                history=self.history[t], history_len=self.history_len[t], chunks=self.chunks[t],
+                                episode=self.episode[idx], index=opt(self.index), candidates=opt(self.candidates),
+                                distances=opt(self.distances))  # fmt: skip
 
 
 def examples_from_dataset(ds, camera: str, history: int, chunk: int) -> VerifierExamples:
@@ -161,14 +197,107 @@ def examples_from_dataset(ds, camera: str, history: int, chunk: int) -> Verifier
         chunks.append(actions[i : i + chunk])
     return VerifierExamples(images=torch.stack(imgs), instructions=[tasks[int(task_index[i])] for i in keep],
                             history=torch.stack(hist), history_len=torch.tensor(hlen), chunks=torch.stack(chunks),
-                            episode=episode[keep])  # fmt: skip
+                            episode=episode[keep], index=np.asarray(keep))  # fmt: skip
+
+
+class _CandidateRecorder:
+    """A verifier that keeps the planner's candidates of a replanning step and scores them all alike."""
+
+    actions: Tensor
+
+    def score(self, inp) -> Tensor:
+        self.actions = inp.actions
+        return torch.zeros(inp.actions.shape[:3], device=inp.actions.device)
+
+
+def chunk_distances(candidates: Tensor, chunks: Tensor, std: Tensor, steps: int) -> Tensor:
+    """RMSE over the first ``steps`` actions, in units of the action ``std``, of ``candidates`` (N, K, c, A) to
+    ``chunks`` (N, c, A) → (N, K)."""
+    diff = (candidates[:, :, :steps] - chunks[:, None, :steps]) / std
+    return diff.pow(2).mean((-1, -2)).sqrt()
+
+
+@torch.no_grad()
+def sample_base_candidates(policy, ds, ex: VerifierExamples, modes: tuple[str, ...] = ("rephrase", "compose_always"),
+                           batch_size: int = 16, seed: int = 0) -> VerifierExamples:  # fmt: skip
+    """``ex`` with the rl2 ``policy``'s own candidates at each frame of ``ds`` (the LeRobotDataset it came from):
+    its P x S candidates of one replanning step, exactly as a verifier sees them at inference. Batches alternate
+    over ``modes`` — plain base samples under the instruction and its rephrases (``rephrase``; the instruction
+    repeated where the rephrase file lacks it) and samples composed with the steering head (``compose_always``).
+    ``distances``: :func:`chunk_distances` to the demo chunk over the verifier's chunk (tqdm: the base samples)."""
+    from torch.utils.data import default_collate
+    from tqdm import tqdm
+
+    from . import make_rl2_pre_post_processors
+    from .rephrases import _key, prompts_for
+
+    if ex.index is None:
+        raise ValueError("the examples carry no dataset rows: build them with examples_from_dataset")
+    cfg, planner = policy.config, policy._planner
+    p = cfg.sampling.num_prompts
+    pre, _ = make_rl2_pre_post_processors(cfg)
+    keys = [*cfg.input_features, "task"]
+    saved = cfg.mode, planner.verifier
+    recorder = _CandidateRecorder()
+    planner.verifier = recorder
+    torch.manual_seed(seed)
+    out = []
+    try:
+        starts = range(0, len(ex), batch_size)
+        for n, start in enumerate(tqdm(starts, desc="base candidates", unit="batch")):
+            rows = ex.index[start : start + batch_size]
+            batch = pre(default_collate([{k: ds[int(i)][k] for k in keys} for i in rows]))
+            cfg.mode = modes[n % len(modes)]
+            rephrases = policy._rephrases or {}
+            prompts = [prompts_for(rephrases, t, t, p) if _key(t) in rephrases else [t] * p for t in batch["task"]]
+            planner.plan(batch, prompts, step=0)
+            out.append(recorder.actions.flatten(1, 2).float().cpu())
+    finally:
+        cfg.mode, planner.verifier = saved
+    candidates = torch.cat(out)[:, :, : ex.chunks.shape[1]]
+    std = ex.chunks.reshape(-1, ex.chunks.shape[-1]).std(0).clamp(min=1e-3)
+    steps = min(cfg.verifier.chunk, candidates.shape[2])
+    ex.candidates, ex.distances = candidates, chunk_distances(candidates, ex.chunks, std, steps)
+    return ex
+
+
+@torch.no_grad()
+def candidate_ranking(model: ContrastiveVerifierModel, ex: VerifierExamples, batch_size: int = 64
+                      ) -> dict[str, float]:  # fmt: skip
+    """Held-out test on the base's own candidates (``ex`` from :func:`sample_base_candidates`): how close the
+    verifier's pick is to the demo chunk, against a random pick and the oracle's (the closest candidate), and the
+    Spearman correlation of its scores with minus the distance. ``pick_regret`` = (pick − oracle) / (random −
+    oracle): 0 is the oracle, 1 is chance."""
+    model.eval()
+    scores = []
+    for start in range(0, len(ex), batch_size):
+        sl = slice(start, start + batch_size)
+        cand = ex.candidates[sl]
+        b, k = cand.shape[:2]
+        obs = model.embed_observation(ex.images[sl].float() / 255, ex.instructions[sl])
+        act = model.embed_actions(ex.history[sl].repeat_interleave(k, 0), cand.flatten(0, 1),
+                                  ex.history_len[sl].repeat_interleave(k, 0))  # fmt: skip
+        scores.append((obs.unsqueeze(1) * act.reshape(b, k, -1)).sum(-1))
+    s, d = torch.cat(scores), ex.distances
+    pick = d[torch.arange(len(d)), s.argmax(1)].mean().item()
+    rand, oracle = d.mean().item(), d.min(1).values.mean().item()
+    ranks = lambda x: x.argsort(1).argsort(1).float()  # noqa: E731 - continuous values: no ties
+    rs, rd = ranks(s), ranks(-d)
+    rs, rd = rs - rs.mean(1, keepdim=True), rd - rd.mean(1, keepdim=True)
+    rho = (rs * rd).sum(1) / (rs.norm(dim=1) * rd.norm(dim=1)).clamp(min=1e-12)
+    return {"rank_spearman": rho.mean().item(), "rank_pick_distance": pick, "rank_random_distance": rand,
+            "rank_oracle_distance": oracle, "rank_pick_regret": (pick - oracle) / max(rand - oracle, 1e-12),
+            "rank_n": len(d), "rank_candidates": int(ex.candidates.shape[1])}  # fmt: skip
 
 
 def train_verifier(
     model: ContrastiveVerifierModel, ex: VerifierExamples, steps: int, batch_size: int = 64, lr: float = 1e-3,
-    rephrases: dict[str, list[str]] | None = None, seed: int = 0,
+    rephrases: dict[str, list[str]] | None = None, seed: int = 0, ranked: VerifierExamples | None = None,
+    rank_weight: float = 1.0, rank_batch_size: int = 64,
 ) -> list[float]:  # fmt: skip
-    """Adam on the InfoNCE loss; returns the loss curve."""
+    """Adam on the InfoNCE loss, plus ``rank_weight`` x :meth:`~ContrastiveVerifierModel.ranking_loss` on
+    ``rank_batch_size`` frames of ``ranked`` (examples with the base's candidates, :func:`sample_base_candidates`)
+    when given; returns the loss curve."""
     from tqdm import trange
 
     from .rephrases import _key
@@ -177,20 +306,33 @@ def train_verifier(
     rng = random.Random(seed)
     model.action_mean.copy_(ex.chunks.reshape(-1, ex.chunks.shape[-1]).mean(0))
     model.action_std.copy_(ex.chunks.reshape(-1, ex.chunks.shape[-1]).std(0).clamp(min=1e-3))
+    if ranked is not None and ranked.candidates is None:
+        raise ValueError("`ranked` needs the base's candidates: sample them with sample_base_candidates")
+
+    def instructions(data: VerifierExamples, idx: Tensor) -> list[str]:
+        instr = [data.instructions[i] for i in idx.tolist()]
+        if rephrases:
+            instr = [rng.choice(rephrases.get(_key(t), [t])) if rng.random() < 0.5 else t for t in instr]
+        return instr
+
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     losses = []
     model.train()
     for _ in trange(steps, desc="verifier", unit="step"):
         idx = torch.randperm(len(ex))[:batch_size]
-        instr = [ex.instructions[i] for i in idx.tolist()]
-        if rephrases:
-            instr = [rng.choice(rephrases.get(_key(t), [t])) if rng.random() < 0.5 else t for t in instr]
         chunks = ex.chunks[idx]
         sigma = (0.1 + 0.9 * torch.rand(len(idx), 2, 1, 1)) * model.action_std
         perturbed = chunks.unsqueeze(1) + sigma * torch.randn(len(idx), 2, *chunks.shape[1:])
         shuffled = ex.chunks[torch.randint(len(ex), (len(idx), 2))]
         hard = torch.cat([perturbed, shuffled], 1)
-        loss = model.loss(ex.images[idx].float() / 255, instr, ex.history[idx], chunks, ex.history_len[idx], hard)
+        loss = model.loss(ex.images[idx].float() / 255, instructions(ex, idx), ex.history[idx], chunks,
+                          ex.history_len[idx], hard)  # fmt: skip
+        if ranked is not None:
+            r = torch.randperm(len(ranked))[:rank_batch_size]
+            loss = loss + rank_weight * model.ranking_loss(
+                ranked.images[r].float() / 255, instructions(ranked, r), ranked.history[r], ranked.history_len[r],
+                ranked.candidates[r], ranked.distances[r],
+            )  # fmt: skip
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -61,6 +61,9 @@ class Scale:
     head_hidden: int
     head_critics: int
     verifier_steps: int  # rl2-train-verifier (the contrastive verifier)
+    # demo frames at which the base's own P x S candidates are sampled and ranked by distance to the demo chunk
+    # (rl2-train-verifier --candidate_frames): without them the verifier never learns to tell base samples apart
+    verifier_candidate_frames: int
     rollout_episodes: int  # per seed and task
     rollout_seeds: list[int]
     detector_epochs: int
@@ -87,6 +90,7 @@ SCALES = {
     "smoke": Scale(demos_per_task=7, image_size=32,
                    base_steps=4, base_batch=4, base_lr=1e-3, chunk_size=10,
                    steering_steps=4, steering_batch=8, head_hidden=32, head_critics=2, verifier_steps=10,
+                   verifier_candidate_frames=16,
                    rollout_episodes=12, rollout_seeds=[0], detector_epochs=5, detector_grid_seeds=[0],
                    detector_lambda_regs=[1e-3, 1e-2],
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
@@ -101,6 +105,7 @@ SCALES = {
     "small": Scale(demos_per_task=50, image_size=64,
                    base_steps=2000, base_batch=32, base_lr=1e-3, chunk_size=10,
                    steering_steps=1000, steering_batch=128, head_hidden=256, head_critics=4, verifier_steps=600,
+                   verifier_candidate_frames=4000,
                    rollout_episodes=20, rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0],
                    detector_lambda_regs=[1e-3, 1e-2],
                    eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
@@ -109,6 +114,7 @@ SCALES = {
     "paper": Scale(demos_per_task=200, image_size=224,
                    base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
                    steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, verifier_steps=20000,
+                   verifier_candidate_frames=20000,
                    rollout_episodes=100, rollout_seeds=[0, 1, 2], detector_epochs=300, detector_grid_seeds=[0, 1, 2],
                    detector_lambda_regs=[1e-3, 1e-2, 1e-1, 1.0],
                    eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
@@ -383,12 +389,16 @@ class Pipeline:
     def stage_verifier(self) -> dict[str, Any]:
         if self.cfg.verifier != "contrastive":
             return {"verifier": self.cfg.verifier}
+        # the verifier judges the whole executed chunk (the bases here execute all chunk_size actions)
         self.sh("verifier", "rl2-train-verifier", f"--dataset_root={self.demos}", f"--dataset_repo_id={DEMOS_REPO}",
-                f"--policy.path={self.detector_ckpt}", f"--rephrases_path={self.cfg.rephrases_path}",
-                f"--steps={self.s.verifier_steps}", f"--output_dir={self.out / 'verifier'}",
+                f"--policy.path={self.detector_ckpt}", *self._sampling_args(),
+                f"--rephrases_path={self.cfg.rephrases_path}", f"--steps={self.s.verifier_steps}",
+                f"--candidate_frames={self.s.verifier_candidate_frames}",
+                f"--verifier.chunk={self.s.chunk_size}", f"--output_dir={self.out / 'verifier'}",
                 f"--device={self.cfg.device}")  # fmt: skip
         report = json.loads((self.out / "verifier" / "verifier_report.json").read_text())
-        return {"verifier": "contrastive", **{k: v for k, v in report.items() if k.startswith(("top1", "chance"))}}
+        keep = ("top1", "chance", "rank_", "n_ranked")
+        return {"verifier": "contrastive", **{k: v for k, v in report.items() if k.startswith(keep)}}
 
     def eval_modes(self) -> list[str]:
         """The modes evaluated: ``compose_adaptive`` needs a calibrated detector."""

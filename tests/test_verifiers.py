@@ -48,17 +48,68 @@ def test_critic_verifier_scores_correlate_with_return_on_a_toy_mdp():
         assert rho > 0.9, (b, rho)
 
 
+def test_ranking_loss_learns_which_candidates_are_close_to_the_demo_chunk():
+    """Known answer: the demo chunk moves +x in red scenes and −x in blue ones; candidates are that chunk scaled
+    and noised. Trained with the ranking loss alone, the contrastive model must order fresh candidates by their
+    distance to the (unseen) demo chunk: Spearman > 0.8 and a pick far closer than chance (regret < 0.3)."""
+    from lerobot_rl2.configuration_rl2 import VerifierConfig
+    from lerobot_rl2.contrastive import (
+        ContrastiveVerifierModel,
+        VerifierExamples,
+        candidate_ranking,
+        chunk_distances,
+    )
+
+    def examples(n: int, k: int, g: torch.Generator) -> VerifierExamples:
+        red = torch.rand(n, generator=g) < 0.5
+        images = torch.zeros(n, 3, 16, 16)
+        images[red, 0], images[~red, 2] = 1.0, 1.0
+        sign = torch.where(red, 1.0, -1.0).view(n, 1, 1)
+        demo = torch.zeros(n, 4, 2)
+        demo[..., 0] = sign[..., 0] * torch.linspace(0.25, 1.0, 4)
+        scale = torch.rand(n, k, 1, 1, generator=g) * 3 - 1.5  # −1.5 … 1.5 x the demo: some go the wrong way
+        cands = demo.unsqueeze(1) * scale + 0.1 * torch.randn(n, k, 4, 2, generator=g)
+        return VerifierExamples(images=(images * 255).to(torch.uint8), instructions=["put it away"] * n,
+                                history=torch.zeros(n, 0, 2), history_len=torch.zeros(n, dtype=torch.long),
+                                chunks=demo, episode=torch.arange(n).numpy(), candidates=cands,
+                                distances=chunk_distances(cands, demo, torch.ones(2), 4))  # fmt: skip
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    cfg = VerifierConfig(type="contrastive", contrastive_dim=32, contrastive_image_size=16, contrastive_history=0)
+    model = ContrastiveVerifierModel(cfg, action_dim=2)
+    before = candidate_ranking(model, examples(128, 8, g))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    model.train()
+    for _ in range(300):
+        ex = examples(32, 8, g)
+        loss = model.ranking_loss(ex.images.float() / 255, ex.instructions, ex.history, ex.history_len,
+                                  ex.candidates, ex.distances)  # fmt: skip
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = candidate_ranking(model, examples(128, 8, g))
+    assert abs(before["rank_spearman"]) < 0.3, before
+    assert after["rank_spearman"] > 0.8 and after["rank_pick_regret"] < 0.3, after
+
+
 @pytest.fixture(scope="module")
 def trained_contrastive(tiny_base_dirs, tmp_path_factory):
-    """rl2-make-demos (3 tasks, PNG frames) -> rl2-train-verifier into an rl2 checkpoint over the tiny pi0."""
+    """rl2-make-demos (3 tasks, PNG frames) -> rl2-train-verifier into an rl2 checkpoint over the tiny pi0, with
+    the base's own candidates (2 prompts x 2 samples) ranked at 24 training frames and tested at 16 held-out ones."""
     work = tmp_path_factory.mktemp("verifier")
     run_script("make_demos", f"--root={work / 'demos'}", "--tasks=[cube_in_toolbox,carrot_on_plate,cube_on_towel]",
                "--episodes_per_task=6", "--image_size=32", "--use_videos=false")  # fmt: skip
     reph = Path(__file__).resolve().parents[1] / "configs" / "rephrases_piperx.yaml"
     run_script("train_verifier", f"--dataset_root={work / 'demos'}", f"--policy.path={tiny_base_dirs['pi0']}",
                "--policy.steering.hidden_dim=16", "--policy.steering.num_critics=2", f"--rephrases_path={reph}",
-               "--steps=300", "--verifier.contrastive_image_size=32", f"--output_dir={work / 'out'}")  # fmt: skip
+               f"--policy.rephrases_path={reph}", *CANDIDATES, "--steps=300", "--verifier.contrastive_image_size=32",
+               f"--output_dir={work / 'out'}")  # fmt: skip
     return work / "out"
+
+
+CANDIDATES = ["--policy.sampling.num_prompts=2", "--policy.sampling.samples_per_prompt=2", "--candidate_frames=24",
+              "--ranking_val_frames=16"]  # fmt: skip
 
 
 def test_contrastive_verifier_ranks_the_true_chunk_on_held_out_demos(trained_contrastive):
@@ -68,6 +119,11 @@ def test_contrastive_verifier_ranks_the_true_chunk_on_held_out_demos(trained_con
     assert report["top1_perturbed"] > report["chance_perturbed"] + 0.2, report
     assert report["top1_wrong_task"] > report["chance_wrong_task"] + 0.2, report
     assert (trained_contrastive / "plots" / "verifier_loss.png").is_file()
+    # the base's own candidates: P x S = 4 per frame, ranked at the training frames, tested at the held-out ones
+    assert report["n_ranked"] == 24 and report["rank_n"] == 16 and report["rank_candidates"] == 4, report
+    assert -1 <= report["rank_spearman"] <= 1, report
+    assert report["rank_oracle_distance"] <= report["rank_pick_distance"], report
+    assert report["rank_oracle_distance"] < report["rank_random_distance"], report
 
 
 def test_retraining_the_contrastive_verifier_gives_the_same_weights(trained_contrastive, tiny_base_dirs, tmp_path):
@@ -77,7 +133,8 @@ def test_retraining_the_contrastive_verifier_gives_the_same_weights(trained_cont
     for d in ("again", "twice"):
         run_script("train_verifier", f"--dataset_root={trained_contrastive.parent / 'demos'}",
                    f"--policy.path={tiny_base_dirs['pi0']}", "--policy.steering.hidden_dim=16",
-                   "--policy.steering.num_critics=2", f"--rephrases_path={reph}", "--steps=20",
+                   "--policy.steering.num_critics=2", f"--rephrases_path={reph}", f"--policy.rephrases_path={reph}",
+                   *CANDIDATES, "--steps=20",
                    "--verifier.contrastive_image_size=32", f"--output_dir={tmp_path / d}")  # fmt: skip
     a, b = (load_file(tmp_path / d / "pretrained_model" / "model.safetensors") for d in ("again", "twice"))
     keys = [k for k in a if k.startswith("contrastive.")]

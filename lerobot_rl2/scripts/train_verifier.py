@@ -2,12 +2,20 @@
 ``rl2-make-demos``), report its held-out top-1 accuracy, and install it in an rl2 checkpoint.
 
     rl2-train-verifier --dataset_root=data/piperx_demos --policy.path=<rl2 checkpoint or base VLA> \\
-        --rephrases_path=configs/rephrases_piperx.yaml --steps=2000 --output_dir=outputs/rl2_verifier
+        --rephrases_path=configs/rephrases_piperx.yaml --steps=2000 --output_dir=outputs/rl2_verifier \\
+        --candidate_frames=4000 --policy.rephrases_path=configs/rephrases_piperx.yaml \\
+        --policy.sampling.num_prompts=4 --policy.sampling.samples_per_prompt=3 --verifier.chunk=10
 
-This is a policy-free entry point (not a ``lerobot-train`` target): the verifier learns from images, instructions
-and action sequences, never from the base's latents. Writes ``<output_dir>/pretrained_model`` (the rl2
-checkpoint with ``--policy.verifier.type=contrastive``; evaluate it with lerobot-eval), ``verifier_report.json``
-(top-1 accuracy on held-out episodes vs chance, per negative kind) and ``plots/verifier_loss.png``.
+This is not a ``lerobot-train`` target: the verifier learns from images, instructions and action sequences (the
+demos' and, with ``--candidate_frames``, the policy's own samples), never from the base's latents. Writes
+``<output_dir>/pretrained_model`` (the rl2 checkpoint with ``--policy.verifier.type=contrastive``; evaluate it with
+lerobot-eval), ``verifier_report.json`` (top-1 accuracy on held-out episodes vs chance, per negative kind; with
+``--ranking_val_frames``, the ranking of the policy's own candidates on held-out episodes: Spearman, pick / random /
+oracle distance to the demo chunk) and ``plots/verifier_loss.png``. With ``--candidate_frames`` the policy (its
+``--policy.sampling.*`` P x S, its rephrases and steering head) samples its candidates at that many training frames
+and the verifier also learns to rank them by distance to the demo chunk (:mod:`lerobot_rl2.contrastive`).
+``--verifier.chunk``: how many actions of each candidate it judges; set it to the policy's executed actions
+(``n_action_steps``).
 """
 
 import json
@@ -31,6 +39,12 @@ class TrainVerifierConfig:
     batch_size: int = 64
     lr: float = 1e-3
     val_fraction: float = 0.2  # held-out episodes per task
+    # the base's own candidates (P x S of one replanning step, plain and composed) at this many training frames,
+    # evenly spaced, ranked by distance to the demo chunk: the ranking loss (0: InfoNCE only)
+    candidate_frames: int = 0
+    rank_weight: float = 1.0
+    rank_batch_size: int = 64  # frames per ranking batch, each with its P x S candidates (16 ranked worse)
+    ranking_val_frames: int = 256  # held-out frames for the candidate-ranking test (0: skip it)
     seed: int = 0
     device: str = "cpu"
 
@@ -50,8 +64,6 @@ def _split(ex, val_fraction: float):
     """Whole episodes held out: the last ``val_fraction`` of each instruction's episodes."""
     import numpy as np
 
-    from lerobot_rl2.contrastive import VerifierExamples
-
     val_eps = set()
     instr = np.array(ex.instructions)
     for t in sorted(set(ex.instructions)):
@@ -59,14 +71,14 @@ def _split(ex, val_fraction: float):
         n_val = max(1, round(val_fraction * len(eps))) if len(eps) > 1 else 0
         val_eps |= set(eps[len(eps) - n_val :])
     is_val = np.array([e in val_eps for e in ex.episode])
+    return ex.take(np.flatnonzero(~is_val)), ex.take(np.flatnonzero(is_val))
 
-    def take(mask):
-        idx = np.flatnonzero(mask)
-        return VerifierExamples(images=ex.images[idx], instructions=[ex.instructions[i] for i in idx],
-                                history=ex.history[idx], history_len=ex.history_len[idx], chunks=ex.chunks[idx],
-                                episode=ex.episode[idx])  # fmt: skip
 
-    return take(~is_val), take(is_val)
+def _spaced(ex, n: int):
+    """``n`` examples evenly spaced over ``ex`` (all of them if it has fewer)."""
+    import numpy as np
+
+    return ex.take(np.unique(np.linspace(0, len(ex) - 1, min(n, len(ex))).round().astype(int)))
 
 
 def run(cfg: TrainVerifierConfig) -> dict:
@@ -78,7 +90,14 @@ def run(cfg: TrainVerifierConfig) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_rl2 import make_rl2_pre_post_processors
-    from lerobot_rl2.contrastive import ContrastiveVerifierModel, examples_from_dataset, top1_accuracy, train_verifier
+    from lerobot_rl2.contrastive import (
+        ContrastiveVerifierModel,
+        candidate_ranking,
+        examples_from_dataset,
+        sample_base_candidates,
+        top1_accuracy,
+        train_verifier,
+    )
     from lerobot_rl2.rephrases import load_rephrases
     from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
 
@@ -91,15 +110,24 @@ def run(cfg: TrainVerifierConfig) -> dict:
     train, val = _split(ex, cfg.val_fraction)
     if len(set(ex.instructions)) < 2:
         raise ValueError("the verifier learns which actions fit which instruction: give demos of at least two tasks")
+    pcfg = rl2_config_from_path(cfg._policy_path, [*cfg._policy_overrides, f"--device={cfg.device}"])
+    pcfg.verifier = VerifierConfig(**{**asdict(vc), "type": "contrastive", "contrastive_trained": True})
+    torch.manual_seed(cfg.seed)  # heads that a base-only --policy.path leaves untrained start from the same weights
+    policy = load_rl2_policy(pcfg).eval()
+    ranked = val_ranked = None
+    if cfg.candidate_frames > 0:
+        ranked = sample_base_candidates(policy, ds, _spaced(train, cfg.candidate_frames), seed=cfg.seed)
+    if cfg.ranking_val_frames > 0:
+        val_ranked = sample_base_candidates(policy, ds, _spaced(val, cfg.ranking_val_frames), seed=cfg.seed + 1)
     torch.manual_seed(cfg.seed)  # the initialisation too: a re-run trains the same verifier
     model = ContrastiveVerifierModel(vc, ex.chunks.shape[-1])
     rephrases = load_rephrases(cfg.rephrases_path) if cfg.rephrases_path else None
-    losses = train_verifier(model, train, cfg.steps, cfg.batch_size, cfg.lr, rephrases, cfg.seed)
+    losses = train_verifier(model, train, cfg.steps, cfg.batch_size, cfg.lr, rephrases, cfg.seed, ranked,
+                            cfg.rank_weight, cfg.rank_batch_size)  # fmt: skip
     metrics = top1_accuracy(model, val, seed=cfg.seed)
+    if val_ranked is not None:
+        metrics |= candidate_ranking(model, val_ranked)
 
-    pcfg = rl2_config_from_path(cfg._policy_path, [*cfg._policy_overrides, f"--device={cfg.device}"])
-    pcfg.verifier = VerifierConfig(**{**asdict(vc), "type": "contrastive", "contrastive_trained": True})
-    policy = load_rl2_policy(pcfg)
     policy.contrastive.load_state_dict(model.state_dict())
     out = Path(cfg.output_dir)
     ckpt = out / "pretrained_model"
@@ -110,13 +138,16 @@ def run(cfg: TrainVerifierConfig) -> dict:
     fig, ax = plt.subplots(figsize=(5, 3))
     ax.plot(losses, lw=0.8)
     ax.set_xlabel("step")
-    ax.set_ylabel("InfoNCE loss")
-    ax.set_title(f"held-out top-1 {metrics['top1_all']:.2f} (chance {metrics['chance_all']:.2f})", fontsize=9)
+    ax.set_ylabel("InfoNCE loss" + (" + ranking loss" if ranked is not None else ""))
+    title = f"held-out top-1 {metrics['top1_all']:.2f} (chance {metrics['chance_all']:.2f})"
+    if val_ranked is not None:
+        title += f"; base candidates: Spearman {metrics['rank_spearman']:.2f}, regret {metrics['rank_pick_regret']:.2f}"
+    ax.set_title(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "plots" / "verifier_loss.png", dpi=110)
     plt.close(fig)
     report = {"checkpoint": str(ckpt), "n_train": len(train), "n_val": len(val), "final_loss": losses[-1],
-              **metrics}  # fmt: skip
+              "n_ranked": 0 if ranked is None else len(ranked), **metrics}  # fmt: skip
     (out / "verifier_report.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     return report
