@@ -19,6 +19,7 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
 
 Every external step is the command a user would type; each stage's commands and output go to
 ``<output_dir>/logs/<stage>.log`` and a stage is complete once ``<output_dir>/<stage>.done.json`` exists.
+``--redo='[stage,...]'`` runs stages again from scratch (their outputs are removed first).
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ from tqdm import tqdm
 logger = logging.getLogger(__name__)
 
 STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "eval", "report")
+# what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
+STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
+                 "steering": ["steering"],
+                 "detector": ["rollouts", "rollouts_rephrased", "detector_rephrased_tasks.yaml", "detector"],
+                 "verifier": ["verifier"], "eval": ["eval"],
+                 "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_REPHRASES = REPO_ROOT / "configs" / "rephrases_piperx.yaml"
@@ -137,6 +144,9 @@ class PipelineConfig:
     verifier: str = "contrastive"
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
+    # stages to run again from scratch, e.g. after a code change: their outputs are removed first (STAGE_OUTPUTS)
+    # and the later stages then run again too (finished eval runs of the same checkpoint are still kept)
+    redo: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.eval_episodes is not None and self.eval_episodes < 1:
@@ -145,9 +155,12 @@ class PipelineConfig:
             raise ValueError(f"--scale={self.scale!r}: choose one of {sorted(SCALES)}")
         if self.verifier not in VERIFIERS:
             raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
-        bad = [s for s in self.stages if s not in STAGES]
+        bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
         if bad:
-            raise ValueError(f"unknown --stages {bad}; stages are {list(STAGES)}")
+            raise ValueError(f"unknown --stages / --redo {bad}; stages are {list(STAGES)}")
+        left_out = [s for s in self.redo if s not in self.stages]
+        if left_out:
+            raise ValueError(f"--redo={left_out} names stages that --stages={self.stages} leaves out; add them there")
 
     @property
     def sizes(self) -> Scale:
@@ -230,6 +243,8 @@ class Pipeline:
     def run(self) -> Path:
         self._check_same_scale()
         todo = [s for s in STAGES if s in self.cfg.stages]
+        for stage in self.cfg.redo:
+            self.clear(stage)
         for stage in (bar := tqdm(todo, desc="rl2-pipeline", unit="stage")):
             bar.set_postfix_str(stage)
             if self.done_file(stage).is_file() and stage != "report" and not self._eval_resized(stage):
@@ -242,6 +257,19 @@ class Pipeline:
                                                          "scale_name": self.cfg.scale, "scale": asdict(self.s),
                                                          **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
+
+    def clear(self, stage: str) -> None:
+        """Remove what ``stage`` wrote (:data:`STAGE_OUTPUTS`) and its done file (``--redo``)."""
+        import shutil
+
+        for name in STAGE_OUTPUTS[stage]:
+            path = self.out / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+        self.done_file(stage).unlink(missing_ok=True)
+        logger.info("--redo: stage %s starts from scratch", stage)
 
     def _invalidate_after(self, stage: str) -> None:
         """A stage that runs makes the later stages' outputs stale: they are no longer marked done (their work

@@ -87,9 +87,10 @@ def test_a_stage_run_again_makes_later_stages_and_other_checkpoints_eval_runs_st
 
     out = tmp_path / "run"
     shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos"))
-    (out / "verifier.done.json").unlink()
-    _pipeline(out, "--stages=[verifier]")
-    assert (out / "verifier.done.json").is_file() and not (out / "eval.done.json").exists()
+    stale = out / "verifier" / "stale.txt"
+    stale.write_text("from an older verifier")
+    _pipeline(out, "--stages=[verifier]", "--redo=[verifier]")  # from scratch: its old outputs are removed first
+    assert (out / "verifier.done.json").is_file() and not (out / "eval.done.json").exists() and not stale.exists()
     other = out / "eval" / "vanilla" / "cube_in_toolbox" / "seed0"  # as if run with another checkpoint
     ckpt = json.loads((other / "rl2_checkpoint.json").read_text())
     (other / "rl2_checkpoint.json").write_text(json.dumps({**ckpt, "fingerprint": "another"}))
@@ -163,3 +164,9 @@ def test_bad_stage_or_scale_is_a_clear_error(tmp_path):
     r = subprocess.run([str(BIN / "rl2-pipeline"), "--scale=huge", f"--output_dir={tmp_path}"], capture_output=True,
                        text=True, env=ENV, timeout=300)  # fmt: skip
     assert r.returncode != 0 and "--scale='huge'" in r.stderr and "smoke" in r.stderr
+    from lerobot_rl2.pipeline import PipelineConfig
+
+    with pytest.raises(ValueError, match="leaves out; add them there"):
+        PipelineConfig(output_dir=str(tmp_path), stages=["eval", "report"], redo=["verifier"])
+    with pytest.raises(ValueError, match="unknown --stages / --redo"):
+        PipelineConfig(output_dir=str(tmp_path), redo=["verfier"])
