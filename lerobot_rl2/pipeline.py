@@ -446,9 +446,10 @@ class Pipeline:
                 shutil.rmtree(out)
             argv = ["lerobot-eval", f"--policy.path={self.final_ckpt}", f"--policy.mode={mode}", *self._sampling_args(),
                     f"--policy.device={self.cfg.device}", "--env.type=piperx", f"--env.task={task}",
-                    f"--env.image_size={s.image_size}", f"--env.episode_length={s.episode_length}",
-                    f"--eval.n_episodes={s.eval_episodes}", f"--eval.batch_size={min(s.eval_episodes, 10)}",
-                    "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out}"]  # fmt: skip
+                    f"--env.image_size={s.image_size}", f"--env.video_size={s.image_size}",
+                    f"--env.episode_length={s.episode_length}", f"--eval.n_episodes={s.eval_episodes}",
+                    f"--eval.batch_size={min(s.eval_episodes, 10)}", "--eval.use_async_envs=false", f"--seed={seed}",
+                    f"--output_dir={out}"]  # fmt: skip
             with (self.out / "logs" / "eval.log").open("a") as f:
                 f.write(f"\n$ {shlex.join(argv)}\n")
             run_lerobot_eval(argv)
@@ -502,7 +503,9 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
             means = [per_task[t][mode]["mean"] for t in tasks if per_task[t][mode]["mean"] is not None]
             averages[split][mode] = float(np.mean(means)) if means else None
     not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
-    return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": p.cfg.modes,
+    # the table's columns in the usual order (--modes may list them in another: the order the runs are made)
+    modes = sorted(p.cfg.modes, key=lambda m: MODES.index(m) if m in MODES else len(MODES))
+    return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": modes,
             "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
             "not_evaluated": not_evaluated, "verifier": p.cfg.verifier}  # fmt: skip
 

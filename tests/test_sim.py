@@ -76,6 +76,22 @@ def test_randomized_poses_per_seed(env):
     np.testing.assert_allclose(a[1], c[1])
 
 
+def test_video_frames_at_the_observation_size_are_the_observations_own():
+    """``video_size == image_size``: render() gives the front frame of the observation just returned (no second
+    render); another size renders the same view afresh."""
+    small, big = PiperXEnv("cube_in_toolbox", image_size=32, video_size=32), PiperXEnv("cube_in_toolbox", image_size=32)
+    for e in (small, big):
+        e.reset(seed=3)
+    obs = small.reset(seed=3)[0]
+    assert np.array_equal(small.render(), obs["pixels"]["front"]) and big.render().shape == (256, 256, 3)
+    action = np.r_[small.joint_state()[:6] + 0.05, 0.03].astype(np.float32)
+    obs = small.step(action)[0]
+    frame = small.render()
+    assert np.array_equal(frame, obs["pixels"]["front"]) and np.array_equal(frame, small.render_camera("front", 32))
+    for e in (small, big):
+        e.close()
+
+
 def test_bad_actions_are_rejected(env):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="7 finite values"):

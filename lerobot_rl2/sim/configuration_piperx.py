@@ -25,6 +25,9 @@ class PiperXEnvConfig(EnvConfig):
     # End the episode at the first successful step (LeRobot's convention). false: run the full episode_length
     # (info["is_success"] still every step) - equal-length rollouts for detector calibration.
     terminate_on_success: bool = True
+    # frame size of the eval videos (lerobot-eval records its first 10 episodes); = image_size reuses each
+    # observation's frame instead of a second render (rl2-pipeline does so: ~4 s per 50-episode run here)
+    video_size: int = 256
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -63,5 +66,6 @@ class PiperXEnvConfig(EnvConfig):
             "task_file": self.task_file,
             "episode_length": self.episode_length,
             "terminate_on_success": self.terminate_on_success,
+            "video_size": self.video_size,
             "max_episode_steps": self.episode_length,  # consumed by gym.make (TimeLimit, _max_episode_steps)
         }

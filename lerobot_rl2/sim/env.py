@@ -32,11 +32,14 @@ class PiperXEnv(gym.Env):
 
     def __init__(self, task: str | TaskSpec = "cube_in_toolbox", image_size: int = 64, variant: str = "piper",
                  fps: int = 10, task_file: str | None = None, render_mode: str = "rgb_array",
-                 episode_length: int | None = None, terminate_on_success: bool = True):  # fmt: skip
+                 episode_length: int | None = None, terminate_on_success: bool = True, video_size: int = 256,
+                 ):  # fmt: skip
         super().__init__()
         self.spec_task = task if isinstance(task, TaskSpec) else get_task(task, task_file)
         self.variant = variant
         self.image_size = image_size
+        self.video_size = video_size
+        self._front: np.ndarray | None = None  # the last observation's front frame
         self.fps = fps
         self.render_mode = render_mode
         self.max_steps = episode_length or self.spec_task.max_steps
@@ -152,10 +155,16 @@ class PiperXEnv(gym.Env):
         return renderer.render().copy()
 
     def _obs(self) -> dict:
-        return {"pixels": {c: self.render_camera(c) for c in CAMERAS}, "agent_pos": self.joint_state()}
+        pixels = {c: self.render_camera(c) for c in CAMERAS}
+        self._front = pixels["front"]
+        return {"pixels": pixels, "agent_pos": self.joint_state()}
 
     def render(self):
-        return self.render_camera("front", 256)
+        """The front camera at ``video_size`` (lerobot-eval's videos); at the observations' size it is the last
+        observation's frame, of this very state (render is called after reset / step): no second render."""
+        if self.video_size == self.image_size and self._front is not None:
+            return self._front.copy()
+        return self.render_camera("front", self.video_size)
 
     def is_success(self) -> bool:
         half, rim = container_interior(self.spec_task.container)
