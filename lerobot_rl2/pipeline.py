@@ -11,8 +11,9 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    detector predicts *the base's* failure, and its band is calibrated on the base's successes (rollouts in
    ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band); then the SAFE detector and
    its conformal bands (``rl2-train-detector``), giving the final rl2 checkpoint;
-6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos (``rl2-train-verifier``) and installed
-   in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
+6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
+   at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
+   installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
 7. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run);
 8. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
    in-domain and OOD) and ``results.png``.
