@@ -103,6 +103,15 @@ class ContrastiveVerifierModel(nn.Module):
     def similarity(self, obs_emb: Tensor, act_emb: Tensor) -> Tensor:
         return obs_emb @ act_emb.T
 
+    def candidate_similarity(self, obs: Tensor, history: Tensor, history_len: Tensor | None, candidates: Tensor
+                             ) -> Tensor:  # fmt: skip
+        """Cosine of each observation embedding ``obs`` (B, d) with its own K ``candidates`` (B, K, chunk, A), all
+        after that observation's ``history`` → (B, K)."""
+        b, k = candidates.shape[:2]
+        act = self.embed_actions(history.repeat_interleave(k, 0), candidates.flatten(0, 1),
+                                 None if history_len is None else history_len.repeat_interleave(k, 0))  # fmt: skip
+        return (obs.unsqueeze(1) * act.reshape(b, k, -1)).sum(-1)
+
     def loss(self, images: Tensor, instructions: list[str], history: Tensor, chunks: Tensor,
              history_len: Tensor | None = None, hard_negatives: Tensor | None = None) -> Tensor:  # fmt: skip
         """Symmetric InfoNCE; the i-th observation's positive is the i-th action sequence, its negatives the other
@@ -116,13 +125,7 @@ class ContrastiveVerifierModel(nn.Module):
         target = torch.arange(b, device=logits.device)
         col_loss = F.cross_entropy(logits.T, target)
         if hard_negatives is not None:
-            k = hard_negatives.shape[1]
-            neg = self.embed_actions(
-                history.repeat_interleave(k, 0),
-                hard_negatives.flatten(0, 1),
-                None if history_len is None else history_len.repeat_interleave(k, 0),
-            )
-            hard = (obs.unsqueeze(1) * neg.reshape(b, k, -1)).sum(-1) * scale  # (B, K)
+            hard = self.candidate_similarity(obs, history, history_len, hard_negatives) * scale  # (B, K)
             logits = torch.cat([logits, hard], 1)
         return (F.cross_entropy(logits, target) + col_loss) / 2
 
@@ -133,12 +136,9 @@ class ContrastiveVerifierModel(nn.Module):
         per-frame standardised distance. The demo chunk itself is not in the list on purpose: it differs from
         every base sample in style (the expert's jitter), which a model would learn instead of telling good
         samples from bad ones."""
-        b, k = candidates.shape[:2]
         obs = self.embed_observation(images, instructions)
-        act = self.embed_actions(history.repeat_interleave(k, 0), candidates.flatten(0, 1),
-                                 None if history_len is None else history_len.repeat_interleave(k, 0))  # fmt: skip
         scale = self.log_inv_temperature.exp().clamp(max=100.0)
-        pred = F.log_softmax((obs.unsqueeze(1) * act.reshape(b, k, -1)).sum(-1) * scale, -1)
+        pred = F.log_softmax(self.candidate_similarity(obs, history, history_len, candidates) * scale, -1)
         z = (distances - distances.mean(1, keepdim=True)) / distances.std(1, keepdim=True).clamp(min=1e-6)
         return -(F.softmax(-z / temperature, -1) * pred).sum(-1).mean()
 
@@ -240,6 +240,7 @@ def sample_base_candidates(policy, ds, ex: VerifierExamples, modes: tuple[str, .
     saved = cfg.mode, planner.verifier
     recorder = _CandidateRecorder()
     planner.verifier = recorder
+    rephrases = policy._rephrases or {}
     torch.manual_seed(seed)
     out = []
     try:
@@ -248,7 +249,6 @@ def sample_base_candidates(policy, ds, ex: VerifierExamples, modes: tuple[str, .
             rows = ex.index[start : start + batch_size]
             batch = pre(default_collate([{k: ds[int(i)][k] for k in keys} for i in rows]))
             cfg.mode = modes[n % len(modes)]
-            rephrases = policy._rephrases or {}
             prompts = [prompts_for(rephrases, t, t, p) if _key(t) in rephrases else [t] * p for t in batch["task"]]
             planner.plan(batch, prompts, step=0)
             out.append(recorder.actions.flatten(1, 2).float().cpu())
@@ -272,12 +272,8 @@ def candidate_ranking(model: ContrastiveVerifierModel, ex: VerifierExamples, bat
     scores = []
     for start in range(0, len(ex), batch_size):
         sl = slice(start, start + batch_size)
-        cand = ex.candidates[sl]
-        b, k = cand.shape[:2]
         obs = model.embed_observation(ex.images[sl].float() / 255, ex.instructions[sl])
-        act = model.embed_actions(ex.history[sl].repeat_interleave(k, 0), cand.flatten(0, 1),
-                                  ex.history_len[sl].repeat_interleave(k, 0))  # fmt: skip
-        scores.append((obs.unsqueeze(1) * act.reshape(b, k, -1)).sum(-1))
+        scores.append(model.candidate_similarity(obs, ex.history[sl], ex.history_len[sl], ex.candidates[sl]))
     s, d = torch.cat(scores), ex.distances
     pick = d[torch.arange(len(d)), s.argmax(1)].mean().item()
     rand, oracle = d.mean().item(), d.min(1).values.mean().item()
