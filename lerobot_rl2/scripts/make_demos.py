@@ -1,4 +1,6 @@
-"""``rl2-make-demos``: record the scripted expert on PiperX tasks into a LeRobotDataset v3.
+"""``rl2-make-demos``: record a scripted expert into a LeRobotDataset v3 — ours on PiperX tasks (default), or
+Meta-World's own on its tasks in LeRobot's ``--env.type=metaworld`` (``--env=metaworld``, see
+:mod:`lerobot_rl2.metaworld`).
 
 Only successful episodes are kept (the expert's noise makes them imperfect, not failed). Images are stored
 as video (default) or PNG (``--use_videos=false``); features follow ``--env.type=piperx``:
@@ -6,6 +8,7 @@ as video (default) or PNG (``--use_videos=false``); features follow ``--env.type
 string. Re-running resumes: episodes already in the dataset are kept and recording continues from there.
 
     rl2-make-demos --root=data/piperx_demos --tasks='[cube_in_toolbox,carrot_on_plate]' --episodes_per_task=50
+    rl2-make-demos --env=metaworld --root=data/mw_demos --tasks='[button-press-v3]' --use_videos=false
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ JOINT_NAMES = [f"joint{i + 1}" for i in range(6)] + ["gripper"]
 
 @dataclass
 class MakeDemosConfig:
+    env: str = "piperx"  # piperx (our sim) | metaworld (LeRobot's Meta-World suite; its experts, its 480² frames)
     root: str = "data/piperx_demos"
     repo_id: str = "local/piperx_demos"
     tasks: list[str] = field(default_factory=lambda: ["cube_in_toolbox", "carrot_on_plate"])
@@ -35,8 +39,8 @@ class MakeDemosConfig:
     # YAML/JSON {instruction: [phrasings]}: episode k of a task is recorded with phrasing k mod (1 + len), the
     # instruction itself first (language augmentation for the base VLA); None: the instruction only
     instructions_path: str | None = None
-    waypoint_noise: float = 0.003
-    action_noise: float = 0.005
+    waypoint_noise: float = 0.003  # piperx only
+    action_noise: float = 0.005  # Gaussian noise on each expert action (joint targets; Meta-World: in [-1, 1])
     max_attempts_factor: int = 3  # give up on a task after this many attempts per wanted episode
 
 
@@ -52,6 +56,15 @@ def _features(image_size: int, use_videos: bool) -> dict:
 
 
 def run(cfg: MakeDemosConfig):
+    if cfg.env == "metaworld":
+        if cfg.use_videos:
+            raise ValueError("--env=metaworld writes images (PNG) only: pass --use_videos=false")
+        from lerobot_rl2.metaworld import record_demos
+
+        return record_demos(Path(cfg.root), cfg.repo_id, cfg.tasks, cfg.episodes_per_task, cfg.image_size, cfg.seed,
+                            cfg.instructions_path, cfg.action_noise, cfg.max_attempts_factor)  # fmt: skip
+    if cfg.env != "piperx":
+        raise ValueError(f"--env={cfg.env!r}: choose piperx or metaworld")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_rl2.rephrases import load_rephrases, phrasings
