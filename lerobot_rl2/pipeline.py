@@ -1,5 +1,9 @@
 """``rl2-pipeline``: the whole RL² chain on the bundled sim, offline, resumable, stage by stage.
 
+``--suite=piperx`` (default) runs it on our PiperX sim (OOD = unseen prompts of the trained tasks);
+``--suite=metaworld`` on LeRobot's ``--env.type=metaworld`` with Meta-World's own scripted experts (OOD = held-out
+tasks of the trained family: see :data:`SUITES`).
+
 Stages (each skips work already done and can be run alone with ``--stages='[name,...]'``):
 
 1. ``demos``    — scripted-expert demonstrations of the in-domain tasks (``rl2-make-demos``);
@@ -49,8 +53,9 @@ STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": [
                  "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_REPHRASES = REPO_ROOT / "configs" / "rephrases_piperx.yaml"
-DEFAULT_INSTRUCTIONS = REPO_ROOT / "configs" / "instructions_piperx_train.yaml"  # the demos' language augmentation
+CONFIGS = REPO_ROOT / "configs"
+DEFAULT_REPHRASES = CONFIGS / "rephrases_piperx.yaml"
+DEFAULT_INSTRUCTIONS = CONFIGS / "instructions_piperx_train.yaml"  # the demos' language augmentation
 DEMOS_REPO = "local/rl2_pipeline_demos"
 
 
@@ -92,6 +97,10 @@ class Scale:
     # α is chosen by balanced accuracy counting a failure as detected only when flagged in the first half of the
     # episode (rl2-train-detector --detect_by): flagged anywhere, the surest, latest band wins, too late to steer
     detector_detect_by: float = 0.5
+    # envs stepped together in evals and rollouts (one policy call each step). A vector env steps its finished envs
+    # until the last one is done, so where a step is dear (Meta-World's 480² renders) 1 is cheaper: each episode
+    # then costs its own length, not the longest of its batch
+    env_batch: int = 10
 
 
 SCALES = {
@@ -132,14 +141,43 @@ SCALES = {
 MODES = ["vanilla", "repeated", "rephrase", "compose_always", "compose_adaptive"]
 
 
+@dataclass(frozen=True)
+class Suite:
+    """What a run is made on: a LeRobot env type, its language tables, and what it changes in each scale."""
+
+    env_type: str
+    title: str  # for the report
+    rephrases: Path  # test-time rephrases of every task's instruction (--policy.rephrases_path)
+    instructions: Path  # training-time phrasings of the in-domain instructions (the demos' language augmentation)
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # scale name → Scale fields
+
+
+_BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-v3", "button-press-topdown-wall-v3"])
+# Meta-World: LeRobot's env fixes 500-step episodes (success ends one) and 480² frames (~0.1 s a step on 2 CPU cores
+# with software rendering, so a failed episode costs ~1 min); the instruction is the task's own, so the detector has
+# no rephrased rollouts, and the OOD tasks are held-out members of the trained family (a wall in the way)
+_MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 0, "env_batch": 1}
+SUITES = {
+    "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS),
+    "metaworld": Suite("metaworld", "Meta-World (button-press family)", CONFIGS / "rephrases_metaworld.yaml",
+                       CONFIGS / "instructions_metaworld_train.yaml", overrides={
+                           "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1},
+                           # sized so that a run ends within a few hours on 2 CPU cores: most of it is rendering
+                           "small": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1], "demos_per_task": 30,
+                                     "rollout_episodes": 10, "eval_episodes": 10, "eval_seeds": [0]},
+                           "paper": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1]}}),
+}  # fmt: skip
+
+
 @dataclass
 class PipelineConfig:
     output_dir: str = "outputs/rl2_pipeline"
     scale: str = "small"  # smoke | small | paper
+    suite: str = "piperx"  # piperx (our sim) | metaworld (LeRobot's --env.type=metaworld): see SUITES
     stages: list[str] = field(default_factory=lambda: list(STAGES))
     modes: list[str] = field(default_factory=lambda: list(MODES))
-    rephrases_path: str = str(DEFAULT_REPHRASES)
-    instructions_path: str | None = str(DEFAULT_INSTRUCTIONS)  # phrasings the demos are recorded with
+    rephrases_path: str | None = None  # default: the suite's
+    instructions_path: str | None = None  # phrasings the demos are recorded with; default: the suite's
     # which verifier scores the candidates: contrastive (CoVer-style, trained on the demos: the paper's) or critic
     # (the steering head's Q; trained on expert data only it cannot tell good actions from bad ones)
     verifier: str = "contrastive"
@@ -154,6 +192,10 @@ class PipelineConfig:
             raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
         if self.scale not in SCALES:
             raise ValueError(f"--scale={self.scale!r}: choose one of {sorted(SCALES)}")
+        if self.suite not in SUITES:
+            raise ValueError(f"--suite={self.suite!r}: choose one of {sorted(SUITES)}")
+        self.rephrases_path = self.rephrases_path or str(SUITES[self.suite].rephrases)
+        self.instructions_path = self.instructions_path or str(SUITES[self.suite].instructions)
         if self.verifier not in VERIFIERS:
             raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
@@ -165,12 +207,13 @@ class PipelineConfig:
 
     @property
     def sizes(self) -> Scale:
-        s = SCALES[self.scale]
+        s = replace(SCALES[self.scale], **SUITES[self.suite].overrides.get(self.scale, {}))
         return s if self.eval_episodes is None else replace(s, eval_episodes=self.eval_episodes)
 
     def command(self) -> str:
         """The rl2-pipeline command line of this run (for the report)."""
-        extra = "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
+        extra = "" if self.suite == "piperx" else f" --suite={self.suite}"
+        extra += "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
         extra += "" if self.verifier == "contrastive" else f" --verifier={self.verifier}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"
 
@@ -233,13 +276,17 @@ class Pipeline:
                                f"{log}:\n" + "\n".join(tail))  # fmt: skip
 
     def _check_same_scale(self) -> None:
-        """A finished stage of another scale in this output dir would be silently re-used: refuse."""
+        """A finished stage of another scale or suite in this output dir would be silently re-used: refuse."""
         for stage in STAGES:
             done = self.done_file(stage)
-            other = json.loads(done.read_text()).get("scale_name") if done.is_file() else None
-            if other is not None and other != self.cfg.scale:
-                raise ValueError(f"{self.out} holds a --scale={other} run ({done.name}); this is --scale="
-                                 f"{self.cfg.scale}: give another --output_dir")  # fmt: skip
+            if not done.is_file():
+                continue
+            info = json.loads(done.read_text())
+            other = (info.get("scale_name", self.cfg.scale), info.get("suite", "piperx"))
+            if other != (self.cfg.scale, self.cfg.suite):
+                raise ValueError(f"{self.out} holds a --scale={other[0]} --suite={other[1]} run ({done.name}); "
+                                 f"this is --scale={self.cfg.scale} --suite={self.cfg.suite}: give another "
+                                 "--output_dir")  # fmt: skip
 
     def run(self) -> Path:
         self._check_same_scale()
@@ -255,7 +302,8 @@ class Pipeline:
             t0 = time.time()
             extra = getattr(self, f"stage_{stage}")() or {}
             self.done_file(stage).write_text(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1),
-                                                         "scale_name": self.cfg.scale, "scale": asdict(self.s),
+                                                         "scale_name": self.cfg.scale, "suite": self.cfg.suite,
+                                                         "scale": asdict(self.s),
                                                          **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
 
@@ -309,19 +357,19 @@ class Pipeline:
     # ------------------------------------------------------------------------------------ stages
     def stage_demos(self) -> None:
         s = self.s
-        self.sh("demos", "rl2-make-demos", f"--root={self.demos}", f"--repo_id={DEMOS_REPO}",
+        self.sh("demos", "rl2-make-demos", f"--env={self.cfg.suite}", f"--root={self.demos}", f"--repo_id={DEMOS_REPO}",
                 f"--tasks=[{','.join(s.in_domain)}]", f"--episodes_per_task={s.demos_per_task}",
                 f"--image_size={s.image_size}", "--use_videos=false",
                 *([f"--instructions_path={self.cfg.instructions_path}"] if self.cfg.instructions_path else []),
                 )  # fmt: skip
 
     def stage_base(self) -> None:
-        from .tiny_bases import default_features, make_tiny_base
+        from .tiny_bases import make_tiny_base
 
         s = self.s
         init = self.out / "base_init"
         if not (init / "model.safetensors").is_file():
-            inputs, outputs = default_features(image_hw=(s.image_size, s.image_size))
+            inputs, outputs = self.demo_features()
             make_tiny_base("smolvla", init, input_features=inputs, output_features=outputs, chunk_size=s.chunk_size,
                            seed=0)  # fmt: skip
         train_dir = self.out / "base"
@@ -337,6 +385,39 @@ class Pipeline:
                 f"--policy.device={self.cfg.device}", f"--output_dir={train_dir}", "--wandb.enable=false",
                 "--log_freq=50")  # fmt: skip
 
+    def demo_features(self) -> tuple[dict, dict]:
+        """The base's input and output features: the demos' (images, state; action)."""
+        from lerobot.configs.types import FeatureType
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+        from lerobot.utils.feature_utils import dataset_to_policy_features
+
+        feats = dataset_to_policy_features(LeRobotDatasetMetadata(DEMOS_REPO, root=self.demos).features)
+        inputs = {k: f for k, f in feats.items() if f.type is not FeatureType.ACTION}
+        return inputs, {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
+
+    def verifier_camera(self) -> str:
+        """The camera the contrastive verifier reads: the demos' front camera (PiperX), else their first image."""
+        from lerobot.configs.types import FeatureType
+
+        cams = [k for k, f in self.demo_features()[0].items() if f.type is FeatureType.VISUAL]
+        return next((c for c in cams if c.endswith(".front")), cams[0])
+
+    def env_args(self, task: str, rollouts: bool = False, task_file: str | None = None) -> list[str]:
+        """``--env.*`` arguments of one task, for lerobot-eval or the detector's ``rollouts`` (from ``task_file``)."""
+        s = self.s
+        if self.cfg.suite == "metaworld":  # LeRobot's env: its own frame size and episode length
+            return ["--env.type=metaworld", f"--env.task={task}", "--env.obs_type=pixels_agent_pos"]
+        args = [
+            "--env.type=piperx",
+            f"--env.task={task}",
+            f"--env.image_size={s.image_size}",
+            f"--env.episode_length={s.episode_length}",
+            *([f"--env.task_file={task_file}"] if task_file else []),
+        ]
+        if not rollouts:
+            return [*args, f"--env.video_size={s.image_size}"]
+        return [*args, "--env.terminate_on_success=false"]
+
     def stage_latents(self) -> None:
         self.sh("latents", "rl2-extract-latents", f"--repo_id={DEMOS_REPO}", f"--root={self.demos}",
                 f"--base_policy_path={self.base_ckpt}", f"--output_dir={self.out / 'latents'}", "--horizon=4",
@@ -344,8 +425,9 @@ class Pipeline:
 
     def _head_args(self) -> list[str]:
         s = self.s
+        action_dim = next(iter(self.demo_features()[1].values())).shape[0]  # the head covers the whole action
         return [f"--policy.steering.hidden_dim={s.head_hidden}", f"--policy.steering.num_critics={s.head_critics}",
-                "--policy.steering.horizon=4"]  # fmt: skip
+                "--policy.steering.horizon=4", f"--policy.steering.action_dims={action_dim}"]  # fmt: skip
 
     def stage_steering(self) -> None:
         s = self.s
@@ -375,7 +457,8 @@ class Pipeline:
 
             tasks = list(load_task_file(task_file))
         roots = [self.out / "rollouts"]
-        self._collect_rollouts(tasks, task_file, s.rollout_episodes, s.rollout_seeds, roots[0])
+        self._collect_rollouts(tasks, self.env_args(tasks[0], rollouts=True, task_file=task_file), s.rollout_episodes,
+                               s.rollout_seeds, roots[0])  # fmt: skip
         if s.detector_rephrase_episodes:
             from .rephrases import load_rephrases
             from .sim.tasks import rephrased_tasks, save_task_file
@@ -383,8 +466,9 @@ class Pipeline:
             variants = rephrased_tasks(tasks, load_rephrases(self.cfg.rephrases_path), task_file)
             path = save_task_file(variants, self.out / "detector_rephrased_tasks.yaml")
             roots.append(self.out / "rollouts_rephrased")
-            self._collect_rollouts(list(variants), str(path), s.detector_rephrase_episodes,
-                                   [max(s.rollout_seeds) + 1], roots[1])  # fmt: skip
+            env = self.env_args(next(iter(variants)), rollouts=True, task_file=str(path))
+            self._collect_rollouts(list(variants), env, s.detector_rephrase_episodes, [max(s.rollout_seeds) + 1],
+                                   roots[1])  # fmt: skip
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
 
@@ -401,16 +485,13 @@ class Pipeline:
                 f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
                 f"--detect_by={s.detector_detect_by}", f"--device={self.cfg.device}")  # fmt: skip
 
-    def _collect_rollouts(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
+    def _collect_rollouts(self, tasks: list[str], env_args: list[str], episodes: int, seeds: list[int],
                           root: Path) -> None:  # fmt: skip
         """The base's own rollouts (``vanilla``) on ``tasks``, with latents, for the detector."""
-        s = self.s
         self.sh("detector", "rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
-                *self._sampling_args(), "--env.type=piperx", f"--env.task={tasks[0]}",
-                *([f"--env.task_file={task_file}"] if task_file else []), f"--env.image_size={s.image_size}",
-                f"--env.episode_length={s.episode_length}", "--env.terminate_on_success=false",
-                f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
-                f"--seeds=[{','.join(map(str, seeds))}]", f"--root={root}", f"--device={self.cfg.device}")  # fmt: skip
+                *self._sampling_args(), *env_args, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
+                f"--seeds=[{','.join(map(str, seeds))}]", f"--batch_size={self.s.env_batch}", f"--root={root}",
+                f"--device={self.cfg.device}")  # fmt: skip
 
     def eval_dir(self, mode: str, task: str, seed: int) -> Path:
         return self.out / "eval" / mode / task / f"seed{seed}"
@@ -423,7 +504,8 @@ class Pipeline:
                 f"--policy.path={self.detector_ckpt}", *self._sampling_args(),
                 f"--rephrases_path={self.cfg.rephrases_path}", f"--steps={self.s.verifier_steps}",
                 f"--candidate_frames={self.s.verifier_candidate_frames}",
-                f"--verifier.chunk={self.s.chunk_size}", f"--output_dir={self.out / 'verifier'}",
+                f"--verifier.chunk={self.s.chunk_size}", f"--verifier.camera={self.verifier_camera()}",
+                f"--output_dir={self.out / 'verifier'}",
                 f"--device={self.cfg.device}")  # fmt: skip
         report = json.loads((self.out / "verifier" / "verifier_report.json").read_text())
         keep = ("top1", "chance", "rank_", "n_ranked")
@@ -446,11 +528,10 @@ class Pipeline:
 
                 shutil.rmtree(out)
             argv = ["lerobot-eval", f"--policy.path={self.final_ckpt}", f"--policy.mode={mode}", *self._sampling_args(),
-                    f"--policy.device={self.cfg.device}", "--env.type=piperx", f"--env.task={task}",
-                    f"--env.image_size={s.image_size}", f"--env.video_size={s.image_size}",
-                    f"--env.episode_length={s.episode_length}", f"--eval.n_episodes={s.eval_episodes}",
-                    f"--eval.batch_size={min(s.eval_episodes, 10)}", "--eval.use_async_envs=false", f"--seed={seed}",
-                    f"--output_dir={out}"]  # fmt: skip
+                    f"--policy.device={self.cfg.device}", *self.env_args(task),
+                    f"--eval.n_episodes={s.eval_episodes}",
+                    f"--eval.batch_size={min(s.eval_episodes, s.env_batch)}", "--eval.use_async_envs=false",
+                    f"--seed={seed}", f"--output_dir={out}"]  # fmt: skip
             with (self.out / "logs" / "eval.log").open("a") as f:
                 f.write(f"\n$ {shlex.join(argv)}\n")
             run_lerobot_eval(argv)
@@ -508,7 +589,8 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     modes = sorted(p.cfg.modes, key=lambda m: MODES.index(m) if m in MODES else len(MODES))
     return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": modes,
             "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
-            "not_evaluated": not_evaluated, "verifier": p.cfg.verifier}  # fmt: skip
+            "not_evaluated": not_evaluated, "verifier": p.cfg.verifier,
+            "suite": SUITES[p.cfg.suite].title}  # fmt: skip
 
 
 def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
@@ -516,7 +598,7 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
         return "n/a" if v["mean"] is None else f"{v['mean']:.1f} ± {v['std']:.1f}"
 
     modes = r["modes"]
-    lines = [f"# RL² on the PiperX sim — success rate (%), `--scale={r['scale']}`", "",
+    lines = [f"# RL² on {r.get('suite', 'the PiperX sim')} — success rate (%), `--scale={r['scale']}`", "",
              f"{r['episodes_per_seed']} episodes × seeds {r['seeds']} per cell (mean ± std over seeds); candidates "
              f"ranked by the {r['verifier']} verifier.", "",
              "| task | split | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]  # fmt: skip

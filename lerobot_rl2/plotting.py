@@ -138,7 +138,7 @@ def plot_results(results: dict[str, Any], path: str | Path) -> Path:
         ax.set_title(title, fontsize=8)
         ax.set_ylim(0, 100)
     axes[0][0].set_ylabel("success rate (%)")
-    fig.suptitle(f"RL² on the PiperX sim, --scale={results['scale']}", fontsize=9)
+    fig.suptitle(f"RL² on {results.get('suite', 'the PiperX sim')}, --scale={results['scale']}", fontsize=9)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

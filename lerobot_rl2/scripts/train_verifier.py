@@ -104,10 +104,13 @@ def run(cfg: TrainVerifierConfig) -> dict:
     vc = cfg.verifier
     ds = LeRobotDataset(cfg.dataset_repo_id, root=cfg.dataset_root)
     if vc.camera not in ds.meta.features:
-        cams = [k for k in ds.meta.features if k.startswith("observation.images")]
+        cams = [k for k, f in ds.meta.features.items() if f["dtype"] in ("image", "video")]
         raise ValueError(f"the dataset has no {vc.camera!r} (it has {cams}); set --verifier.camera")
     ex = examples_from_dataset(ds, vc.camera, vc.contrastive_history, vc.chunk)
     train, val = _split(ex, cfg.val_fraction)
+    if len(val) == 0:
+        raise ValueError("no episode can be held out for validation: every instruction of the dataset has one episode; "
+                         "record more episodes per instruction")  # fmt: skip
     if len(set(ex.instructions)) < 2:
         raise ValueError("the verifier learns which actions fit which instruction: give demos of at least two tasks")
     pcfg = rl2_config_from_path(cfg._policy_path, [*cfg._policy_overrides, f"--device={cfg.device}"])

@@ -1,0 +1,143 @@
+"""LeRobot's Meta-World suite with this plugin: the MuJoCo-4 fix (in-process and in async workers), the scripted-expert
+demos (what the base is trained on is what it sees at evaluation), and ``rl2-pipeline --suite=metaworld`` end to end
+(outputs well-formed, not their values)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from lerobot_rl2.pipeline import SUITES, PipelineConfig  # imports the plugin, as lerobot-eval does
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+TASK = "button-press-v3"
+
+
+def _env_cfg(task: str = TASK):
+    from lerobot.envs.configs import MetaworldEnv
+
+    return MetaworldEnv(task=task)
+
+
+@pytest.mark.parametrize("use_async", [False, True])
+def test_lerobot_metaworld_envs_reset_and_step_on_this_mujoco(use_async):
+    from lerobot.envs.factory import make_env
+
+    envs = make_env(_env_cfg(), n_envs=1, use_async_envs=use_async)
+    vec = next(iter(next(iter(envs.values())).values()))
+    try:
+        obs, _ = vec.reset(seed=[3])
+        assert obs["pixels"].shape == (1, 480, 480, 3) and obs["agent_pos"].shape == (1, 4)
+        _, _, _, _, info = vec.step(np.zeros((1, 4), np.float32))
+        assert "is_success" in info or "final_info" in info
+        assert vec.call("task_description")[0] == "Press a button"
+    finally:
+        vec.close()
+
+
+def test_the_weld_fix_writes_metaworlds_values_in_the_wider_rows():
+    import mujoco
+
+    from lerobot_rl2.metaworld import _WELD
+    from lerobot_rl2.metaworld_env import MetaworldEnv
+
+    env = MetaworldEnv(task=TASK)
+    env.reset(seed=0)
+    model = env._env.model
+    welds = [i for i in range(model.neq) if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD]
+    assert welds
+    for i in welds:
+        assert np.allclose(model.eq_data[i][: len(_WELD)], _WELD) and not model.eq_data[i][len(_WELD) :].any()
+    env.close()
+
+
+def test_expert_demos_hold_what_the_base_sees_at_evaluation(tmp_path):
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.common.vla_utils import resize_with_pad
+    from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+    from lerobot_rl2.metaworld import run_expert_episode
+    from lerobot_rl2.metaworld_env import MetaworldEnv
+    from lerobot_rl2.scripts.make_demos import MakeDemosConfig, run
+
+    root = tmp_path / "demos"
+    instructions = str(SUITES["metaworld"].instructions)
+    ds = run(MakeDemosConfig(env="metaworld", root=str(root), repo_id="local/mw", tasks=[TASK], episodes_per_task=2,
+                             image_size=32, use_videos=False, instructions_path=instructions))  # fmt: skip
+    ds = LeRobotDataset("local/mw", root=root)
+    assert ds.meta.total_episodes == 2
+    assert [t[0] for t in ds.meta.episodes["tasks"]] == ["Press a button", "press the button"]  # phrasing k of k
+    assert ds.features[OBS_IMAGE]["shape"] == (32, 32, 3) and ds.features[OBS_STATE]["shape"] == (4,)
+    frame0 = ds[0]
+    assert frame0[ACTION].abs().max() <= 1.0
+
+    # the same episode again: its first frame, as SmolVLA resizes the env's 480² frame at evaluation
+    env = MetaworldEnv(task=TASK)
+    seen = []
+    ok = run_expert_episode(env, 10_000_000, np.random.default_rng(10_000_000), 0.005,
+                            on_step=lambda obs, action: seen.append((obs, action)))  # fmt: skip
+    env.close()
+    assert ok and len(seen) == ds.meta.episodes["length"][0]  # the episode ended when the task succeeded
+    img = torch.from_numpy(seen[0][0]["pixels"].copy()).permute(2, 0, 1)[None].float() / 255.0
+    at_eval = resize_with_pad(img, 32, 32, pad_value=0)[0]
+    assert (frame0[OBS_IMAGE] - at_eval).abs().max() <= 0.5 / 255 + 1e-6  # rounding to uint8 only
+    assert np.allclose(frame0[OBS_STATE].numpy(), seen[0][0]["agent_pos"], atol=1e-6)
+    assert np.allclose(frame0[ACTION].numpy(), seen[0][1])
+
+
+def test_unknown_metaworld_task_or_videos_is_a_clear_error(tmp_path):
+    from lerobot_rl2.scripts.make_demos import MakeDemosConfig, run
+
+    with pytest.raises(ValueError, match="unknown Meta-World tasks"):
+        run(MakeDemosConfig(env="metaworld", root=str(tmp_path / "a"), tasks=["press-v9"], use_videos=False))
+    with pytest.raises(ValueError, match="--use_videos=false"):
+        run(MakeDemosConfig(env="metaworld", root=str(tmp_path / "b"), tasks=[TASK]))
+    with pytest.raises(ValueError, match="--suite="):
+        PipelineConfig(suite="libero")
+
+
+def test_pipeline_on_metaworld_smoke(tmp_path):
+    out = tmp_path / "run"
+    s = PipelineConfig(suite="metaworld", scale="smoke").sizes
+    r = subprocess.run([str(BIN / "rl2-pipeline"), "--suite=metaworld", "--scale=smoke", "--modes=[compose_always]",
+                        f"--output_dir={out}"], capture_output=True, text=True, env=ENV, timeout=1500)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert s.in_domain == ["button-press-v3", "button-press-topdown-v3"] and s.ood == ["button-press-wall-v3"]
+    assert "--env.type=metaworld" in (out / "logs" / "detector.log").read_text()
+    assert "rl2-make-demos --env=metaworld" in (out / "logs" / "demos.log").read_text()
+    res = json.loads((out / "results.json").read_text())
+    assert res["suite"] == SUITES["metaworld"].title and res["in_domain"] == s.in_domain and res["ood"] == s.ood
+    for task in s.in_domain + s.ood:
+        info = json.loads((out / "eval" / "compose_always" / task / "seed0" / "eval_info.json").read_text())
+        assert info["overall"]["n_episodes"] == s.eval_episodes
+        assert 0.0 <= res["per_task"][task]["compose_always"]["mean"] <= 100.0
+    table = (out / "results.md").read_text()
+    assert table.startswith("# RL² on Meta-World") and "--suite=metaworld" in table
+    assert (out / "results.png").stat().st_size > 10_000
+
+
+def test_render_returns_the_frame_a_second_render_would_give():
+    from lerobot.envs.metaworld import MetaworldEnv as LeRobotMetaworldEnv
+
+    from lerobot_rl2.metaworld_env import MetaworldEnv
+
+    env = MetaworldEnv(task=TASK)
+    obs, _ = env.reset(seed=5)
+    frames = [(env.render(), LeRobotMetaworldEnv.render(env), obs["pixels"])]
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.5, 0.2, -0.3, 0.0], np.float32))
+        frames.append((env.render(), LeRobotMetaworldEnv.render(env), obs["pixels"]))
+    env.close()
+    for cached, rendered, observed in frames:
+        assert np.array_equal(cached, rendered) and np.array_equal(cached, observed)
+    assert not np.array_equal(frames[0][0], frames[-1][0])  # the arm moved: the frames are not all one
