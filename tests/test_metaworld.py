@@ -82,7 +82,7 @@ def test_expert_demos_hold_what_the_base_sees_at_evaluation(tmp_path):
     assert frame0[ACTION].abs().max() <= 1.0
 
     # the same episode again: its first frame, as SmolVLA resizes the env's 480² frame at evaluation
-    env = MetaworldEnv(task=TASK)
+    env = MetaworldEnv(task=TASK, obs_type="pixels_agent_pos")
     seen = []
     ok = run_expert_episode(env, 10_000_000, np.random.default_rng(10_000_000), 0.005,
                             on_step=lambda obs, action: seen.append((obs, action)))  # fmt: skip

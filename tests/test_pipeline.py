@@ -154,10 +154,12 @@ def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
     assert "### failure tuples" in (out / "scaling" / "scaling_law.md").read_text()
 
 
-def test_an_output_dir_of_another_scale_is_refused(smoke):
-    r = subprocess.run([str(BIN / "rl2-pipeline"), "--scale=small", f"--output_dir={smoke[0]}"], capture_output=True,
-                       text=True, env=ENV, timeout=300)  # fmt: skip
-    assert r.returncode != 0 and "holds a --scale=smoke run" in r.stderr and "another --output_dir" in r.stderr
+def test_an_output_dir_of_another_scale_or_suite_is_refused(smoke):
+    for other in ("--scale=small", "--suite=metaworld"):
+        r = subprocess.run([str(BIN / "rl2-pipeline"), other, f"--output_dir={smoke[0]}"], capture_output=True,
+                           text=True, env=ENV, timeout=300)  # fmt: skip
+        assert r.returncode != 0 and "holds a --scale=smoke --suite=piperx run" in r.stderr, other
+        assert "another --output_dir" in r.stderr
 
 
 def test_bad_stage_or_scale_is_a_clear_error(tmp_path):
