@@ -84,7 +84,7 @@ def check_labels(rollouts: list[Rollout], where: str = "the rollouts") -> None:
     if n_fail == 0 or n_succ == 0:
         missing = "failed" if n_fail == 0 else "successful"
         raise RolloutError(
-            f"{where} hold {n_succ} successful and {n_fail} failed episodes: a failure detector needs both, and the "
+            f"{where}: {n_succ} successful and {n_fail} failed episodes. A failure detector needs both, and the "
             f"conformal band needs successful ones. Collect rollouts that include {missing} episodes (more episodes, "
             "harder / easier tasks, or another policy mode) with rl2-collect-rollouts."
         )
