@@ -141,55 +141,36 @@ def record_demos(root: Path, repo_id: str, tasks: list[str], episodes_per_task: 
                  instructions_path: str | None, action_noise: float, max_attempts_factor: int) -> Any:  # fmt: skip
     """Successful scripted-expert episodes of each Meta-World task into a LeRobotDataset (resumes, like the PiperX
     demos). Episode k of a task is recorded with phrasing k mod (1 + n) of its LeRobot instruction."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.metaworld import TASK_DESCRIPTIONS
     from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
-    from tqdm import tqdm
+
+    from .demos import open_demo_dataset, record_task
+    from .metaworld_env import MetaworldEnv
 
     unknown = [t for t in tasks if t.removeprefix("metaworld-") not in TASK_DESCRIPTIONS]
     if unknown:
         raise ValueError(f"unknown Meta-World tasks {unknown}; LeRobot's are {sorted(TASK_DESCRIPTIONS)}")
     alternatives = load_rephrases(instructions_path) if instructions_path else {}
-    if (root / "meta" / "info.json").is_file():
-        ds = LeRobotDataset.resume(repo_id, root=root)
-        done: dict[str, int] = {}
-        for t in ds.meta.episodes["tasks"]:
-            done[t[0]] = done.get(t[0], 0) + 1
-    else:
-        ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, root=root, robot_type="sawyer",
-                                   features=demo_features(image_size), use_videos=False)  # fmt: skip
-        done = {}
-    from .metaworld_env import MetaworldEnv
-
+    ds, done = open_demo_dataset(root, repo_id, fps=FPS, robot_type="sawyer", features=demo_features(image_size),
+                                 use_videos=False)  # fmt: skip
     for ti, task in enumerate(tasks):
         env = MetaworldEnv(task=task, obs_type="pixels_agent_pos")
-        options = phrasings(alternatives, env.task_description)
-        have = sum(done.get(t, 0) for t in set(options))
-        bar = tqdm(total=episodes_per_task, initial=have, desc=task)
-        attempt = 0
-        while have < episodes_per_task:
-            if attempt >= max_attempts_factor * episodes_per_task:
-                raise RuntimeError(f"Meta-World's expert failed {attempt} times in a row on {task!r}: lower "
-                                   "--action_noise")  # fmt: skip
+
+        def attempt(have: int, tries: int, env: Any = env, ti: int = ti) -> list[dict] | None:
             frames: list[dict] = []
 
-            def record(obs: dict, action: np.ndarray, frames: list[dict] = frames) -> None:
+            def record(obs: dict, action: np.ndarray) -> None:
                 frames.append({OBS_IMAGE: resize_frame(obs["pixels"], image_size),
                                OBS_STATE: np.asarray(obs["agent_pos"], np.float32), ACTION: action})  # fmt: skip
 
             # disjoint from lerobot-eval's seeds (--seed + episode index) and per task and attempt
-            episode_seed = 10_000_000 + seed * 1_000_000 + ti * 10_000 + have * 10 + attempt % 10
-            rng = np.random.default_rng(episode_seed)
-            ok = run_expert_episode(env, episode_seed, rng, action_noise, on_step=record)
-            attempt += 1
-            if not ok:
-                continue
-            for f in frames:
-                ds.add_frame({**f, "task": options[have % len(options)]})
-            ds.save_episode()
-            have, attempt = have + 1, 0
-            bar.update(1)
-        bar.close()
+            episode_seed = 10_000_000 + seed * 1_000_000 + ti * 10_000 + have * 10 + tries % 10
+            ok = run_expert_episode(env, episode_seed, np.random.default_rng(episode_seed), action_noise, record)
+            return frames if ok else None
+
+        options = phrasings(alternatives, env.task_description)
+        give_up = "Meta-World's expert keeps failing: lower --action_noise"
+        record_task(ds, done, task, options, episodes_per_task, attempt, give_up, max_attempts_factor)
         env.close()
     ds.finalize()
     return ds

@@ -206,8 +206,12 @@ class PipelineConfig:
             raise ValueError(f"--redo={left_out} names stages that --stages={self.stages} leaves out; add them there")
 
     @property
+    def suite_spec(self) -> Suite:
+        return SUITES[self.suite]
+
+    @property
     def sizes(self) -> Scale:
-        s = replace(SCALES[self.scale], **SUITES[self.suite].overrides.get(self.scale, {}))
+        s = replace(SCALES[self.scale], **self.suite_spec.overrides.get(self.scale, {}))
         return s if self.eval_episodes is None else replace(s, eval_episodes=self.eval_episodes)
 
     def command(self) -> str:
@@ -357,7 +361,8 @@ class Pipeline:
     # ------------------------------------------------------------------------------------ stages
     def stage_demos(self) -> None:
         s = self.s
-        self.sh("demos", "rl2-make-demos", f"--env={self.cfg.suite}", f"--root={self.demos}", f"--repo_id={DEMOS_REPO}",
+        self.sh("demos", "rl2-make-demos", f"--env={self.cfg.suite_spec.env_type}", f"--root={self.demos}",
+                f"--repo_id={DEMOS_REPO}",
                 f"--tasks=[{','.join(s.in_domain)}]", f"--episodes_per_task={s.demos_per_task}",
                 f"--image_size={s.image_size}", "--use_videos=false",
                 *([f"--instructions_path={self.cfg.instructions_path}"] if self.cfg.instructions_path else []),
@@ -405,10 +410,11 @@ class Pipeline:
     def env_args(self, task: str, rollouts: bool = False, task_file: str | None = None) -> list[str]:
         """``--env.*`` arguments of one task, for lerobot-eval or the detector's ``rollouts`` (from ``task_file``)."""
         s = self.s
-        if self.cfg.suite == "metaworld":  # LeRobot's env: its own frame size and episode length
-            return ["--env.type=metaworld", f"--env.task={task}", "--env.obs_type=pixels_agent_pos"]
+        env_type = self.cfg.suite_spec.env_type
+        if env_type == "metaworld":  # LeRobot's env: its own frame size and episode length
+            return [f"--env.type={env_type}", f"--env.task={task}", "--env.obs_type=pixels_agent_pos"]
         args = [
-            "--env.type=piperx",
+            f"--env.type={env_type}",
             f"--env.task={task}",
             f"--env.image_size={s.image_size}",
             f"--env.episode_length={s.episode_length}",
@@ -590,7 +596,7 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": modes,
             "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
             "not_evaluated": not_evaluated, "verifier": p.cfg.verifier,
-            "suite": SUITES[p.cfg.suite].title}  # fmt: skip
+            "suite": p.cfg.suite_spec.title}  # fmt: skip
 
 
 def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:

@@ -21,7 +21,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import draccus
 import numpy as np
-from tqdm import tqdm
 
 JOINT_NAMES = [f"joint{i + 1}" for i in range(6)] + ["gripper"]
 
@@ -65,58 +64,37 @@ def run(cfg: MakeDemosConfig):
                             cfg.instructions_path, cfg.action_noise, cfg.max_attempts_factor)  # fmt: skip
     if cfg.env != "piperx":
         raise ValueError(f"--env={cfg.env!r}: choose piperx or metaworld")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+    from lerobot_rl2.demos import open_demo_dataset, record_task
     from lerobot_rl2.rephrases import load_rephrases, phrasings
     from lerobot_rl2.sim import CAMERAS
     from lerobot_rl2.sim.env import PiperXEnv
     from lerobot_rl2.sim.expert import ExpertConfig, ScriptedExpert, run_episode
 
     alternatives = load_rephrases(cfg.instructions_path) if cfg.instructions_path else {}
-    root = Path(cfg.root)
-    if (root / "meta" / "info.json").is_file():
-        ds = LeRobotDataset.resume(cfg.repo_id, root=root)
-        done: dict[str, int] = {}  # episodes per task string
-        for t in ds.meta.episodes["tasks"]:
-            done[t[0]] = done.get(t[0], 0) + 1
-    else:
-        feats = _features(cfg.image_size, cfg.use_videos)
-        ds = LeRobotDataset.create(
-            repo_id=cfg.repo_id, fps=10, root=root, robot_type="piperx", features=feats, use_videos=cfg.use_videos
-        )
-        done = {}
+    feats = _features(cfg.image_size, cfg.use_videos)
+    ds, done = open_demo_dataset(Path(cfg.root), cfg.repo_id, fps=10, robot_type="piperx", features=feats,
+                                 use_videos=cfg.use_videos)  # fmt: skip
     expert = ScriptedExpert(
         ExpertConfig(waypoint_noise=cfg.waypoint_noise, action_noise=cfg.action_noise), seed=cfg.seed
     )
     for ti, task in enumerate(cfg.tasks):
         env = PiperXEnv(task, image_size=cfg.image_size)
-        options = phrasings(alternatives, env.task_description)
-        have = sum(done.get(t, 0) for t in set(options))
-        bar = tqdm(total=cfg.episodes_per_task, initial=have, desc=task)
-        attempt = 0
-        while have < cfg.episodes_per_task:
-            if attempt >= cfg.max_attempts_factor * cfg.episodes_per_task:
-                raise RuntimeError(f"the expert keeps failing on {task!r}; check the task definition")
-            frames = []
 
-            def record(obs, action, info, frames=frames):
+        def attempt(have: int, tries: int, env: PiperXEnv = env, ti: int = ti) -> list[dict] | None:
+            frames: list[dict] = []
+
+            def record(obs, action, info):
                 frame = {f"observation.images.{c}": obs["pixels"][c] for c in CAMERAS}
                 frame.update({"observation.state": obs["agent_pos"], "action": np.asarray(action, np.float32)})
                 frames.append(frame)
 
             # seeds are disjoint per task and attempt: re-runs record new, reproducible episodes
-            seed = cfg.seed * 1_000_000 + ti * 10_000 + have * 10 + attempt % 10
-            ok = run_episode(env, expert, seed, on_step=record)
-            attempt += 1
-            if not ok:
-                continue
-            for f in frames:
-                ds.add_frame({**f, "task": options[have % len(options)]})
-            ds.save_episode()
-            have += 1
-            attempt = 0
-            bar.update(1)
-        bar.close()
+            seed = cfg.seed * 1_000_000 + ti * 10_000 + have * 10 + tries % 10
+            return frames if run_episode(env, expert, seed, on_step=record) else None
+
+        options = phrasings(alternatives, env.task_description)
+        give_up = "the expert keeps failing: check the task definition"
+        record_task(ds, done, task, options, cfg.episodes_per_task, attempt, give_up, cfg.max_attempts_factor)
         env.close()
     ds.finalize()
     return ds
