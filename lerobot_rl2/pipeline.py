@@ -57,6 +57,15 @@ CONFIGS = REPO_ROOT / "configs"
 DEFAULT_REPHRASES = CONFIGS / "rephrases_piperx.yaml"
 DEFAULT_INSTRUCTIONS = CONFIGS / "instructions_piperx_train.yaml"  # the demos' language augmentation
 DEMOS_REPO = "local/rl2_pipeline_demos"
+# lerobot-eval resets episode i with --seed + i (and seeds torch with --seed): eval seed k starts its episodes at
+# EVAL_SEED_BASE + k * EVAL_SEED_STRIDE, so the seeds see disjoint initial states, none of them a demo's or a
+# detector rollout's (those reset with seeds below 10^8)
+EVAL_SEED_BASE, EVAL_SEED_STRIDE = 1_000_000_000, 1_000_000
+
+
+def eval_start_seed(seed: int) -> int:
+    """lerobot-eval's ``--seed`` for the pipeline's eval seed ``seed``."""
+    return EVAL_SEED_BASE + seed * EVAL_SEED_STRIDE
 
 
 @dataclass
@@ -299,7 +308,7 @@ class Pipeline:
             self.clear(stage)
         for stage in (bar := tqdm(todo, desc="rl2-pipeline", unit="stage")):
             bar.set_postfix_str(stage)
-            if self.done_file(stage).is_file() and stage != "report" and not self._eval_resized(stage):
+            if self.done_file(stage).is_file() and stage != "report" and not self._eval_stale(stage):
                 logger.info("stage %s already done", stage)
                 continue
             self._invalidate_after(stage)
@@ -344,19 +353,24 @@ class Pipeline:
         return h.hexdigest()[:16]
 
     def finished_run(self, mode: str, task: str, seed: int, fingerprint: str) -> dict[str, Any] | None:
-        """The ``overall`` block of a finished eval run of this size and checkpoint, else None."""
+        """The ``overall`` block of a finished eval run of this size, checkpoint and start seed, else None."""
         out = self.eval_dir(mode, task, seed)
         info, ckpt = out / "eval_info.json", out / "rl2_checkpoint.json"
-        if not (info.is_file() and ckpt.is_file()) or json.loads(ckpt.read_text())["fingerprint"] != fingerprint:
+        if not (info.is_file() and ckpt.is_file()):
+            return None
+        made = json.loads(ckpt.read_text())
+        if made["fingerprint"] != fingerprint or made.get("start_seed") != eval_start_seed(seed):
             return None
         overall = json.loads(info.read_text())["overall"]
         return overall if overall["n_episodes"] == self.s.eval_episodes else None
 
-    def _eval_resized(self, stage: str) -> bool:
-        """A finished eval stage ran another number of episodes (``--eval_episodes``): run it again."""
+    def _eval_stale(self, stage: str) -> bool:
+        """A finished eval stage that lacks a run of this size, checkpoint and start seed (``--eval_episodes``, or
+        runs an older version made from other seeds): run it again (its finished runs are kept)."""
         if stage != "eval":
             return False
-        return json.loads(self.done_file(stage).read_text())["scale"]["eval_episodes"] != self.s.eval_episodes
+        fingerprint = self.ckpt_fingerprint()
+        return any(not self.finished_run(m, t, k, fingerprint) for m, t, k in self.eval_runs())
 
     # ------------------------------------------------------------------------------------ stages
     def stage_demos(self) -> None:
@@ -521,11 +535,15 @@ class Pipeline:
         """The modes evaluated: ``compose_adaptive`` needs a calibrated detector."""
         return [m for m in self.cfg.modes if not (m == "compose_adaptive" and self.detector_problem)]
 
+    def eval_runs(self) -> list[tuple[str, str, int]]:
+        """(mode, task, seed) of every lerobot-eval run of the eval stage, in run order."""
+        s = self.s
+        return [(m, t, k) for m in self.eval_modes() for t in s.in_domain + s.ood for k in s.eval_seeds]
+
     def stage_eval(self) -> None:
         s = self.s
-        runs = [(m, t, k) for m in self.eval_modes() for t in s.in_domain + s.ood for k in s.eval_seeds]
         fingerprint = self.ckpt_fingerprint()
-        for mode, task, seed in tqdm(runs, desc="lerobot-eval", unit="run"):
+        for mode, task, seed in tqdm(self.eval_runs(), desc="lerobot-eval", unit="run"):
             out = self.eval_dir(mode, task, seed)
             if self.finished_run(mode, task, seed, fingerprint):
                 continue
@@ -537,12 +555,12 @@ class Pipeline:
                     f"--policy.device={self.cfg.device}", *self.env_args(task),
                     f"--eval.n_episodes={s.eval_episodes}",
                     f"--eval.batch_size={min(s.eval_episodes, s.env_batch)}", "--eval.use_async_envs=false",
-                    f"--seed={seed}", f"--output_dir={out}"]  # fmt: skip
+                    f"--seed={eval_start_seed(seed)}", f"--output_dir={out}"]  # fmt: skip
             with (self.out / "logs" / "eval.log").open("a") as f:
                 f.write(f"\n$ {shlex.join(argv)}\n")
             run_lerobot_eval(argv)
-            (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(self.final_ckpt),
-                                                                 "fingerprint": fingerprint}))  # fmt: skip
+            made = {"path": str(self.final_ckpt), "fingerprint": fingerprint, "start_seed": eval_start_seed(seed)}
+            (out / "rl2_checkpoint.json").write_text(json.dumps(made))
 
     def stage_report(self) -> None:
         from .plotting import plot_results
@@ -593,7 +611,8 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
     # the table's columns in the usual order (--modes may list them in another: the order the runs are made)
     modes = sorted(p.cfg.modes, key=lambda m: MODES.index(m) if m in MODES else len(MODES))
-    return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds, "modes": modes,
+    return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds,
+            "start_seeds": [eval_start_seed(k) for k in s.eval_seeds], "modes": modes,
             "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
             "not_evaluated": not_evaluated, "verifier": p.cfg.verifier,
             "suite": p.cfg.suite_spec.title}  # fmt: skip
@@ -605,8 +624,9 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
 
     modes = r["modes"]
     lines = [f"# RL² on {r.get('suite', 'the PiperX sim')} — success rate (%), `--scale={r['scale']}`", "",
-             f"{r['episodes_per_seed']} episodes × seeds {r['seeds']} per cell (mean ± std over seeds); candidates "
-             f"ranked by the {r['verifier']} verifier.", "",
+             f"{r['episodes_per_seed']} episodes × seeds {r['seeds']} per cell (mean ± std over seeds; seed k resets "
+             f"its episodes from `--seed={EVAL_SEED_BASE} + {EVAL_SEED_STRIDE}·k`, so no two share an initial state); "
+             f"candidates ranked by the {r['verifier']} verifier.", "",
              "| task | split | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]  # fmt: skip
     for split in ("in_domain", "ood"):
         for task in r[split]:

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_rl2.pipeline import MODES, SCALES, STAGES
+from lerobot_rl2.pipeline import MODES, SCALES, STAGES, eval_start_seed
+from lerobot_rl2.rollouts import env_seed
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -64,22 +65,32 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert all(f"| {t} |" in table for t in s.in_domain + s.ood) and table.count("**average**") == 2
     assert (out / "results.png").stat().st_size > 10_000
     assert "lerobot-train --policy.type=rl2" in (out / "logs" / "steering.log").read_text()  # the user's commands
+    # eval seed k resets from its own block of initial states, recorded with the run
+    assert res["start_seeds"] == [eval_start_seed(k) for k in s.eval_seeds]
+    paper = SCALES["paper"]
+    assert all(eval_start_seed(k) + paper.eval_episodes <= eval_start_seed(k + 1) for k in range(10))
+    assert env_seed(max(paper.rollout_seeds) + 1, paper.rollout_episodes) < eval_start_seed(0)  # not a rollout's
+    for f in (out / "eval").rglob("rl2_checkpoint.json"):
+        assert json.loads(f.read_text())["start_seed"] == eval_start_seed(int(f.parent.name.removeprefix("seed")))
+    assert f"--seed={eval_start_seed(s.eval_seeds[0])} " in (out / "logs" / "eval.log").read_text()
 
 
-def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(smoke):
+def test_rerun_skips_finished_work_and_redoes_only_what_is_missing_or_from_other_seeds(smoke):
     out, _ = smoke
     infos = sorted((out / "eval").rglob("eval_info.json"))
     assert len(infos) == len(MODES) * len(SCALES["smoke"].in_domain + SCALES["smoke"].ood)
     before = {f: f.stat().st_mtime_ns for f in infos}
     missing = out / "eval" / "rephrase" / "cube_in_toolbox" / "seed0"
     (missing / "eval_info.json").unlink()
-    (out / "eval.done.json").unlink()
+    older = out / "eval" / "vanilla" / "carrot_on_plate" / "seed0"  # as an older version wrote it: no start seed
+    made = json.loads((older / "rl2_checkpoint.json").read_text())
+    (older / "rl2_checkpoint.json").write_text(json.dumps({k: v for k, v in made.items() if k != "start_seed"}))
     base_done = (out / "base.done.json").read_text()
-    _pipeline(out)
+    _pipeline(out)  # the eval stage is done, but not all of its runs are
     assert (out / "base.done.json").read_text() == base_done  # earlier stages not re-run
     after = {f: f.stat().st_mtime_ns for f in sorted((out / "eval").rglob("eval_info.json"))}
     redone = [f for f in after if f not in before or after[f] != before[f]]
-    assert redone == [missing / "eval_info.json"]
+    assert redone == sorted([missing / "eval_info.json", older / "eval_info.json"])
 
 
 def test_a_stage_run_again_makes_later_stages_and_other_checkpoints_eval_runs_stale(smoke, tmp_path):
@@ -94,13 +105,17 @@ def test_a_stage_run_again_makes_later_stages_and_other_checkpoints_eval_runs_st
     other = out / "eval" / "vanilla" / "cube_in_toolbox" / "seed0"  # as if run with another checkpoint
     ckpt = json.loads((other / "rl2_checkpoint.json").read_text())
     (other / "rl2_checkpoint.json").write_text(json.dumps({**ckpt, "fingerprint": "another"}))
+    reseeded = out / "eval" / "repeated" / "cube_in_toolbox" / "seed0"  # as if run from another start seed
+    (reseeded / "rl2_checkpoint.json").write_text(json.dumps({**ckpt, "start_seed": 0}))
     infos = sorted((out / "eval").rglob("eval_info.json"))
     before = {f: f.stat().st_mtime_ns for f in infos}
     _pipeline(out)
     redone = [f for f in infos if f.stat().st_mtime_ns != before[f]]
-    # the verifier re-trains to the same weights (seeded), so only the other checkpoint's run is redone
-    assert redone == [other / "eval_info.json"]
-    assert json.loads((other / "rl2_checkpoint.json").read_text())["fingerprint"] == ckpt["fingerprint"]
+    # the verifier re-trains to the same weights (seeded), so only those two runs are redone
+    assert redone == sorted([other / "eval_info.json", reseeded / "eval_info.json"])
+    for run in (other, reseeded):  # recorded again, as this checkpoint's and this seed's
+        made = json.loads((run / "rl2_checkpoint.json").read_text())
+        assert (made["fingerprint"], made["start_seed"]) == (ckpt["fingerprint"], ckpt["start_seed"])
 
 
 def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reported(smoke, tmp_path):
