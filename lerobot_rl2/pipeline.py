@@ -186,7 +186,8 @@ class PipelineConfig:
     stages: list[str] = field(default_factory=lambda: list(STAGES))
     modes: list[str] = field(default_factory=lambda: list(MODES))
     rephrases_path: str | None = None  # default: the suite's
-    instructions_path: str | None = None  # phrasings the demos are recorded with; default: the suite's
+    # phrasings the demos are recorded with; default: the suite's; "none": each task's instruction only
+    instructions_path: str | None = None
     # which verifier scores the candidates: contrastive (CoVer-style, trained on the demos: the paper's) or critic
     # (the steering head's Q; trained on expert data only it cannot tell good actions from bad ones)
     verifier: str = "contrastive"
@@ -204,7 +205,10 @@ class PipelineConfig:
         if self.suite not in SUITES:
             raise ValueError(f"--suite={self.suite!r}: choose one of {sorted(SUITES)}")
         self.rephrases_path = self.rephrases_path or str(SUITES[self.suite].rephrases)
-        self.instructions_path = self.instructions_path or str(SUITES[self.suite].instructions)
+        if self.instructions_path == "none":  # no language augmentation
+            self.instructions_path = ""
+        elif not self.instructions_path:
+            self.instructions_path = str(SUITES[self.suite].instructions)
         if self.verifier not in VERIFIERS:
             raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]

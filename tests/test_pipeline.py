@@ -187,3 +187,18 @@ def test_bad_stage_or_scale_is_a_clear_error(tmp_path):
         PipelineConfig(output_dir=str(tmp_path), stages=["eval", "report"], redo=["verifier"])
     with pytest.raises(ValueError, match="unknown --stages / --redo"):
         PipelineConfig(output_dir=str(tmp_path), redo=["verfier"])
+
+
+def test_language_tables_default_to_the_suites_and_none_records_the_instruction_only(tmp_path, monkeypatch):
+    from lerobot_rl2.pipeline import SUITES, Pipeline, PipelineConfig
+
+    for suite in SUITES:
+        cfg = PipelineConfig(output_dir=str(tmp_path / suite), suite=suite)
+        assert (cfg.instructions_path, cfg.rephrases_path) == (str(SUITES[suite].instructions),
+                                                               str(SUITES[suite].rephrases))  # fmt: skip
+    calls = []
+    monkeypatch.setattr(Pipeline, "sh", lambda self, stage, *argv: calls.append(argv))
+    Pipeline(PipelineConfig(output_dir=str(tmp_path / "plain"), instructions_path="none")).stage_demos()
+    Pipeline(PipelineConfig(output_dir=str(tmp_path / "aug"))).stage_demos()
+    assert not any(a.startswith("--instructions_path") for a in calls[0])
+    assert f"--instructions_path={SUITES['piperx'].instructions}" in calls[1]
