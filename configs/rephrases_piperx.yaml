@@ -74,3 +74,19 @@ set the orange vegetable down where dinner is served:
   - set the orange veggie down where dinner is served
   - move the orange vegetable to where dinner is served
   - put the orange vegetable where the dinner is served
+the red cube belongs in the toolbox, take care of it:
+  - the red cube belongs in the toolbox, see to it
+  - the red cube goes with the toolbox, deal with it
+  - take care of the red cube, it belongs in the toolbox
+  - the red cube has its place in the toolbox
+  - see that the red cube ends up in the toolbox
+  - the red cube should be in the toolbox, handle it
+  - make sure the red cube is in the toolbox
+set the carrot down where dinner is served:
+  - put the carrot down where dinner is served
+  - place the carrot where dinner gets served
+  - leave the carrot where we serve dinner
+  - the carrot goes where dinner is served
+  - set the carrot where dinner is served
+  - move the carrot to where dinner is served
+  - put the carrot where dinner will be served

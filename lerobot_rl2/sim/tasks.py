@@ -3,8 +3,10 @@
 A task names the object to move (shape, size, colour), the container it must end up in or on, the
 distractors, the instruction, the ranges of the randomized initial poses and the lighting. The built-in set
 mirrors the paper's real-robot tasks — ``cube_in_toolbox``, ``carrot_on_plate`` (in-domain), ``tape_in_toolbox``
-(unseen object), ``screwdriver_in_toolbox`` (unseen object + tape distractor) — plus an OOD-prompt variant of
-each in-domain task (the same scene, a red-team instruction) and a few more in-domain tasks of the same family.
+(unseen object), ``screwdriver_in_toolbox`` (unseen object + tape distractor) — plus OOD-prompt variants of the
+first two (the same scene, another instruction): ``*_ood_prompt`` names nothing as trained ("the small crimson
+block belongs with the tools"), ``*_ood_mild`` keeps the trained object and container names ("the red cube belongs
+in the toolbox") — and a few more in-domain tasks of the same family.
 """
 
 from __future__ import annotations
@@ -84,10 +86,16 @@ _OOD = {
     "cube_in_toolbox": "the small crimson block belongs with the tools, take care of it",
     "carrot_on_plate": "set the orange vegetable down where dinner is served",
 }
+# milder OOD prompts: the object and the container named as in training, the rest worded as the OOD prompts
+_OOD_MILD = {
+    "cube_in_toolbox": "the red cube belongs in the toolbox, take care of it",
+    "carrot_on_plate": "set the carrot down where dinner is served",
+}
 TASKS: dict[str, TaskSpec] = {t.name: t for t in _BUILTIN}
-for _name, _instruction in _OOD.items():
-    TASKS[f"{_name}_ood_prompt"] = replace(TASKS[_name], name=f"{_name}_ood_prompt", instruction=_instruction,
-                                           split="ood_prompt")  # fmt: skip
+for _suffix, _table in (("ood_prompt", _OOD), ("ood_mild", _OOD_MILD)):
+    for _name, _instruction in _table.items():
+        TASKS[f"{_name}_{_suffix}"] = replace(TASKS[_name], name=f"{_name}_{_suffix}", instruction=_instruction,
+                                              split="ood_prompt")  # fmt: skip
 IN_DOMAIN = [n for n, t in TASKS.items() if t.split == "in_domain"]
 
 
