@@ -18,7 +18,8 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
 6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
    at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
    installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
-7. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run);
+7. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run;
+   seed k resets from its own block of initial states, :func:`eval_start_seed`);
 8. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
    in-domain and OOD) and ``results.png``.
 
