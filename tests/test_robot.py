@@ -227,13 +227,18 @@ def test_lerobot_calibrate_writes_the_zero_offset_without_moving(tmp_path):
 
     ch = _channel()
     arm = acquire_sim_arm(ch, "piper", "cube_in_toolbox", "new")
+    start = arm.joints()[:6].copy()
     try:
         _run_cli(lerobot_calibrate, ["lerobot-calibrate", "--robot.type=piperx", "--robot.id=arm1",
                                      f"--robot.calibration_dir={tmp_path}", f"--robot.can_channel={ch}",
                                      "--robot.can_interface=virtual", "--robot.sim_arm=true"])  # fmt: skip
         cal = json.loads((tmp_path / "arm1.json").read_text())
         assert [cal[f"joint_{i}"]["homing_offset"] for i in range(1, 7)] == [0, 2000, -2000, 0, 0, 0]
-        assert arm.joint_commands == []
+        # no motion: at most the disconnect's hold at the measured pose (whether the sim arm has read it off the
+        # bus by now is a race), never another target
+        assert len(arm.joint_commands) <= 1
+        for c in arm.joint_commands:
+            np.testing.assert_allclose(c, start, atol=1e-4)
     finally:
         release_sim_arm(arm)
 
