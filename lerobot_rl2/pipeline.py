@@ -13,8 +13,10 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
 4. ``steering`` — the steering head (``lerobot-train --policy.type=rl2``);
 5. ``detector`` — rollouts of the base alone (the rl2 policy in ``vanilla`` mode, ``rl2-collect-rollouts``): the
    detector predicts *the base's* failure, and its band is calibrated on the base's successes (rollouts in
-   ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band); then the SAFE detector and
-   its conformal bands (``rl2-train-detector``), giving the final rl2 checkpoint;
+   ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band), under the in-domain
+   instructions, their test-time rephrases and unseen wordings of them (``configs/detector_wordings_piperx.yaml``:
+   failures the wording predicts from step 0); then the SAFE detector and its conformal bands
+   (``rl2-train-detector``), giving the final rl2 checkpoint;
 6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
    at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
    installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
@@ -49,7 +51,8 @@ STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "eval"
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
-                 "detector": ["rollouts", "rollouts_rephrased", "detector_rephrased_tasks.yaml", "detector"],
+                 "detector": ["rollouts", "rollouts_rephrased", "detector_rephrased_tasks.yaml",
+                              "rollouts_unseen_wordings", "detector_wording_tasks.yaml", "detector"],
                  "verifier": ["verifier"], "eval": ["eval"],
                  "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
@@ -57,6 +60,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = REPO_ROOT / "configs"
 DEFAULT_REPHRASES = CONFIGS / "rephrases_piperx.yaml"
 DEFAULT_INSTRUCTIONS = CONFIGS / "instructions_piperx_train.yaml"  # the demos' language augmentation
+DEFAULT_DETECTOR_WORDINGS = CONFIGS / "detector_wordings_piperx.yaml"  # unseen wordings, detector rollouts only
 DEMOS_REPO = "local/rl2_pipeline_demos"
 # lerobot-eval resets episode i with --seed + i (and seeds torch with --seed): eval seed k starts its episodes at
 # EVAL_SEED_BASE + k * EVAL_SEED_STRIDE, so the seeds see disjoint initial states, none of them a demo's or a
@@ -104,6 +108,10 @@ class Scale:
     # prompts from; the OOD prompts stay unseen), one seed: the detector learns that wording alone is no failure
     # signal and the combined band (the OOD tasks') is calibrated on successes under varied prompts. 0: none
     detector_rephrase_episodes: int = 0
+    # episodes per *unseen* wording of each detector task's instruction (the suite's detector wordings: never
+    # trained on, never evaluated), one more seed: the base fails under most of them from the first steps, so the
+    # detector learns what a failure that the wording alone predicts looks like at step 0. 0: none
+    detector_wording_episodes: int = 0
     # α is chosen by balanced accuracy counting a failure as detected only when flagged in the first half of the
     # episode (rl2-train-detector --detect_by): flagged anywhere, the surest, latest band wins, too late to steer
     detector_detect_by: float = 0.5
@@ -123,7 +131,7 @@ SCALES = {
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"], ood=["cube_in_toolbox_ood_prompt"],
                    detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml"),
-                   detector_rephrase_episodes=1),
+                   detector_rephrase_episodes=1, detector_wording_episodes=1),
     # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
     # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts
     # from random weights). The latents are written without images, so the steering head trains at ~2 steps/s at
@@ -137,7 +145,8 @@ SCALES = {
                    detector_lambda_regs=[1e-3, 1e-2],
                    eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
-                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=10),
+                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=10,
+                   detector_wording_episodes=10),
     "paper": Scale(demos_per_task=200, image_size=224,
                    base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
                    steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, verifier_steps=20000,
@@ -146,7 +155,8 @@ SCALES = {
                    detector_lambda_regs=[1e-3, 1e-2, 1e-1, 1.0],
                    eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
-                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=25),
+                   ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=25,
+                   detector_wording_episodes=25),
 }  # fmt: skip
 MODES = ["vanilla", "repeated", "rephrase", "compose_always", "compose_adaptive"]
 
@@ -160,15 +170,19 @@ class Suite:
     rephrases: Path  # test-time rephrases of every task's instruction (--policy.rephrases_path)
     instructions: Path  # training-time phrasings of the in-domain instructions (the demos' language augmentation)
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # scale name → Scale fields
+    # unseen wordings of the in-domain instructions for the detector's rollouts (Scale.detector_wording_episodes)
+    detector_wordings: Path | None = None
 
 
 _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-v3", "button-press-topdown-wall-v3"])
 # Meta-World: LeRobot's env fixes 500-step episodes (success ends one) and 480² frames (~0.1 s a step on 2 CPU cores
 # with software rendering, so a failed episode costs ~1 min); the instruction is the task's own, so the detector has
 # no rephrased rollouts, and the OOD tasks are held-out members of the trained family (a wall in the way)
-_MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 0, "env_batch": 1}
+_MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 0,
+       "detector_wording_episodes": 0, "env_batch": 1}  # fmt: skip
 SUITES = {
-    "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS),
+    "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS,
+                    detector_wordings=DEFAULT_DETECTOR_WORDINGS),
     "metaworld": Suite("metaworld", "Meta-World (button-press family)", CONFIGS / "rephrases_metaworld.yaml",
                        CONFIGS / "instructions_metaworld_train.yaml", overrides={
                            "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1},
@@ -189,6 +203,9 @@ class PipelineConfig:
     rephrases_path: str | None = None  # default: the suite's
     # phrasings the demos are recorded with; default: the suite's; "none": each task's instruction only
     instructions_path: str | None = None
+    # unseen wordings for the detector's rollouts (see Scale.detector_wording_episodes); default: the suite's;
+    # "none": no such rollouts
+    detector_wordings_path: str | None = None
     # which verifier scores the candidates: contrastive (CoVer-style, trained on the demos: the paper's) or critic
     # (the steering head's Q; trained on expert data only it cannot tell good actions from bad ones)
     verifier: str = "contrastive"
@@ -210,6 +227,10 @@ class PipelineConfig:
             self.instructions_path = ""
         elif not self.instructions_path:
             self.instructions_path = str(SUITES[self.suite].instructions)
+        if self.detector_wordings_path == "none":
+            self.detector_wordings_path = ""
+        elif not self.detector_wordings_path:
+            self.detector_wordings_path = str(self.suite_spec.detector_wordings or "")
         if self.verifier not in VERIFIERS:
             raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
@@ -493,7 +514,16 @@ class Pipeline:
             roots.append(self.out / "rollouts_rephrased")
             env = self.env_args(next(iter(variants)), rollouts=True, task_file=str(path))
             self._collect_rollouts(list(variants), env, s.detector_rephrase_episodes, [max(s.rollout_seeds) + 1],
-                                   roots[1])  # fmt: skip
+                                   roots[-1])  # fmt: skip
+        if s.detector_wording_episodes and self.cfg.detector_wordings_path:
+            from .sim.tasks import rephrased_tasks, save_task_file
+
+            variants = rephrased_tasks(tasks, self.detector_wordings(tasks, task_file), task_file, suffix="wording")
+            path = save_task_file(variants, self.out / "detector_wording_tasks.yaml")
+            roots.append(self.out / "rollouts_unseen_wordings")
+            env = self.env_args(next(iter(variants)), rollouts=True, task_file=str(path))
+            self._collect_rollouts(list(variants), env, s.detector_wording_episodes, [max(s.rollout_seeds) + 2],
+                                   roots[-1])  # fmt: skip
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
 
@@ -509,6 +539,28 @@ class Pipeline:
                 f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
                 f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
                 f"--detect_by={s.detector_detect_by}", f"--device={self.cfg.device}")  # fmt: skip
+
+    def detector_wordings(self, tasks: list[str], task_file: str | None = None) -> dict[str, list[str]]:
+        """The detector's unseen wordings (``--detector_wordings_path``), refused if one of them is a wording the
+        base was trained on or a mode is evaluated with: the instruction of an evaluated task or of a detector task
+        (``tasks``, from ``task_file``), or one of their rephrases."""
+        from .rephrases import load_rephrases, phrasings, shared_wordings
+        from .sim.tasks import get_task
+
+        wordings = load_rephrases(self.cfg.detector_wordings_path)
+        rephrases = load_rephrases(self.cfg.rephrases_path)
+        known = [p for ps in load_rephrases(self.cfg.instructions_path).values() for p in ps] if (
+            self.cfg.instructions_path) else []  # fmt: skip
+        for task in [*self.s.in_domain, *self.s.ood]:
+            known += phrasings(rephrases, get_task(task).instruction)
+        for task in tasks:
+            known += phrasings(rephrases, get_task(task, task_file).instruction)
+        clash = shared_wordings([w for ws in wordings.values() for w in ws[1:]], known)
+        if clash:
+            raise ValueError(f"--detector_wordings_path={self.cfg.detector_wordings_path}: {clash} are not unseen "
+                             "wordings (trained on, evaluated, or rephrases of an evaluated instruction); the "
+                             "detector would see the test prompts. Remove them from that file.")  # fmt: skip
+        return wordings
 
     def _collect_rollouts(self, tasks: list[str], env_args: list[str], episodes: int, seeds: list[int],
                           root: Path) -> None:  # fmt: skip

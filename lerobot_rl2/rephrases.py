@@ -44,6 +44,12 @@ def _key(s: str) -> str:
     return " ".join(s.lower().split()).rstrip(".")
 
 
+def shared_wordings(a: list[str], b: list[str]) -> list[str]:
+    """The wordings of ``a`` that ``b`` holds too (matched case- and space-insensitively, as table keys are)."""
+    keys = {_key(x) for x in b}
+    return [x for x in a if _key(x) in keys]
+
+
 def prompts_for(rephrases: dict[str, list[str]] | None, task: str, current: str, n: int) -> list[str]:
     """``n`` prompts for ``task``: ``current`` first, then the task's other phrasings in file order."""
     if n == 1:

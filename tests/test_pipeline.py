@@ -43,7 +43,11 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert (out / "base" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     assert (out / "latents" / "meta" / "rl2_latents.json").is_file()
     det = json.loads((out / "detector" / "detector_report.json").read_text())
-    assert det["rollouts"] == [str(out / "rollouts"), str(out / "rollouts_rephrased")]  # the detector saw both
+    # the detector saw the in-domain rollouts, those under the deployment's rephrases and under unseen wordings
+    assert det["rollouts"] == [str(out / name) for name in ("rollouts", "rollouts_rephrased",
+                                                            "rollouts_unseen_wordings")]  # fmt: skip
+    wordings = (out / "detector_wording_tasks.yaml").read_text()
+    assert "the scarlet brick should end up inside the tool chest" in wordings
     assert det["detect_by"] == s.detector_detect_by
     assert {g["lambda_reg"] for g in det["grid"]} == set(s.detector_lambda_regs)  # the scale's grid, not the default
     final = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
@@ -202,3 +206,26 @@ def test_language_tables_default_to_the_suites_and_none_records_the_instruction_
     Pipeline(PipelineConfig(output_dir=str(tmp_path / "aug"))).stage_demos()
     assert not any(a.startswith("--instructions_path") for a in calls[0])
     assert f"--instructions_path={SUITES['piperx'].instructions}" in calls[1]
+
+
+def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refused(tmp_path):
+    import yaml
+
+    from lerobot_rl2.pipeline import SUITES, Pipeline, PipelineConfig
+    from lerobot_rl2.rephrases import load_rephrases, phrasings
+    from lerobot_rl2.sim.tasks import get_task
+
+    shipped = Pipeline(PipelineConfig(output_dir=str(tmp_path / "ok"))).detector_wordings(["cube_on_towel"])
+    assert {len(ws) - 1 for ws in shipped.values()} == {8}  # 8 wordings of each instruction it covers
+    assert len(shipped) == 3
+    assert PipelineConfig(output_dir=str(tmp_path / "no"), detector_wordings_path="none").detector_wordings_path == ""
+    assert PipelineConfig(output_dir=str(tmp_path / "mw"), suite="metaworld").detector_wordings_path == ""
+    # a rephrase of an OOD prompt (what `rephrase` mode samples at test time), in another case and spacing
+    ood = get_task("cube_in_toolbox_ood_prompt").instruction
+    leaked = phrasings(load_rephrases(SUITES["piperx"].rephrases), ood)[2]
+    table = {"put the red cube in the toolbox": ["stow the red cube with the wrenches", "  " + leaked.upper()]}
+    (tmp_path / "leaky.yaml").write_text(yaml.safe_dump(table))
+    cfg = PipelineConfig(output_dir=str(tmp_path / "leaky"), detector_wordings_path=str(tmp_path / "leaky.yaml"))
+    with pytest.raises(ValueError, match="are not unseen wordings") as e:
+        Pipeline(cfg).detector_wordings(["cube_in_toolbox"])
+    assert leaked.upper() in str(e.value) and "wrenches" not in str(e.value)

@@ -133,9 +133,9 @@ def save_task_file(tasks: dict[str, TaskSpec], path: str | Path) -> Path:
 
 
 def rephrased_tasks(names: list[str], rephrases: dict[str, list[str]], task_file: str | Path | None = None,
-                    ) -> dict[str, TaskSpec]:  # fmt: skip
+                    suffix: str = "rephrase") -> dict[str, TaskSpec]:  # fmt: skip
     """Each task once per rephrase of its instruction in ``rephrases`` (a :func:`~lerobot_rl2.rephrases.
-    load_rephrases` table), named ``<task>_rephrase<k>``: the same scene, told in the deployment's other words."""
+    load_rephrases` table), named ``<task>_<suffix><k>``: the same scene, told in other words."""
     from ..rephrases import RephraseError, phrasings
 
     out = {}
@@ -146,6 +146,6 @@ def rephrased_tasks(names: list[str], rephrases: dict[str, list[str]], task_file
             raise RephraseError(f"the rephrases table has no rephrases of task {name!r} ({task.instruction!r}): add "
                                 "them to --rephrases_path")  # fmt: skip
         for k, instruction in enumerate(others, 1):
-            out[f"{name}_rephrase{k}"] = replace(task, name=f"{name}_rephrase{k}", instruction=instruction,
+            out[f"{name}_{suffix}{k}"] = replace(task, name=f"{name}_{suffix}{k}", instruction=instruction,
                                                  split="custom")  # fmt: skip
     return out
