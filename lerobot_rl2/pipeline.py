@@ -20,9 +20,13 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
 6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
    at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
    installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
-7. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run;
+7. ``alpha``    — the paper's α heuristic, second half: the detector's top-3 α by balanced accuracy each run
+   ``compose_adaptive`` on the in-domain tasks and on unseen wordings held out from the detector too
+   (``configs/alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD prompts; seeds of their own); the best one
+   is written into the final checkpoint (``alpha/pretrained_model``);
+8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run;
    seed k resets from its own block of initial states, :func:`eval_start_seed`);
-8. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
+9. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
    in-domain and OOD) and ``results.png``.
 
 Every external step is the command a user would type; each stage's commands and output go to
@@ -47,13 +51,13 @@ from tqdm import tqdm
 
 logger = logging.getLogger(__name__)
 
-STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "eval", "report")
+STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "alpha", "eval", "report")
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
                  "detector": ["rollouts", "rollouts_rephrased", "detector_rephrased_tasks.yaml",
                               "rollouts_unseen_wordings", "detector_wording_tasks.yaml", "detector"],
-                 "verifier": ["verifier"], "eval": ["eval"],
+                 "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],
                  "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -61,11 +65,14 @@ CONFIGS = REPO_ROOT / "configs"
 DEFAULT_REPHRASES = CONFIGS / "rephrases_piperx.yaml"
 DEFAULT_INSTRUCTIONS = CONFIGS / "instructions_piperx_train.yaml"  # the demos' language augmentation
 DEFAULT_DETECTOR_WORDINGS = CONFIGS / "detector_wordings_piperx.yaml"  # unseen wordings, detector rollouts only
+DEFAULT_ALPHA_WORDINGS = CONFIGS / "alpha_sweep_wordings_piperx.yaml"  # unseen by the detector too: the alpha stage
 DEMOS_REPO = "local/rl2_pipeline_demos"
 # lerobot-eval resets episode i with --seed + i (and seeds torch with --seed): eval seed k starts its episodes at
 # EVAL_SEED_BASE + k * EVAL_SEED_STRIDE, so the seeds see disjoint initial states, none of them a demo's or a
 # detector rollout's (those reset with seeds below 10^8)
 EVAL_SEED_BASE, EVAL_SEED_STRIDE = 1_000_000_000, 1_000_000
+# the alpha stage's runs: a block of their own, below every eval seed's and above every rollout's
+ALPHA_SWEEP_SEED = 500_000_000
 
 
 def eval_start_seed(seed: int) -> int:
@@ -112,6 +119,12 @@ class Scale:
     # trained on, never evaluated), one more seed: the base fails under most of them from the first steps, so the
     # detector learns what a failure that the wording alone predicts looks like at step 0. 0: none
     detector_wording_episodes: int = 0
+    # the paper's α heuristic, second half: the detector's top-k α by balanced accuracy are each run in
+    # compose_adaptive and the one with the best success wins (the alpha stage). Episodes per in-domain task and per
+    # unseen wording (the suite's alpha wordings: not the detector's, never the evaluated OOD prompts); 0 / 0: keep
+    # the balanced-accuracy pick
+    alpha_sweep_episodes: int = 0
+    alpha_sweep_wording_episodes: int = 0
     # α is chosen by balanced accuracy counting a failure as detected only when flagged in the first half of the
     # episode (rl2-train-detector --detect_by): flagged anywhere, the surest, latest band wins, too late to steer
     detector_detect_by: float = 0.5
@@ -131,7 +144,8 @@ SCALES = {
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"], ood=["cube_in_toolbox_ood_prompt"],
                    detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml"),
-                   detector_rephrase_episodes=1, detector_wording_episodes=1),
+                   detector_rephrase_episodes=1, detector_wording_episodes=1, alpha_sweep_episodes=1,
+                   alpha_sweep_wording_episodes=1),
     # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
     # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts
     # from random weights). The latents are written without images, so the steering head trains at ~2 steps/s at
@@ -146,7 +160,7 @@ SCALES = {
                    eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=10,
-                   detector_wording_episodes=10),
+                   detector_wording_episodes=10, alpha_sweep_episodes=10, alpha_sweep_wording_episodes=5),
     "paper": Scale(demos_per_task=200, image_size=224,
                    base_steps=30000, base_batch=32, base_lr=1e-4, chunk_size=50,
                    steering_steps=100000, steering_batch=256, head_hidden=512, head_critics=10, verifier_steps=20000,
@@ -156,7 +170,7 @@ SCALES = {
                    eval_episodes=50, eval_seeds=[0, 1, 2], episode_length=120, num_prompts=8, samples_per_prompt=5,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=25,
-                   detector_wording_episodes=25),
+                   detector_wording_episodes=25, alpha_sweep_episodes=50, alpha_sweep_wording_episodes=10),
 }  # fmt: skip
 MODES = ["vanilla", "repeated", "rephrase", "compose_always", "compose_adaptive"]
 
@@ -172,6 +186,8 @@ class Suite:
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # scale name → Scale fields
     # unseen wordings of the in-domain instructions for the detector's rollouts (Scale.detector_wording_episodes)
     detector_wordings: Path | None = None
+    # more of them, held out from the detector too, for the alpha stage (Scale.alpha_sweep_wording_episodes)
+    alpha_wordings: Path | None = None
 
 
 _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-v3", "button-press-topdown-wall-v3"])
@@ -179,10 +195,11 @@ _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-
 # with software rendering, so a failed episode costs ~1 min); the instruction is the task's own, so the detector has
 # no rephrased rollouts, and the OOD tasks are held-out members of the trained family (a wall in the way)
 _MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 0,
-       "detector_wording_episodes": 0, "env_batch": 1}  # fmt: skip
+       "detector_wording_episodes": 0, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
+       "env_batch": 1}  # fmt: skip
 SUITES = {
     "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS,
-                    detector_wordings=DEFAULT_DETECTOR_WORDINGS),
+                    detector_wordings=DEFAULT_DETECTOR_WORDINGS, alpha_wordings=DEFAULT_ALPHA_WORDINGS),
     "metaworld": Suite("metaworld", "Meta-World (button-press family)", CONFIGS / "rephrases_metaworld.yaml",
                        CONFIGS / "instructions_metaworld_train.yaml", overrides={
                            "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1},
@@ -206,6 +223,8 @@ class PipelineConfig:
     # unseen wordings for the detector's rollouts (see Scale.detector_wording_episodes); default: the suite's;
     # "none": no such rollouts
     detector_wordings_path: str | None = None
+    # unseen wordings for the alpha stage (see Scale.alpha_sweep_wording_episodes); default: the suite's; "none": none
+    alpha_wordings_path: str | None = None
     # which verifier scores the candidates: contrastive (CoVer-style, trained on the demos: the paper's) or critic
     # (the steering head's Q; trained on expert data only it cannot tell good actions from bad ones)
     verifier: str = "contrastive"
@@ -227,10 +246,10 @@ class PipelineConfig:
             self.instructions_path = ""
         elif not self.instructions_path:
             self.instructions_path = str(SUITES[self.suite].instructions)
-        if self.detector_wordings_path == "none":
-            self.detector_wordings_path = ""
-        elif not self.detector_wordings_path:
-            self.detector_wordings_path = str(self.suite_spec.detector_wordings or "")
+        for name in ("detector_wordings", "alpha_wordings"):
+            value = getattr(self, f"{name}_path")
+            default = getattr(self.suite_spec, name)
+            setattr(self, f"{name}_path", "" if value == "none" else value or str(default or ""))
         if self.verifier not in VERIFIERS:
             raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
@@ -292,10 +311,17 @@ class Pipeline:
         return self.steering_ckpt if self.detector_problem else self.out / "detector" / "pretrained_model"
 
     @property
-    def final_ckpt(self) -> Path:
-        """The rl2 checkpoint every mode is evaluated with: the detector stage's, with the contrastive verifier
-        installed (``--verifier=contrastive``)."""
+    def verified_ckpt(self) -> Path:
+        """The detector stage's checkpoint with the contrastive verifier installed (``--verifier=contrastive``)."""
         return self.out / "verifier" / "pretrained_model" if self.cfg.verifier == "contrastive" else self.detector_ckpt
+
+    @property
+    def final_ckpt(self) -> Path:
+        """The rl2 checkpoint every mode is evaluated with: :attr:`verified_ckpt`, set to the alpha stage's α when
+        that stage swept some."""
+        done = self.done_file("alpha")
+        swept = done.is_file() and json.loads(done.read_text()).get("alpha") is not None and not self.detector_problem
+        return self.out / "alpha" / "pretrained_model" if swept else self.verified_ckpt
 
     def done_file(self, stage: str) -> Path:
         return self.out / f"{stage}.done.json"
@@ -367,28 +393,21 @@ class Pipeline:
                 logger.info("stage %s runs again: stage %s will too", stage, later)
                 self.done_file(later).unlink()
 
-    def ckpt_fingerprint(self) -> str:
-        """Identity of the checkpoint the modes are evaluated with: its weights and config (less where it was
-        loaded from, which LeRobot writes into the config)."""
+    def ckpt_fingerprint(self, ckpt: Path | None = None) -> str:
+        """Identity of a checkpoint (default: the one the modes are evaluated with): its weights and config (less
+        where it was loaded from, which LeRobot writes into the config)."""
         import hashlib
 
-        config = json.loads((self.final_ckpt / "config.json").read_text())
+        ckpt = ckpt or self.final_ckpt
+        config = json.loads((ckpt / "config.json").read_text())
         config.pop("pretrained_path", None)
         h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
-        h.update((self.final_ckpt / "model.safetensors").read_bytes())
+        h.update((ckpt / "model.safetensors").read_bytes())
         return h.hexdigest()[:16]
 
     def finished_run(self, mode: str, task: str, seed: int, fingerprint: str) -> dict[str, Any] | None:
         """The ``overall`` block of a finished eval run of this size, checkpoint and start seed, else None."""
-        out = self.eval_dir(mode, task, seed)
-        info, ckpt = out / "eval_info.json", out / "rl2_checkpoint.json"
-        if not (info.is_file() and ckpt.is_file()):
-            return None
-        made = json.loads(ckpt.read_text())
-        if made["fingerprint"] != fingerprint or made.get("start_seed") != eval_start_seed(seed):
-            return None
-        overall = json.loads(info.read_text())["overall"]
-        return overall if overall["n_episodes"] == self.s.eval_episodes else None
+        return _finished(self.eval_dir(mode, task, seed), fingerprint, eval_start_seed(seed), self.s.eval_episodes)
 
     def _eval_stale(self, stage: str) -> bool:
         """A finished eval stage that lacks a run of this size, checkpoint and start seed (``--eval_episodes``, or
@@ -489,9 +508,10 @@ class Pipeline:
                 "--policy.push_to_hub=false", f"--policy.device={self.cfg.device}", f"--output_dir={train_dir}",
                 "--wandb.enable=false", "--log_freq=100")  # fmt: skip
 
-    def _sampling_args(self) -> list[str]:
+    def _sampling_args(self, rephrases_path: str | Path | None = None) -> list[str]:
         s = self.s
-        return [f"--policy.rephrases_path={self.cfg.rephrases_path}", f"--policy.sampling.num_prompts={s.num_prompts}",
+        return [f"--policy.rephrases_path={rephrases_path or self.cfg.rephrases_path}",
+                f"--policy.sampling.num_prompts={s.num_prompts}",
                 f"--policy.sampling.samples_per_prompt={s.samples_per_prompt}"]  # fmt: skip
 
     def stage_detector(self) -> dict[str, Any] | None:
@@ -518,7 +538,8 @@ class Pipeline:
         if s.detector_wording_episodes and self.cfg.detector_wordings_path:
             from .sim.tasks import rephrased_tasks, save_task_file
 
-            variants = rephrased_tasks(tasks, self.detector_wordings(tasks, task_file), task_file, suffix="wording")
+            wordings = self.unseen_wordings(self.cfg.detector_wordings_path, tasks, task_file)
+            variants = rephrased_tasks(tasks, wordings, task_file, suffix="wording")
             path = save_task_file(variants, self.out / "detector_wording_tasks.yaml")
             roots.append(self.out / "rollouts_unseen_wordings")
             env = self.env_args(next(iter(variants)), rollouts=True, task_file=str(path))
@@ -540,14 +561,15 @@ class Pipeline:
                 f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
                 f"--detect_by={s.detector_detect_by}", f"--device={self.cfg.device}")  # fmt: skip
 
-    def detector_wordings(self, tasks: list[str], task_file: str | None = None) -> dict[str, list[str]]:
-        """The detector's unseen wordings (``--detector_wordings_path``), refused if one of them is a wording the
-        base was trained on or a mode is evaluated with: the instruction of an evaluated task or of a detector task
-        (``tasks``, from ``task_file``), or one of their rephrases."""
+    def unseen_wordings(self, path: str, tasks: list[str], task_file: str | None = None) -> dict[str, list[str]]:
+        """A table of unseen wordings (``--detector_wordings_path`` / ``--alpha_wordings_path``), refused if one of
+        them is a wording the base was trained on or a mode is evaluated with (the instruction of an evaluated task
+        or of ``tasks``, from ``task_file``, or one of their rephrases), or, for the alpha stage's, a detector
+        wording."""
         from .rephrases import load_rephrases, phrasings, shared_wordings
         from .sim.tasks import get_task
 
-        wordings = load_rephrases(self.cfg.detector_wordings_path)
+        wordings = load_rephrases(path)
         rephrases = load_rephrases(self.cfg.rephrases_path)
         known = [p for ps in load_rephrases(self.cfg.instructions_path).values() for p in ps] if (
             self.cfg.instructions_path) else []  # fmt: skip
@@ -555,11 +577,13 @@ class Pipeline:
             known += phrasings(rephrases, get_task(task).instruction)
         for task in tasks:
             known += phrasings(rephrases, get_task(task, task_file).instruction)
+        if path == self.cfg.alpha_wordings_path and self.cfg.detector_wordings_path:
+            known += [w for ws in load_rephrases(self.cfg.detector_wordings_path).values() for w in ws[1:]]
         clash = shared_wordings([w for ws in wordings.values() for w in ws[1:]], known)
         if clash:
-            raise ValueError(f"--detector_wordings_path={self.cfg.detector_wordings_path}: {clash} are not unseen "
-                             "wordings (trained on, evaluated, or rephrases of an evaluated instruction); the "
-                             "detector would see the test prompts. Remove them from that file.")  # fmt: skip
+            raise ValueError(f"{path}: {clash} are not unseen wordings (trained on, evaluated, rephrases of an "
+                             "evaluated instruction, or, for the alpha stage, the detector's); they would leak the "
+                             "test prompts into the detector or its α. Remove them from that file.")  # fmt: skip
         return wordings
 
     def _collect_rollouts(self, tasks: list[str], env_args: list[str], episodes: int, seeds: list[int],
@@ -619,6 +643,90 @@ class Pipeline:
             made = {"path": str(self.final_ckpt), "fingerprint": fingerprint, "start_seed": eval_start_seed(seed)}
             (out / "rl2_checkpoint.json").write_text(json.dumps(made))
 
+    def alpha_sweep_tasks(self) -> list[tuple[str, str, str | None, int]]:
+        """(split, task, task file, episodes) of the alpha stage's runs: the in-domain tasks and their unseen
+        wordings from ``--alpha_wordings_path`` (held out from the detector's rollouts). Never the evaluated OOD
+        prompts: α is not tuned on the test."""
+        s = self.s
+        runs = [("in_domain", t, None, s.alpha_sweep_episodes) for t in s.in_domain if s.alpha_sweep_episodes]
+        if s.alpha_sweep_wording_episodes and self.cfg.alpha_wordings_path:
+            from .sim.tasks import rephrased_tasks, save_task_file
+
+            wordings = self.unseen_wordings(self.cfg.alpha_wordings_path, s.in_domain)
+            variants = rephrased_tasks(s.in_domain, wordings, suffix="sweep_wording")
+            path = save_task_file(variants, self.out / "alpha" / "sweep_wording_tasks.yaml")
+            runs += [("unseen_wording", t, str(path), s.alpha_sweep_wording_episodes) for t in variants]
+        return runs
+
+    def _alpha_sweep_rephrases(self) -> Path:
+        """The deployment's rephrases table plus, for each of the alpha stage's unseen wordings, the other ones of its
+        instruction as its rephrases (what an LLM would give for a prompt the table does not know)."""
+        import yaml
+
+        from .rephrases import load_rephrases
+
+        table = {ps[0]: ps[1:] for ps in load_rephrases(self.cfg.rephrases_path).values()}
+        if self.cfg.alpha_wordings_path:
+            for ps in load_rephrases(self.cfg.alpha_wordings_path).values():
+                table.update({w: [o for o in ps[1:] if o != w] for w in ps[1:]})
+        path = self.out / "alpha" / "rephrases.yaml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump(table, sort_keys=False, allow_unicode=True))
+        return path
+
+    def stage_alpha(self) -> dict[str, Any]:
+        """The paper's α heuristic, second half: each of the detector's top-k α (by validation balanced accuracy) runs
+        ``compose_adaptive`` on :meth:`alpha_sweep_tasks` from a seed of their own; the best mean success (the
+        average of the in-domain and the unseen-wording means; ties: the better balanced accuracy) is written into
+        ``alpha/pretrained_model``, the checkpoint the eval stage then uses."""
+        import shutil
+
+        import numpy as np
+
+        report = self.out / "detector" / "detector_report.json"
+        runs = self.alpha_sweep_tasks()
+        if self.detector_problem or "compose_adaptive" not in self.cfg.modes or not runs or not report.is_file():
+            return {"alpha": None}
+        alphas = [float(a) for a in json.loads(report.read_text())["top_alphas"]]
+        if len(alphas) < 2:
+            return {"alpha": None, "alphas": alphas}
+        src = self.verified_ckpt
+        fingerprint = self.ckpt_fingerprint(src)
+        rephrases = self._alpha_sweep_rephrases()
+        per_split: dict[str, dict[str, float]] = {}
+        for alpha in tqdm(alphas, desc="alpha sweep", unit="alpha"):
+            rates: dict[str, list[float]] = {}
+            for split, task, task_file, episodes in runs:
+                out = self.out / "alpha" / f"alpha{alpha}" / task
+                overall = _finished(out, fingerprint, ALPHA_SWEEP_SEED, episodes)
+                if overall is None:
+                    shutil.rmtree(out, ignore_errors=True)
+                    argv = ["lerobot-eval", f"--policy.path={src}", "--policy.mode=compose_adaptive",
+                            f"--policy.detector.alpha={alpha}", *self._sampling_args(rephrases),
+                            f"--policy.device={self.cfg.device}", *self.env_args(task, task_file=task_file),
+                            f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, self.s.env_batch)}",
+                            "--eval.use_async_envs=false", f"--seed={ALPHA_SWEEP_SEED}",
+                            f"--output_dir={out}"]  # fmt: skip
+                    with (self.out / "logs" / "alpha.log").open("a") as f:
+                        f.write(f"\n$ {shlex.join(argv)}\n")
+                    run_lerobot_eval(argv)
+                    (out / "rl2_checkpoint.json").write_text(json.dumps({
+                        "path": str(src), "fingerprint": fingerprint, "start_seed": ALPHA_SWEEP_SEED}))  # fmt: skip
+                    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+                rates.setdefault(split, []).append(float(overall["pc_success"]))
+            per_split[str(alpha)] = {split: float(np.mean(r)) for split, r in rates.items()}
+        scores = {a: float(np.mean(list(v.values()))) for a, v in per_split.items()}
+        best = max(alphas, key=lambda a: scores[str(a)])  # the first of the best: the better balanced accuracy
+        final = self.out / "alpha" / "pretrained_model"
+        shutil.rmtree(final, ignore_errors=True)
+        shutil.copytree(src, final)
+        config = json.loads((final / "config.json").read_text())
+        config["detector"]["alpha"] = best
+        (final / "config.json").write_text(json.dumps(config, indent=4))
+        logger.info("alpha sweep: %s -> alpha %s", scores, best)
+        return {"alpha": best, "balanced_accuracy_alpha": alphas[0], "scores": scores, "per_split": per_split,
+                "seed": ALPHA_SWEEP_SEED}  # fmt: skip
+
     def stage_report(self) -> None:
         from .plotting import plot_results
 
@@ -627,6 +735,19 @@ class Pipeline:
         (self.out / "results.md").write_text(results_markdown(results, self.cfg))
         plot_results(results, self.out / "results.png")
         print((self.out / "results.md").read_text())
+
+
+def _finished(out: Path, fingerprint: str, start_seed: int, episodes: int) -> dict[str, Any] | None:
+    """The ``overall`` block of the lerobot-eval run in ``out`` if it was made from this checkpoint and start seed
+    with this many episodes, else None."""
+    info, ckpt = out / "eval_info.json", out / "rl2_checkpoint.json"
+    if not (info.is_file() and ckpt.is_file()):
+        return None
+    made = json.loads(ckpt.read_text())
+    if made["fingerprint"] != fingerprint or made.get("start_seed") != start_seed:
+        return None
+    overall = json.loads(info.read_text())["overall"]
+    return overall if overall["n_episodes"] == episodes else None
 
 
 def run_lerobot_eval(argv: list[str]) -> None:
@@ -666,13 +787,16 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
             means = [per_task[t][mode]["mean"] for t in tasks if per_task[t][mode]["mean"] is not None]
             averages[split][mode] = float(np.mean(means)) if means else None
     not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
+    done = p.done_file("alpha")
+    alpha_sweep = json.loads(done.read_text()) if done.is_file() else {}
+    alpha_sweep = {k: alpha_sweep[k] for k in ("alpha", "balanced_accuracy_alpha", "scores") if k in alpha_sweep}
     # the table's columns in the usual order (--modes may list them in another: the order the runs are made)
     modes = sorted(p.cfg.modes, key=lambda m: MODES.index(m) if m in MODES else len(MODES))
     return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds,
             "start_seeds": [eval_start_seed(k) for k in s.eval_seeds], "modes": modes,
             "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
             "not_evaluated": not_evaluated, "verifier": p.cfg.verifier,
-            "suite": p.cfg.suite_spec.title}  # fmt: skip
+            "suite": p.cfg.suite_spec.title, "alpha_sweep": alpha_sweep}  # fmt: skip
 
 
 def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
@@ -694,5 +818,11 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
                      + " | ".join("n/a" if avg[m] is None else f"**{avg[m]:.1f}**" for m in modes) + " |")  # fmt: skip
     for mode, why in r.get("not_evaluated", {}).items():
         lines += ["", f"`{mode}` was not evaluated ({why})."]
+    sweep = r.get("alpha_sweep", {})
+    if sweep.get("alpha") is not None:
+        tried = ", ".join(f"{a}: {v:.1f}" for a, v in sweep["scores"].items())
+        lines += ["", f"Detector α = {sweep['alpha']}: the best `compose_adaptive` success (%, mean of the in-domain "
+                  f"and the unseen-wording tasks, from seed {ALPHA_SWEEP_SEED}) of the top α by balanced accuracy "
+                  f"({tried}); balanced accuracy alone picks {sweep['balanced_accuracy_alpha']}."]  # fmt: skip
     lines += ["", f"Command: `{cfg.command()}`", ""]
     return "\n".join(lines)

@@ -47,7 +47,7 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert det["rollouts"] == [str(out / name) for name in ("rollouts", "rollouts_rephrased",
                                                             "rollouts_unseen_wordings")]  # fmt: skip
     wordings = (out / "detector_wording_tasks.yaml").read_text()
-    assert "the scarlet brick should end up inside the tool chest" in wordings
+    assert "the scarlet brick should end up lying on the cloth" in wordings  # the smoke detector tasks: the towel
     assert det["detect_by"] == s.detector_detect_by
     assert {g["lambda_reg"] for g in det["grid"]} == set(s.detector_lambda_regs)  # the scale's grid, not the default
     final = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
@@ -77,6 +77,16 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     for f in (out / "eval").rglob("rl2_checkpoint.json"):
         assert json.loads(f.read_text())["start_seed"] == eval_start_seed(int(f.parent.name.removeprefix("seed")))
     assert f"--seed={eval_start_seed(s.eval_seeds[0])} " in (out / "logs" / "eval.log").read_text()
+    # the alpha stage ran compose_adaptive for each of the detector's top α on the in-domain and unseen-wording
+    # tasks (never the evaluated OOD prompts) and evaluated every mode with the winner
+    sweep, top = json.loads((out / "alpha.done.json").read_text()), det["top_alphas"]
+    assert set(sweep["scores"]) == {str(a) for a in top} and sweep["balanced_accuracy_alpha"] == top[0]
+    assert sweep["scores"][str(sweep["alpha"])] == max(sweep["scores"].values())
+    assert RL2Config.from_pretrained(out / "alpha" / "pretrained_model").detector.alpha == sweep["alpha"]
+    swept = {p.name for p in (out / "alpha" / f"alpha{top[0]}").iterdir()}
+    assert swept >= set(s.in_domain) and any("_sweep_wording" in t for t in swept) and not swept & set(s.ood)
+    assert f"--policy.path={out / 'alpha' / 'pretrained_model'} " in (out / "logs" / "eval.log").read_text()
+    assert res["alpha_sweep"]["alpha"] == sweep["alpha"] and f"Detector α = {sweep['alpha']}" in table
 
 
 def test_rerun_skips_finished_work_and_redoes_only_what_is_missing_or_from_other_seeds(smoke):
@@ -215,9 +225,15 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     from lerobot_rl2.rephrases import load_rephrases, phrasings
     from lerobot_rl2.sim.tasks import get_task
 
-    shipped = Pipeline(PipelineConfig(output_dir=str(tmp_path / "ok"))).detector_wordings(["cube_on_towel"])
-    assert {len(ws) - 1 for ws in shipped.values()} == {8}  # 8 wordings of each instruction it covers
-    assert len(shipped) == 3
+    ok = Pipeline(PipelineConfig(output_dir=str(tmp_path / "ok")))
+    shipped = ok.unseen_wordings(ok.cfg.detector_wordings_path, ["cube_on_towel"])
+    assert {len(ws) - 1 for ws in shipped.values()} == {8} and len(shipped) == 3  # 8 of each instruction it covers
+    sweep = ok.unseen_wordings(ok.cfg.alpha_wordings_path, ["cube_in_toolbox"])  # held out from the detector's
+    assert {len(ws) - 1 for ws in sweep.values()} == {4} and len(sweep) == 2
+    # the alpha stage's wordings must not be the detector's: the detector would have seen α's test prompts
+    cfg = PipelineConfig(output_dir=str(tmp_path / "same"), alpha_wordings_path=ok.cfg.detector_wordings_path)
+    with pytest.raises(ValueError, match="the detector's"):
+        Pipeline(cfg).unseen_wordings(cfg.alpha_wordings_path, ["cube_in_toolbox"])
     assert PipelineConfig(output_dir=str(tmp_path / "no"), detector_wordings_path="none").detector_wordings_path == ""
     assert PipelineConfig(output_dir=str(tmp_path / "mw"), suite="metaworld").detector_wordings_path == ""
     # a rephrase of an OOD prompt (what `rephrase` mode samples at test time), in another case and spacing
@@ -227,5 +243,5 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     (tmp_path / "leaky.yaml").write_text(yaml.safe_dump(table))
     cfg = PipelineConfig(output_dir=str(tmp_path / "leaky"), detector_wordings_path=str(tmp_path / "leaky.yaml"))
     with pytest.raises(ValueError, match="are not unseen wordings") as e:
-        Pipeline(cfg).detector_wordings(["cube_in_toolbox"])
+        Pipeline(cfg).unseen_wordings(cfg.detector_wordings_path, ["cube_in_toolbox"])
     assert leaked.upper() in str(e.value) and "wrenches" not in str(e.value)
