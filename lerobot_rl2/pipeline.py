@@ -24,8 +24,9 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    ``compose_adaptive`` on the in-domain tasks and on unseen wordings held out from the detector too
    (``configs/alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD prompts; seeds of their own); the best one
    is written into the final checkpoint (``alpha/pretrained_model``);
-8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (in this process: same CLI, no re-import per run;
-   seed k resets from its own block of initial states, :func:`eval_start_seed`);
+8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (``--jobs`` at a time, in worker processes that
+   import LeRobot once: :mod:`lerobot_rl2.eval_jobs`; seed k resets from its own block of initial states,
+   :func:`eval_start_seed`);
 9. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
    in-domain and OOD) and ``results.png``.
 
@@ -49,8 +50,15 @@ from typing import Any
 
 from tqdm import tqdm
 
+from .eval_jobs import default_jobs, run_lerobot_evals
+
 logger = logging.getLogger(__name__)
 
+# the detector's rollouts under other wordings of its tasks' instructions: their task files
+DETECTOR_VARIANT_TASKS = {
+    "rephrased": "detector_rephrased_tasks.yaml",
+    "unseen_wordings": "detector_wording_tasks.yaml",
+}
 STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "alpha", "eval", "report")
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
@@ -230,11 +238,17 @@ class PipelineConfig:
     verifier: str = "contrastive"
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
+    # lerobot-eval runs (eval, alpha stages) and rollout collections (detector stage) made at a time, in processes
+    # of their own; default: one per CPU core, at most 4 (an evaluation on CPU keeps about one core busy). 1: one
+    # after another (lerobot-eval in this process). A run's result does not depend on it
+    jobs: int | None = None
     # stages to run again from scratch, e.g. after a code change: their outputs are removed first (STAGE_OUTPUTS)
     # and the later stages then run again too (finished eval runs of the same checkpoint are still kept)
     redo: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        if self.jobs is not None and self.jobs < 1:
+            raise ValueError(f"--jobs={self.jobs}: give at least 1 (runs made at a time)")
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
         if self.scale not in SCALES:
@@ -284,6 +298,7 @@ class Pipeline:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.bin = Path(sys.executable).parent
         self.env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        self.jobs = cfg.jobs or default_jobs()  # runs made at a time (--jobs)
 
     # ---------------------------------------------------------------------------------- paths
     @property
@@ -329,16 +344,39 @@ class Pipeline:
     # ----------------------------------------------------------------------------------- running
     def sh(self, stage: str, *argv: str) -> None:
         """Run one command (a console script of this venv), appending its output to the stage log."""
-        cmd = [str(self.bin / argv[0]), *argv[1:]]
+        self.sh_many(stage, [list(argv)])
+
+    def sh_many(self, stage: str, argvs: list[list[str]]) -> None:
+        """Run commands (console scripts of this venv) ``--jobs`` at a time, each with its share of the cores; their
+        outputs are appended to the stage log command by command, in the order given."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .eval_jobs import threads_per_job
+
         log = self.out / "logs" / f"{stage}.log"
-        with log.open("a") as f:
-            f.write(f"\n$ {shlex.join(argv)}\n")
-            f.flush()
-            r = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=self.env)
-        if r.returncode != 0:
-            tail = log.read_text().splitlines()[-25:]
-            raise RuntimeError(f"stage {stage!r} failed: `{shlex.join(argv)}` exited {r.returncode}; last lines of "
-                               f"{log}:\n" + "\n".join(tail))  # fmt: skip
+        jobs = min(self.jobs, len(argvs))
+        env = self.env if jobs == 1 else {**self.env, "OMP_NUM_THREADS": str(threads_per_job(jobs))}
+        parts = [log if jobs == 1 else log.with_name(f"{stage}.part{i}.log") for i in range(len(argvs))]
+
+        def run(i: int) -> int:
+            with parts[i].open("a") as f:
+                f.write(f"\n$ {shlex.join(argvs[i])}\n")
+                f.flush()
+                cmd = [str(self.bin / argvs[i][0]), *argvs[i][1:]]
+                return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+
+        with ThreadPoolExecutor(jobs) as pool:
+            codes = list(pool.map(run, range(len(argvs))))
+        tails = [parts[i].read_text().splitlines()[-25:] for i in range(len(argvs))]
+        if jobs > 1:
+            with log.open("a") as f:
+                for part in parts:
+                    f.write(part.read_text())
+                    part.unlink()
+        for argv, code, tail in zip(argvs, codes, tails, strict=True):
+            if code != 0:
+                raise RuntimeError(f"stage {stage!r} failed: `{shlex.join(argv)}` exited {code}; last lines of its "
+                                   f"output (in {log}):\n" + "\n".join(tail))  # fmt: skip
 
     def _check_same_scale(self) -> None:
         """A finished stage of another scale or suite in this output dir would be silently re-used: refuse."""
@@ -522,29 +560,27 @@ class Pipeline:
             from .sim.tasks import load_task_file
 
             tasks = list(load_task_file(task_file))
+        from .sim.tasks import rephrased_tasks, save_task_file
+
         roots = [self.out / "rollouts"]
-        self._collect_rollouts(tasks, self.env_args(tasks[0], rollouts=True, task_file=task_file), s.rollout_episodes,
-                               s.rollout_seeds, roots[0])  # fmt: skip
+        collect = [self._rollouts_argv(tasks, task_file, s.rollout_episodes, s.rollout_seeds, roots[0])]
+        # rollouts under other wordings of the instructions: (wordings table, name, task suffix, episodes, seed offset)
+        variants = []
         if s.detector_rephrase_episodes:
             from .rephrases import load_rephrases
-            from .sim.tasks import rephrased_tasks, save_task_file
 
-            variants = rephrased_tasks(tasks, load_rephrases(self.cfg.rephrases_path), task_file)
-            path = save_task_file(variants, self.out / "detector_rephrased_tasks.yaml")
-            roots.append(self.out / "rollouts_rephrased")
-            env = self.env_args(next(iter(variants)), rollouts=True, task_file=str(path))
-            self._collect_rollouts(list(variants), env, s.detector_rephrase_episodes, [max(s.rollout_seeds) + 1],
-                                   roots[-1])  # fmt: skip
+            variants.append((load_rephrases(self.cfg.rephrases_path), "rephrased", "rephrase",
+                             s.detector_rephrase_episodes, 1))  # fmt: skip
         if s.detector_wording_episodes and self.cfg.detector_wordings_path:
-            from .sim.tasks import rephrased_tasks, save_task_file
-
             wordings = self.unseen_wordings(self.cfg.detector_wordings_path, tasks, task_file)
-            variants = rephrased_tasks(tasks, wordings, task_file, suffix="wording")
-            path = save_task_file(variants, self.out / "detector_wording_tasks.yaml")
-            roots.append(self.out / "rollouts_unseen_wordings")
-            env = self.env_args(next(iter(variants)), rollouts=True, task_file=str(path))
-            self._collect_rollouts(list(variants), env, s.detector_wording_episodes, [max(s.rollout_seeds) + 2],
-                                   roots[-1])  # fmt: skip
+            variants.append((wordings, "unseen_wordings", "wording", s.detector_wording_episodes, 2))
+        for table, name, suffix, episodes, seed in variants:
+            reworded = rephrased_tasks(tasks, table, task_file, suffix=suffix)
+            path = save_task_file(reworded, self.out / DETECTOR_VARIANT_TASKS[name])
+            roots.append(self.out / f"rollouts_{name}")
+            collect.append(self._rollouts_argv(list(reworded), str(path), episodes, [max(s.rollout_seeds) + seed],
+                                               roots[-1]))  # fmt: skip
+        self.sh_many("detector", collect)  # ``--jobs`` at a time
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
 
@@ -586,13 +622,15 @@ class Pipeline:
                              "test prompts into the detector or its α. Remove them from that file.")  # fmt: skip
         return wordings
 
-    def _collect_rollouts(self, tasks: list[str], env_args: list[str], episodes: int, seeds: list[int],
-                          root: Path) -> None:  # fmt: skip
-        """The base's own rollouts (``vanilla``) on ``tasks``, with latents, for the detector."""
-        self.sh("detector", "rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
-                *self._sampling_args(), *env_args, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
+    def _rollouts_argv(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
+                       root: Path) -> list[str]:  # fmt: skip
+        """The command collecting the base's own rollouts (``vanilla``) on ``tasks``, with latents, for the
+        detector."""
+        env = self.env_args(tasks[0], rollouts=True, task_file=task_file)
+        return ["rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
+                *self._sampling_args(), *env, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
                 f"--seeds=[{','.join(map(str, seeds))}]", f"--batch_size={self.s.env_batch}", f"--root={root}",
-                f"--device={self.cfg.device}")  # fmt: skip
+                f"--device={self.cfg.device}"]  # fmt: skip
 
     def eval_dir(self, mode: str, task: str, seed: int) -> Path:
         return self.out / "eval" / mode / task / f"seed{seed}"
@@ -624,24 +662,34 @@ class Pipeline:
     def stage_eval(self) -> None:
         s = self.s
         fingerprint = self.ckpt_fingerprint()
-        for mode, task, seed in tqdm(self.eval_runs(), desc="lerobot-eval", unit="run"):
-            out = self.eval_dir(mode, task, seed)
+        runs = []
+        for mode, task, seed in self.eval_runs():
             if self.finished_run(mode, task, seed, fingerprint):
                 continue
-            if out.exists():  # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
-                import shutil
-
-                shutil.rmtree(out)
+            out, start = self.eval_dir(mode, task, seed), eval_start_seed(seed)
             argv = ["lerobot-eval", f"--policy.path={self.final_ckpt}", f"--policy.mode={mode}", *self._sampling_args(),
                     f"--policy.device={self.cfg.device}", *self.env_args(task),
                     f"--eval.n_episodes={s.eval_episodes}",
                     f"--eval.batch_size={min(s.eval_episodes, s.env_batch)}", "--eval.use_async_envs=false",
-                    f"--seed={eval_start_seed(seed)}", f"--output_dir={out}"]  # fmt: skip
-            with (self.out / "logs" / "eval.log").open("a") as f:
+                    f"--seed={start}", f"--output_dir={out}"]  # fmt: skip
+            runs.append((argv, out, start))
+        self._evaluate("eval", runs, self.final_ckpt, fingerprint)
+
+    def _evaluate(self, stage: str, runs: list[tuple[list[str], Path, int]], ckpt: Path, fingerprint: str) -> None:
+        """Run ``lerobot-eval`` (argv, output dir, start seed) for ``ckpt``, ``--jobs`` at a time; each finished run
+        records the checkpoint and start seed it was made from (:func:`_finished`)."""
+        import shutil
+
+        log = self.out / "logs" / f"{stage}.log"
+        with log.open("a") as f:
+            for argv, out, _ in runs:
+                # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
+                shutil.rmtree(out, ignore_errors=True)
                 f.write(f"\n$ {shlex.join(argv)}\n")
-            run_lerobot_eval(argv)
-            made = {"path": str(self.final_ckpt), "fingerprint": fingerprint, "start_seed": eval_start_seed(seed)}
-            (out / "rl2_checkpoint.json").write_text(json.dumps(made))
+        for i in run_lerobot_evals([argv for argv, _, _ in runs], self.jobs, log, desc=f"lerobot-eval ({stage})"):
+            _, out, seed = runs[i]
+            (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,
+                                                                 "start_seed": seed}))  # fmt: skip
 
     def alpha_sweep_tasks(self) -> list[tuple[str, str, str | None, int]]:
         """(split, task, task file, episodes) of the alpha stage's runs: the in-domain tasks and their unseen
@@ -684,35 +732,33 @@ class Pipeline:
         import numpy as np
 
         report = self.out / "detector" / "detector_report.json"
-        runs = self.alpha_sweep_tasks()
-        if self.detector_problem or "compose_adaptive" not in self.cfg.modes or not runs or not report.is_file():
+        if self.detector_problem or "compose_adaptive" not in self.cfg.modes or not report.is_file():
             return {"alpha": None}
+        runs = self.alpha_sweep_tasks()
         alphas = [float(a) for a in json.loads(report.read_text())["top_alphas"]]
-        if len(alphas) < 2:
+        if not runs or len(alphas) < 2:
             return {"alpha": None, "alphas": alphas}
         src = self.verified_ckpt
         fingerprint = self.ckpt_fingerprint(src)
         rephrases = self._alpha_sweep_rephrases()
-        per_split: dict[str, dict[str, float]] = {}
-        for alpha in tqdm(alphas, desc="alpha sweep", unit="alpha"):
-            rates: dict[str, list[float]] = {}
-            for split, task, task_file, episodes in runs:
-                out = self.out / "alpha" / f"alpha{alpha}" / task
-                overall = _finished(out, fingerprint, ALPHA_SWEEP_SEED, episodes)
-                if overall is None:
-                    shutil.rmtree(out, ignore_errors=True)
+        out = {(alpha, task): self.out / "alpha" / f"alpha{alpha}" / task for alpha in alphas for _, task, _, _ in runs}
+        todo = []
+        for alpha in alphas:
+            for _, task, task_file, episodes in runs:
+                if _finished(out[alpha, task], fingerprint, ALPHA_SWEEP_SEED, episodes) is None:
                     argv = ["lerobot-eval", f"--policy.path={src}", "--policy.mode=compose_adaptive",
                             f"--policy.detector.alpha={alpha}", *self._sampling_args(rephrases),
                             f"--policy.device={self.cfg.device}", *self.env_args(task, task_file=task_file),
                             f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, self.s.env_batch)}",
                             "--eval.use_async_envs=false", f"--seed={ALPHA_SWEEP_SEED}",
-                            f"--output_dir={out}"]  # fmt: skip
-                    with (self.out / "logs" / "alpha.log").open("a") as f:
-                        f.write(f"\n$ {shlex.join(argv)}\n")
-                    run_lerobot_eval(argv)
-                    (out / "rl2_checkpoint.json").write_text(json.dumps({
-                        "path": str(src), "fingerprint": fingerprint, "start_seed": ALPHA_SWEEP_SEED}))  # fmt: skip
-                    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+                            f"--output_dir={out[alpha, task]}"]  # fmt: skip
+                    todo.append((argv, out[alpha, task], ALPHA_SWEEP_SEED))
+        self._evaluate("alpha", todo, src, fingerprint)
+        per_split: dict[str, dict[str, float]] = {}
+        for alpha in alphas:
+            rates: dict[str, list[float]] = {}
+            for split, task, _, episodes in runs:
+                overall = _finished(out[alpha, task], fingerprint, ALPHA_SWEEP_SEED, episodes)
                 rates.setdefault(split, []).append(float(overall["pc_success"]))
             per_split[str(alpha)] = {split: float(np.mean(r)) for split, r in rates.items()}
         scores = {a: float(np.mean(list(v.values()))) for a, v in per_split.items()}
@@ -748,17 +794,6 @@ def _finished(out: Path, fingerprint: str, start_seed: int, episodes: int) -> di
         return None
     overall = json.loads(info.read_text())["overall"]
     return overall if overall["n_episodes"] == episodes else None
-
-
-def run_lerobot_eval(argv: list[str]) -> None:
-    """``lerobot-eval`` exactly as its console script runs it (same parser, plugin loading, ``eval_main``), in this
-    process: the pipeline runs dozens of evaluations and each fresh process would re-import torch and LeRobot."""
-    from unittest import mock
-
-    from lerobot.scripts import lerobot_eval
-
-    with mock.patch.object(sys, "argv", argv):
-        lerobot_eval.main()
 
 
 def collect_results(p: Pipeline) -> dict[str, Any]:

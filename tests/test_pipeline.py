@@ -29,7 +29,7 @@ def _pipeline(out: Path, *args: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline") / "run"
-    r = _pipeline(out)
+    r = _pipeline(out, "--jobs=2")  # runs side by side, whatever the machine's cores
     return out, r
 
 
@@ -87,6 +87,33 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert swept >= set(s.in_domain) and any("_sweep_wording" in t for t in swept) and not swept & set(s.ood)
     assert f"--policy.path={out / 'alpha' / 'pretrained_model'} " in (out / "logs" / "eval.log").read_text()
     assert res["alpha_sweep"]["alpha"] == sweep["alpha"] and f"Detector α = {sweep['alpha']}" in table
+
+
+def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its_command(smoke, tmp_path):
+    """--jobs=2: the smoke run collected its three rollout sets two at a time, each with one torch thread; collected
+    alone with the default threads, the base's latents come out the same to the bit."""
+    import shlex
+
+    from lerobot_rl2.eval_jobs import run_lerobot_evals
+    from lerobot_rl2.rollouts import load_rollouts
+
+    out, _ = smoke
+    lines = (out / "logs" / "detector.log").read_text().splitlines()
+    made = shlex.split(next(x for x in lines if x.startswith("$ rl2-collect-rollouts") and "rollouts_rephrased" in x))
+    argv = [f"--root={tmp_path / 'alone'}" if a.startswith("--root=") else a for a in made[1:]]
+    env = {k: v for k, v in ENV.items() if k != "OMP_NUM_THREADS"}
+    r = subprocess.run([str(BIN / argv[0]), *argv[1:]], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    side, alone = load_rollouts(out / "rollouts_rephrased")[0], load_rollouts(tmp_path / "alone")[0]
+    assert len(side) == len(alone) > 1
+    for a, b in zip(side, alone, strict=True):
+        assert (a.task, a.seed, a.episode, a.success, a.length) == (b.task, b.seed, b.episode, b.success, b.length)
+        np.testing.assert_array_equal(a.latents, b.latents)
+        np.testing.assert_array_equal(a.per_step, b.per_step)
+    bad = [["lerobot-eval", f"--policy.path={tmp_path / 'no_such_checkpoint'}", "--env.type=piperx"]] * 2
+    with pytest.raises(RuntimeError, match=r"no_such_checkpoint.*its output is in"):
+        list(run_lerobot_evals(bad, jobs=2, log=tmp_path / "eval.log", desc="bad"))
+    assert (tmp_path / "eval.log").stat().st_size > 0  # the workers' output
 
 
 def test_rerun_skips_finished_work_and_redoes_only_what_is_missing_or_from_other_seeds(smoke):

@@ -1,0 +1,81 @@
+"""Running many ``lerobot-eval`` commands, several at a time: the pipeline's eval and alpha stages.
+
+On CPU one evaluation keeps about one core busy (most of it is MuJoCo's software rendering of both cameras), so
+``jobs`` worker processes, each with ``cpu_count // jobs`` torch threads, finish a stage in about ``1 / jobs`` of the
+time (two evaluations side by side on 2 cores: 16 and 17 s each, against 17 s for one alone). A run's result does
+not depend on which worker made it or what ran beside it: lerobot-eval seeds torch and the envs from ``--seed``.
+
+Each worker imports torch and LeRobot once and then runs ``lerobot-eval`` exactly as its console script does (same
+parser, plugin loading, ``eval_main``); its output goes to the stage's log.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import shlex
+import sys
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from tqdm import tqdm
+
+
+def default_jobs() -> int:
+    """Runs at a time when none is given: one per CPU core, at most 4."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def threads_per_job(jobs: int) -> int:
+    """Torch threads of each of ``jobs`` side-by-side runs (the cores shared out)."""
+    return max(1, (os.cpu_count() or 1) // max(1, jobs))
+
+
+def run_lerobot_eval(argv: list[str]) -> None:
+    """``lerobot-eval`` exactly as its console script runs it, in this process: the pipeline runs dozens of
+    evaluations and each fresh process would re-import torch and LeRobot."""
+    from unittest import mock
+
+    from lerobot.scripts import lerobot_eval
+
+    with mock.patch.object(sys, "argv", argv):
+        lerobot_eval.main()
+
+
+def _init_worker(log: str, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    os.dup2(fd, 1)  # this worker's prints, logs and progress bars go to the stage log
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
+def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: str) -> Iterator[int]:
+    """Run every ``lerobot-eval`` argv, yielding its index once it has finished. ``jobs`` 1: one after another in this
+    process; more: that many at a time in worker processes (spawned: no forked torch or EGL state), writing to
+    ``log``. The first failure stops the rest and is raised with its command."""
+    if not argvs:
+        return
+    if jobs <= 1:
+        for i, argv in enumerate(tqdm(argvs, desc=desc, unit="run")):
+            run_lerobot_eval(argv)
+            yield i
+        return
+    workers = min(jobs, len(argvs))
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker, initargs=(str(log), threads_per_job(workers)))  # fmt: skip
+    try:
+        futures = {pool.submit(run_lerobot_eval, argv): i for i, argv in enumerate(argvs)}
+        for future in tqdm(as_completed(futures), total=len(futures), desc=f"{desc} ({workers} at a time)",
+                           unit="run"):  # fmt: skip
+            i = futures[future]
+            try:
+                future.result()
+            except BaseException as e:  # lerobot-eval may exit with SystemExit
+                raise RuntimeError(f"`{shlex.join(argvs[i])}` failed ({e!r}); its output is in {log}") from e
+            yield i
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
