@@ -20,9 +20,15 @@ One replanning step (:meth:`RL2Planner.plan`), for B observations:
    (``hierarchical``, CoVer-style) or the flat argmax; the gripper is set by majority vote inside the chosen
    prompt group; the winning prompt becomes the instruction of the next step.
 
-All noise comes from torch's global RNG in a fixed order, so modes that do the same computations draw the
-same numbers: ``compose_adaptive`` with an infinite band reproduces ``rephrase`` exactly (with the fallback
-``vanilla``: the base's own sampler on the probe's noise), with −∞ it reproduces ``compose_always``.
+**Noise** (:func:`candidate_noise`): candidate 0 of each observation takes torch's global RNG — the B draws per
+step that the base's own sampler makes in ``vanilla`` — and every other draw of the step (the other candidates'
+noise, the composition weights) comes from a generator seeded from the global RNG's state, which it does not
+advance. So every mode advances the global RNG exactly as ``vanilla`` does, and an observation that
+``compose_adaptive`` leaves to the base (``adaptive_fallback=vanilla``) acts as in ``vanilla`` at every step: an
+episode the detector never flags *is* the ``vanilla`` episode of the same seed (to float rounding), and the two
+modes differ only where it flags. Modes that do the same computations draw the same numbers:
+``compose_adaptive`` with an infinite band reproduces ``rephrase`` (fallback ``rephrase``) or ``vanilla``
+(fallback ``vanilla``), with −∞ it reproduces ``compose_always``.
 """
 
 from __future__ import annotations
@@ -56,11 +62,28 @@ def falls_back_to_base(cfg: RL2Config) -> bool:
     return cfg.mode == "compose_adaptive" and cfg.sampling.adaptive_fallback == "vanilla"
 
 
-def draw_weights(n: int, cfg: SamplingConfig, device: torch.device | str = "cpu") -> Tensor:
+def candidate_noise(b: int, n: int, chunk: int, dim: int) -> tuple[Tensor, torch.Generator]:
+    """Flow noise of ``n`` candidates for each of ``b`` observations, (B·n, chunk, dim), and the generator of the
+    step's other draws. Candidate 0 of observation i is ``torch.randn(b, chunk, dim)[i]`` from the global RNG (what
+    the base's own sampler draws, LeRobot's ``sample_noise``); the rest come from the returned generator, seeded
+    from the global RNG's state after that draw without advancing it (different at every step and seed)."""
+    import hashlib
+
+    first = torch.randn(b, 1, chunk, dim)
+    state = hashlib.blake2b(torch.random.get_rng_state().numpy().tobytes(), digest_size=8).digest()
+    gen = torch.Generator().manual_seed(int.from_bytes(state, "little") >> 1)
+    if n == 1:
+        return first.reshape(b, chunk, dim), gen
+    rest = torch.randn(b, n - 1, chunk, dim, generator=gen)
+    return torch.cat([first, rest], 1).reshape(b * n, chunk, dim), gen
+
+
+def draw_weights(n: int, cfg: SamplingConfig, device: torch.device | str = "cpu",
+                 generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
     """Per-candidate composition weights: fixed, or clip(N(mean, std), 0, 1)."""
     if cfg.compose_weight is not None:
         return torch.full((n,), float(cfg.compose_weight), device=device)
-    w = torch.randn(n) * cfg.compose_weight_std + cfg.compose_weight_mean
+    w = torch.randn(n, generator=generator) * cfg.compose_weight_std + cfg.compose_weight_mean
     return w.clamp(0.0, 1.0).to(device)
 
 
@@ -196,7 +219,8 @@ class RL2Planner:
         prompts = [ps[:p] for ps in prompts]
         b = len(prompts)
         m = b * p * s
-        noise = torch.randn(m, adapter.chunk_size, adapter.max_action_dim).to(adapter.device)
+        noise, gen = candidate_noise(b, p * s, adapter.chunk_size, adapter.max_action_dim)
+        noise = noise.to(adapter.device)
 
         ctx = self.sampler.encode(batch, prompts)  # B·P prefixes, once each
         probe_noise = noise.reshape(b * p, s, *noise.shape[1:])[:, 0]
@@ -229,7 +253,7 @@ class RL2Planner:
             chosen, p_idx, s_idx = plain, torch.zeros(b, dtype=torch.long), torch.zeros(b, dtype=torch.long)
             weights = [torch.ones(1)] * b
         else:
-            actions, scores = self._candidates(batch, prompts, ctx, probe, e, noise, flagged, w, history)
+            actions, scores = self._candidates(batch, prompts, ctx, probe, e, noise, flagged, w, history, gen)
             chosen, p_idx, s_idx = choose(scores, actions, sc.selection, sc.gripper_dim, sc.gripper_threshold)
             weights = list(w.reshape(b, -1))
         cands = [actions[i].flatten(0, 1) for i in range(b)]  # what each observation chose from
@@ -245,10 +269,11 @@ class RL2Planner:
         return chosen, p_idx.tolist(), telemetry
 
     def _candidates(self, batch: dict[str, Any], prompts: list[list[str]], ctx: FlowContext, probe: Any, e: Tensor,
-                    noise: Tensor, flagged: Tensor, w: Tensor, history: Tensor | None
+                    noise: Tensor, flagged: Tensor, w: Tensor, history: Tensor | None, gen: torch.Generator
                     ) -> tuple[Tensor, Tensor]:  # fmt: skip
         """Step 3-4 of :meth:`plan`: the mode's P x S candidates per observation (robot units, (B, P, S, chunk, A))
-        and their verifier scores (B, P, S). ``w`` (M,) is filled in place with the per-candidate VLA weight."""
+        and their verifier scores (B, P, S). ``w`` (M,) is filled in place with the per-candidate VLA weight, drawn
+        from ``gen`` (:func:`candidate_noise`)."""
         adapter = self.sampler.adapter
         sc, st = self.cfg.sampling, self.cfg.steering
         p, s = candidate_shape(self.mode, sc)
@@ -262,7 +287,7 @@ class RL2Planner:
             elif self.mode == "concat":
                 w.copy_(torch.ones(b, p, s).index_fill_(2, torch.arange(s // 2, s), 0.0).reshape(m))
             else:
-                w.copy_(draw_weights(m, sc))
+                w.copy_(draw_weights(m, sc, generator=gen))
                 if self.mode == "compose_adaptive":
                     w[(~flagged).repeat_interleave(p * s)] = 1.0
             velocity_fn = composed_velocity(self.steering, e_rows, w.to(noise.device), st.horizon, st.action_dims)

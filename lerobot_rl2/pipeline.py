@@ -81,6 +81,7 @@ DEMOS_REPO = "local/rl2_pipeline_demos"
 EVAL_SEED_BASE, EVAL_SEED_STRIDE = 1_000_000_000, 1_000_000
 # the alpha stage's runs: a block of their own, below every eval seed's and above every rollout's
 ALPHA_SWEEP_SEED = 500_000_000
+ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
 
 
 def eval_start_seed(seed: int) -> int:
@@ -398,7 +399,7 @@ class Pipeline:
             self.clear(stage)
         for stage in (bar := tqdm(todo, desc="rl2-pipeline", unit="stage")):
             bar.set_postfix_str(stage)
-            if self.done_file(stage).is_file() and stage != "report" and not self._eval_stale(stage):
+            if self.done_file(stage).is_file() and stage != "report" and not self._stale(stage):
                 logger.info("stage %s already done", stage)
                 continue
             self._invalidate_after(stage)
@@ -447,9 +448,13 @@ class Pipeline:
         """The ``overall`` block of a finished eval run of this size, checkpoint and start seed, else None."""
         return _finished(self.eval_dir(mode, task, seed), fingerprint, eval_start_seed(seed), self.s.eval_episodes)
 
-    def _eval_stale(self, stage: str) -> bool:
-        """A finished eval stage that lacks a run of this size, checkpoint and start seed (``--eval_episodes``, or
-        runs an older version made from other seeds): run it again (its finished runs are kept)."""
+    def _stale(self, stage: str) -> bool:
+        """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
+        (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
+        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is."""
+        if stage == "alpha":
+            info = json.loads(self.done_file(stage).read_text())
+            return info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
         if stage != "eval":
             return False
         fingerprint = self.ckpt_fingerprint()
@@ -732,7 +737,9 @@ class Pipeline:
         import numpy as np
 
         report = self.out / "detector" / "detector_report.json"
-        if self.detector_problem or "compose_adaptive" not in self.cfg.modes or not report.is_file():
+        if "compose_adaptive" not in self.cfg.modes:  # run again once it is (:meth:`_stale`)
+            return {"alpha": None, "skipped": ALPHA_SKIPPED_NO_ADAPTIVE}
+        if self.detector_problem or not report.is_file():
             return {"alpha": None}
         runs = self.alpha_sweep_tasks()
         alphas = [float(a) for a in json.loads(report.read_text())["top_alphas"]]

@@ -101,24 +101,33 @@ def test_adaptive_with_infinite_bands_equals_its_two_branches(pi0, rephrases_fil
 
 
 def test_adaptive_vanilla_fallback_is_the_base_alone_where_nothing_is_flagged(pi0, rephrases_file):
-    """``adaptive_fallback=vanilla``, band +∞: every chunk is the base's own sampler (LeRobot's
-    ``predict_action_chunk``) on the current instruction, with the probe's noise."""
+    """``adaptive_fallback=vanilla``, band +∞: every chunk is ``vanilla``'s — LeRobot's own sampler on the current
+    instruction, with the noise it draws itself from the same seed — at every step, not just the first."""
     ada = _policy(pi0, "compose_adaptive", rephrases_file)
     ada.config.sampling.adaptive_fallback = "vanilla"
     ada.set_detector_band(np.full(5, float("inf")))
-    got = _rollout(ada)
-    van = _policy(pi0, "vanilla")
-    pre, post = make_rl2_pre_post_processors(van.config)
-    p, s = ada.config.sampling.num_prompts, ada.config.sampling.samples_per_prompt
-    torch.manual_seed(0)
-    for t in range(got.shape[0]):  # the planner draws B·P·S noises per step; prompt 0's probe takes the first
-        noise = torch.randn(2 * p * s, 10, ada._extractor.sampler.adapter.max_action_dim)
-        probe_noise = noise.reshape(2, p, s, *noise.shape[1:])[:, 0, 0]
-        with torch.inference_mode():
-            ref = post(van.predict_action_chunk(pre(make_batch(2, task=TASK, seed=t)), noise=probe_noise))
-        torch.testing.assert_close(got[t], ref, atol=1e-5, rtol=0)
+    got, van = _rollout(ada, steps=4), _rollout(_policy(pi0, "vanilla"), steps=4)
+    torch.testing.assert_close(got, van, atol=1e-5, rtol=0)
+    assert not torch.allclose(van[0], van[1], atol=1e-3)  # each step has noise of its own
     assert {br for t in ada.telemetry for br in t.branch} == {"vanilla"}
     assert all(t.prompt == [TASK, TASK] for t in ada.telemetry)
+
+
+@pytest.mark.parametrize("mode", [m for m in MODES if m != "vanilla"])
+def test_every_mode_advances_the_global_rng_as_vanilla_does(pi0, rephrases_file, mode):
+    """Candidate 0 of each observation takes the global RNG, everything else a generator of the step's own: after
+    the same steps the global RNG is where ``vanilla`` leaves it, so unflagged episodes stay vanilla's episodes."""
+    policy = _policy(pi0, mode, rephrases_file)
+    if mode == "compose_adaptive":
+        policy.set_detector_band(np.full(5, 0.5))
+    _rollout(_policy(pi0, "vanilla"), steps=3)
+    after_vanilla = torch.random.get_rng_state()
+    out = _rollout(policy, steps=3)
+    assert torch.equal(torch.random.get_rng_state(), after_vanilla)
+    if mode == "compose_always":  # the step's generator is seeded anew each step: fresh weights
+        w0, w1 = (t.extra["weights"][0] for t in policy.telemetry[:2])
+        assert not torch.equal(w0, w1)
+    assert not torch.allclose(out[0], out[1], atol=1e-3)
 
 
 def test_adaptive_vanilla_fallback_mixes_the_branches_per_observation(pi0, rephrases_file):
@@ -146,15 +155,11 @@ def test_adaptive_vanilla_fallback_mixes_the_branches_per_observation(pi0, rephr
     assert [len(w) for w in ada.telemetry[0].extra["weights"]] == [1, ada.config.sampling.num_prompts * 2]
     assert torch.equal(got[1], ref[1])
     assert not torch.allclose(got[0], ref[0])
-    p, s = ada.config.sampling.num_prompts, ada.config.sampling.samples_per_prompt
-    torch.manual_seed(0)
-    noise = torch.randn(2 * p * s, 10, ada._extractor.sampler.adapter.max_action_dim)
     van = _policy(pi0, "vanilla")
     pre, post = make_rl2_pre_post_processors(van.config)
+    torch.manual_seed(0)  # vanilla draws its own noise: the unflagged observation got the same
     with torch.inference_mode():
-        alone = post(
-            van.predict_action_chunk(pre(make_batch(2, task=TASK)), noise=noise.reshape(2, p, s, 10, -1)[:, 0, 0])
-        )
+        alone = post(van.predict_action_chunk(pre(make_batch(2, task=TASK))))
     torch.testing.assert_close(got[0], alone[0], atol=1e-5, rtol=0)
 
 

@@ -272,3 +272,17 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     with pytest.raises(ValueError, match="are not unseen wordings") as e:
         Pipeline(cfg).unseen_wordings(cfg.detector_wordings_path, ["cube_in_toolbox"])
     assert leaked.upper() in str(e.value) and "wrenches" not in str(e.value)
+
+
+def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_once_it_is_asked_for(tmp_path):
+    from lerobot_rl2.pipeline import ALPHA_SKIPPED_NO_ADAPTIVE, Pipeline, PipelineConfig
+
+    out = str(tmp_path / "run")
+    without = Pipeline(PipelineConfig(output_dir=out, modes=["vanilla", "rephrase"]))
+    skipped = without.stage_alpha()
+    assert skipped == {"alpha": None, "skipped": ALPHA_SKIPPED_NO_ADAPTIVE}
+    without.done_file("alpha").write_text(json.dumps({"stage": "alpha", **skipped}))
+    assert not without._stale("alpha")  # still not asked for: nothing to sweep
+    assert Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # now it is: sweep
+    without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3}))
+    assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept: done
