@@ -6,7 +6,9 @@ time (two evaluations side by side on 2 cores: 16 and 17 s each, against 17 s fo
 not depend on which worker made it or what ran beside it: lerobot-eval seeds torch and the envs from ``--seed``.
 
 Each worker imports torch and LeRobot once and then runs ``lerobot-eval`` exactly as its console script does (same
-parser, plugin loading, ``eval_main``); its output goes to the stage's log.
+parser, plugin loading, ``eval_main``); its output goes to the stage's log. Workers are spawned, so they import the
+calling script's main module: a script that runs the pipeline (or :func:`run_lerobot_evals`) with ``jobs`` > 1 must
+keep its top level under ``if __name__ == "__main__":``, as console scripts do.
 """
 
 from __future__ import annotations
