@@ -63,8 +63,8 @@ STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "alpha
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
-                 "detector": ["rollouts", "rollouts_rephrased", "detector_rephrased_tasks.yaml",
-                              "rollouts_unseen_wordings", "detector_wording_tasks.yaml", "detector"],
+                 "detector": ["rollouts", *(f"rollouts_{name}" for name in DETECTOR_VARIANT_TASKS),
+                              *DETECTOR_VARIANT_TASKS.values(), "detector"],
                  "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],
                  "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
@@ -368,16 +368,16 @@ class Pipeline:
 
         with ThreadPoolExecutor(jobs) as pool:
             codes = list(pool.map(run, range(len(argvs))))
-        tails = [parts[i].read_text().splitlines()[-25:] for i in range(len(argvs))]
+        failed = next((i for i, code in enumerate(codes) if code != 0), None)
+        tail = parts[failed].read_text().splitlines()[-25:] if failed is not None else []
         if jobs > 1:
             with log.open("a") as f:
                 for part in parts:
                     f.write(part.read_text())
                     part.unlink()
-        for argv, code, tail in zip(argvs, codes, tails, strict=True):
-            if code != 0:
-                raise RuntimeError(f"stage {stage!r} failed: `{shlex.join(argv)}` exited {code}; last lines of its "
-                                   f"output (in {log}):\n" + "\n".join(tail))  # fmt: skip
+        if failed is not None:
+            raise RuntimeError(f"stage {stage!r} failed: `{shlex.join(argvs[failed])}` exited {codes[failed]}; last "
+                               f"lines of its output (in {log}):\n" + "\n".join(tail))  # fmt: skip
 
     def _check_same_scale(self) -> None:
         """A finished stage of another scale or suite in this output dir would be silently re-used: refuse."""
@@ -672,13 +672,18 @@ class Pipeline:
             if self.finished_run(mode, task, seed, fingerprint):
                 continue
             out, start = self.eval_dir(mode, task, seed), eval_start_seed(seed)
-            argv = ["lerobot-eval", f"--policy.path={self.final_ckpt}", f"--policy.mode={mode}", *self._sampling_args(),
-                    f"--policy.device={self.cfg.device}", *self.env_args(task),
-                    f"--eval.n_episodes={s.eval_episodes}",
-                    f"--eval.batch_size={min(s.eval_episodes, s.env_batch)}", "--eval.use_async_envs=false",
-                    f"--seed={start}", f"--output_dir={out}"]  # fmt: skip
-            runs.append((argv, out, start))
+            runs.append((self._eval_argv(self.final_ckpt, mode, task, s.eval_episodes, start, out), out, start))
         self._evaluate("eval", runs, self.final_ckpt, fingerprint)
+
+    def _eval_argv(self, ckpt: Path, mode: str, task: str, episodes: int, seed: int, out: Path,
+                   task_file: str | None = None, rephrases: Path | None = None, extra: tuple[str, ...] = ()
+                   ) -> list[str]:  # fmt: skip
+        """The ``lerobot-eval`` command of one run (``extra``: more ``--policy.*`` arguments)."""
+        return ["lerobot-eval", f"--policy.path={ckpt}", f"--policy.mode={mode}", *extra,
+                *self._sampling_args(rephrases), f"--policy.device={self.cfg.device}",
+                *self.env_args(task, task_file=task_file), f"--eval.n_episodes={episodes}",
+                f"--eval.batch_size={min(episodes, self.s.env_batch)}", "--eval.use_async_envs=false",
+                f"--seed={seed}", f"--output_dir={out}"]  # fmt: skip
 
     def _evaluate(self, stage: str, runs: list[tuple[list[str], Path, int]], ckpt: Path, fingerprint: str) -> None:
         """Run ``lerobot-eval`` (argv, output dir, start seed) for ``ckpt``, ``--jobs`` at a time; each finished run
@@ -753,12 +758,8 @@ class Pipeline:
         for alpha in alphas:
             for _, task, task_file, episodes in runs:
                 if _finished(out[alpha, task], fingerprint, ALPHA_SWEEP_SEED, episodes) is None:
-                    argv = ["lerobot-eval", f"--policy.path={src}", "--policy.mode=compose_adaptive",
-                            f"--policy.detector.alpha={alpha}", *self._sampling_args(rephrases),
-                            f"--policy.device={self.cfg.device}", *self.env_args(task, task_file=task_file),
-                            f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, self.s.env_batch)}",
-                            "--eval.use_async_envs=false", f"--seed={ALPHA_SWEEP_SEED}",
-                            f"--output_dir={out[alpha, task]}"]  # fmt: skip
+                    argv = self._eval_argv(src, "compose_adaptive", task, episodes, ALPHA_SWEEP_SEED, out[alpha, task],
+                                           task_file, rephrases, (f"--policy.detector.alpha={alpha}",))  # fmt: skip
                     todo.append((argv, out[alpha, task], ALPHA_SWEEP_SEED))
         self._evaluate("alpha", todo, src, fingerprint)
         per_split: dict[str, dict[str, float]] = {}
