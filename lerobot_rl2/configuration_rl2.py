@@ -124,6 +124,9 @@ class DetectorConfig:
     lr: float = 1e-3
     step_agg: str | None = None  # denoising-step aggregation of the detector's latent (None: --policy.latent's)
     alpha: float | None = None  # which calibrated band runs (rl2-train-detector picks one; any of band_alphas)
+    # the combined band's α, for instructions without a band of their own (band=per_task); None: alpha. The paper
+    # picks α per task for the tasks it calibrated on and pooled for OOD ones; rl2-pipeline's alpha stage sweeps both
+    unseen_alpha: float | None = None
     band: str = "per_task"  # per_task (falls back to the combined band for unknown instructions) | combined
     band_tasks: list[str] = field(default_factory=list)
     band_alphas: list[float] = field(default_factory=list)
@@ -135,33 +138,35 @@ class DetectorConfig:
         _choice("detector.band", self.band, ("per_task", "combined"))
         if self.step_agg is not None:
             LatentConfig(step_agg=self.step_agg)  # validates the spec
-        if self.alpha is not None and not 0.0 < self.alpha < 1.0:
-            raise RL2ConfigError(f"--policy.detector.alpha must be in (0, 1), got {self.alpha}.")
+        for name in ("alpha", "unseen_alpha"):
+            a = getattr(self, name)
+            if a is not None and not 0.0 < a < 1.0:
+                raise RL2ConfigError(f"--policy.detector.{name} must be in (0, 1), got {a}.")
         has = [bool(self.band_tasks), bool(self.band_alphas), self.band_length > 0]
         if any(has) and not all(has):
             raise RL2ConfigError(
                 "detector.band_tasks / band_alphas / band_length are written together by rl2-train-detector; "
                 f"got {len(self.band_tasks)} tasks, {len(self.band_alphas)} alphas, length {self.band_length}."
             )
-        if (
-            self.band_alphas
-            and self.alpha is not None
-            and not any(abs(self.alpha - a) < 1e-9 for a in self.band_alphas)
-        ):
-            raise RL2ConfigError(
-                f"--policy.detector.alpha={self.alpha} has no calibrated band in this checkpoint; "
-                f"choose one of {self.band_alphas} (or re-run rl2-train-detector with --alphas including it)."
-            )
+        for name in ("alpha", "unseen_alpha"):
+            a = getattr(self, name)
+            if self.band_alphas and a is not None and not any(abs(a - b) < 1e-9 for b in self.band_alphas):
+                raise RL2ConfigError(
+                    f"--policy.detector.{name}={a} has no calibrated band in this checkpoint; "
+                    f"choose one of {self.band_alphas} (or re-run rl2-train-detector with --alphas including it)."
+                )
 
     @property
     def has_bands(self) -> bool:
         return self.band_length > 0
 
-    def alpha_index(self) -> int:
-        """Row of the running α in the stored bands (the chosen α, or the first stored one)."""
-        if self.alpha is None:
+    def alpha_index(self, unseen: bool = False) -> int:
+        """Row of the running α in the stored bands (the chosen α, or the first stored one); ``unseen``: the α of
+        an instruction that runs the combined band for want of its own (``unseen_alpha``, else ``alpha``)."""
+        alpha = self.unseen_alpha if unseen and self.unseen_alpha is not None else self.alpha
+        if alpha is None:
             return 0
-        return min(range(len(self.band_alphas)), key=lambda i: abs(self.band_alphas[i] - self.alpha))
+        return min(range(len(self.band_alphas)), key=lambda i: abs(self.band_alphas[i] - alpha))
 
 
 @dataclass

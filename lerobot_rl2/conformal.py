@@ -151,3 +151,15 @@ def select_alphas(metrics: list[DetectionMetrics], k: int = 3, steering_beats_ba
     sign = 1.0 if steering_beats_base else -1.0
     ranked = sorted(metrics, key=lambda m: (-round(m.balanced_accuracy, 9), -sign * m.alpha))
     return [m.alpha for m in ranked[:k]]
+
+
+def select_swept_alpha(ranked: list[float], success: dict[float, float], steering_beats_base: bool | None) -> float:
+    """The heuristic's second half: of the top α (``ranked``, best balanced accuracy first) the one whose
+    ``compose_adaptive`` sweep scored best; a tie goes, as the paper breaks ties, to the largest tied α when the
+    steering alone (``compose_always``) beat the base (``vanilla``) on the same sweep, to the smallest when it lost,
+    and to the better balanced accuracy when they scored the same (``None``)."""
+    best = max(success[a] for a in ranked)
+    tied = [a for a in ranked if success[a] == best]
+    if steering_beats_base is None or len(tied) == 1:
+        return tied[0]
+    return max(tied) if steering_beats_base else min(tied)

@@ -59,6 +59,7 @@ class DetectorTrainingResult:
     bands: dict[str, dict[float, ConformalBand]]  # task instruction (or "*") -> alpha -> band
     metrics: dict[str, list[DetectionMetrics]]  # "per_task" / "combined" -> one entry per alpha
     top_alphas: list[float]
+    top_alphas_unseen: list[float]  # the same ranking with the combined band (the one unseen instructions run)
     val: list[Rollout]
     val_scores: list[np.ndarray]
     val_auc: float
@@ -67,10 +68,15 @@ class DetectorTrainingResult:
     def alpha(self) -> float:
         return self.top_alphas[0]
 
+    @property
+    def unseen_alpha(self) -> float:
+        return self.top_alphas_unseen[0]
+
     def report(self) -> dict:
         return {
             "lr": self.lr, "lambda_reg": self.lambda_reg, "step_agg": self.step_agg, "val_roc_auc": self.val_auc,
-            "chosen_alpha": self.alpha, "top_alphas": self.top_alphas, "grid": self.grid,
+            "chosen_alpha": self.alpha, "top_alphas": self.top_alphas, "chosen_unseen_alpha": self.unseen_alpha,
+            "top_alphas_unseen": self.top_alphas_unseen, "grid": self.grid,
             "metrics": {k: [asdict(m) for m in v] for k, v in self.metrics.items()},
             "bands": {t: {str(a): b.upper.tolist() for a, b in per.items()} for t, per in self.bands.items()},
             "n_val": len(self.val), "n_val_failed": sum(not r.success for r in self.val),
@@ -234,7 +240,8 @@ def train_and_calibrate(
     bands = calibrate_all(val, curves, alphas)
     metrics = evaluate_alphas(bands, val, curves, alphas, detect_by)
     top = select_alphas(metrics[band_mode], k=top_k, steering_beats_base=steering_beats_base)
+    top_unseen = select_alphas(metrics["combined"], k=top_k, steering_beats_base=steering_beats_base)
     return DetectorTrainingResult(
         model=model, lr=row["lr"], lambda_reg=row["lambda_reg"], step_agg=row["step_agg"], grid=rows, bands=bands,
-        metrics=metrics, top_alphas=top, val=val, val_scores=curves, val_auc=auc,
+        metrics=metrics, top_alphas=top, top_alphas_unseen=top_unseen, val=val, val_scores=curves, val_auc=auc,
     )  # fmt: skip

@@ -357,9 +357,10 @@ class RL2Policy(PreTrainedPolicy):
         self._planner.detector = self.detector
 
     def set_detector_bands(self, bands: dict[str, dict[float, Any]], alpha: float | None = None,
-                           replan_steps: int | None = None) -> None:  # fmt: skip
+                           replan_steps: int | None = None, unseen_alpha: float | None = None) -> None:  # fmt: skip
         """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
-        task with the same alphas; shorter bands are edge-padded) and the α that runs."""
+        task with the same alphas; shorter bands are edge-padded) and the α that runs (``unseen_alpha``: for
+        instructions without a band of their own, see :class:`DetectorConfig`)."""
         if COMBINED_BAND not in bands:
             raise ValueError(f'detector bands need a combined band under the key "{COMBINED_BAND}" for unseen tasks')
         alphas = sorted({float(a) for b in bands.values() for a in b})
@@ -372,7 +373,8 @@ class RL2Policy(PreTrainedPolicy):
 
         dc = replace(self.config.detector, band_tasks=list(bands), band_alphas=alphas, band_length=length,
                      band_replan_steps=replan_steps or self.config.n_action_steps,
-                     alpha=alphas[0] if alpha is None else float(alpha))  # validates alpha first  # fmt: skip
+                     alpha=alphas[0] if alpha is None else float(alpha),
+                     unseen_alpha=None if unseen_alpha is None else float(unseen_alpha))  # validates them  # fmt: skip
         self.config.detector = dc
         self.detector_bands = values.to(self.detector_bands.device)
 
@@ -385,17 +387,19 @@ class RL2Policy(PreTrainedPolicy):
         per_task``; the combined one for instructions it was not calibrated on) at the running α, with the
         step mapped through env time when this policy replans at another rate than calibration did."""
         dc = self.config.detector
-        rows = []
+        rows, cols = [], []
         for t in tasks:
             if dc.band == "per_task" and t in dc.band_tasks:
                 rows.append(dc.band_tasks.index(t))
+                cols.append(dc.alpha_index())
                 continue
             if dc.band == "per_task" and t not in self._warned_tasks:
                 self._warned_tasks.add(t)
                 logging.getLogger(__name__).warning("no calibrated band for task %r: using the combined band", t)
             rows.append(dc.band_tasks.index(COMBINED_BAND))
+            cols.append(dc.alpha_index(unseen=dc.band == "per_task"))
         pos = step * self.config.n_action_steps / (dc.band_replan_steps or self.config.n_action_steps)
-        band = self.detector_bands[rows, dc.alpha_index()]  # (B, L)
+        band = self.detector_bands[rows, cols]  # (B, L)
         lo = min(int(pos), dc.band_length - 1)
         hi = min(lo + 1, dc.band_length - 1)
         frac = min(pos - int(pos), 1.0) if hi > lo else 0.0

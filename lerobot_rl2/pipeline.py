@@ -81,6 +81,7 @@ DEMOS_REPO = "local/rl2_pipeline_demos"
 EVAL_SEED_BASE, EVAL_SEED_STRIDE = 1_000_000_000, 1_000_000
 # the alpha stage's runs: a block of their own, below every eval seed's and above every rollout's
 ALPHA_SWEEP_SEED = 500_000_000
+ALPHA_SWEEP_REFERENCE_MODES = ("vanilla", "compose_always")  # the base alone, the steering alone: the tie-break
 ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
 
 
@@ -432,14 +433,18 @@ class Pipeline:
                 logger.info("stage %s runs again: stage %s will too", stage, later)
                 self.done_file(later).unlink()
 
-    def ckpt_fingerprint(self, ckpt: Path | None = None) -> str:
+    def ckpt_fingerprint(self, ckpt: Path | None = None, mode: str | None = None) -> str:
         """Identity of a checkpoint (default: the one the modes are evaluated with): its weights and config (less
-        where it was loaded from, which LeRobot writes into the config)."""
+        where it was loaded from, which LeRobot writes into the config). For a ``mode`` that runs no detector, less
+        the detector's α too: its runs stay valid when the alpha stage picks another."""
         import hashlib
 
         ckpt = ckpt or self.final_ckpt
         config = json.loads((ckpt / "config.json").read_text())
         config.pop("pretrained_path", None)
+        if mode is not None and mode != "compose_adaptive":
+            for key in ("alpha", "unseen_alpha"):
+                config.get("detector", {}).pop(key, None)
         h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
         h.update((ckpt / "model.safetensors").read_bytes())
         return h.hexdigest()[:16]
@@ -457,8 +462,8 @@ class Pipeline:
             return info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
         if stage != "eval":
             return False
-        fingerprint = self.ckpt_fingerprint()
-        return any(not self.finished_run(m, t, k, fingerprint) for m, t, k in self.eval_runs())
+        fingerprints = {m: self.ckpt_fingerprint(mode=m) for m in self.eval_modes()}
+        return any(not self.finished_run(m, t, k, fingerprints[m]) for m, t, k in self.eval_runs())
 
     # ------------------------------------------------------------------------------------ stages
     def stage_demos(self) -> None:
@@ -666,14 +671,15 @@ class Pipeline:
 
     def stage_eval(self) -> None:
         s = self.s
-        fingerprint = self.ckpt_fingerprint()
+        fingerprints = {m: self.ckpt_fingerprint(mode=m) for m in self.eval_modes()}
         runs = []
         for mode, task, seed in self.eval_runs():
-            if self.finished_run(mode, task, seed, fingerprint):
+            if self.finished_run(mode, task, seed, fingerprints[mode]):
                 continue
             out, start = self.eval_dir(mode, task, seed), eval_start_seed(seed)
-            runs.append((self._eval_argv(self.final_ckpt, mode, task, s.eval_episodes, start, out), out, start))
-        self._evaluate("eval", runs, self.final_ckpt, fingerprint)
+            argv = self._eval_argv(self.final_ckpt, mode, task, s.eval_episodes, start, out)
+            runs.append((argv, out, start, fingerprints[mode]))
+        self._evaluate("eval", runs, self.final_ckpt)
 
     def _eval_argv(self, ckpt: Path, mode: str, task: str, episodes: int, seed: int, out: Path,
                    task_file: str | None = None, rephrases: Path | None = None, extra: tuple[str, ...] = ()
@@ -685,19 +691,19 @@ class Pipeline:
                 f"--eval.batch_size={min(episodes, self.s.env_batch)}", "--eval.use_async_envs=false",
                 f"--seed={seed}", f"--output_dir={out}"]  # fmt: skip
 
-    def _evaluate(self, stage: str, runs: list[tuple[list[str], Path, int]], ckpt: Path, fingerprint: str) -> None:
-        """Run ``lerobot-eval`` (argv, output dir, start seed) for ``ckpt``, ``--jobs`` at a time; each finished run
-        records the checkpoint and start seed it was made from (:func:`_finished`)."""
+    def _evaluate(self, stage: str, runs: list[tuple[list[str], Path, int, str]], ckpt: Path) -> None:
+        """Run ``lerobot-eval`` (argv, output dir, start seed, checkpoint fingerprint) for ``ckpt``, ``--jobs`` at a
+        time; each finished run records the checkpoint and start seed it was made from (:func:`_finished`)."""
         import shutil
 
         log = self.out / "logs" / f"{stage}.log"
         with log.open("a") as f:
-            for argv, out, _ in runs:
+            for argv, out, _, _ in runs:
                 # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 shutil.rmtree(out, ignore_errors=True)
                 f.write(f"\n$ {shlex.join(argv)}\n")
-        for i in run_lerobot_evals([argv for argv, _, _ in runs], self.jobs, log, desc=f"lerobot-eval ({stage})"):
-            _, out, seed = runs[i]
+        for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, desc=f"lerobot-eval ({stage})"):
+            _, out, seed, fingerprint = runs[i]
             (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,
                                                                  "start_seed": seed}))  # fmt: skip
 
@@ -733,13 +739,18 @@ class Pipeline:
         return path
 
     def stage_alpha(self) -> dict[str, Any]:
-        """The paper's α heuristic, second half: each of the detector's top-k α (by validation balanced accuracy) runs
-        ``compose_adaptive`` on :meth:`alpha_sweep_tasks` from a seed of their own; the best mean success (the
-        average of the in-domain and the unseen-wording means; ties: the better balanced accuracy) is written into
+        """The paper's α heuristic, second half, once per kind of instruction (the paper: per task for in-domain
+        tasks, pooled for OOD ones): the in-domain tasks run their own bands (``detector.alpha``), the unseen wordings
+        of :meth:`alpha_sweep_tasks` the combined band (``detector.unseen_alpha``). Each of a split's top-k α by
+        validation balanced accuracy (per task; combined) runs ``compose_adaptive`` on that split's tasks from a seed
+        of their own, and so do ``vanilla`` and ``compose_always`` (the base alone, the steering alone). The best
+        mean success wins, a tie broken as :func:`~lerobot_rl2.conformal.select_swept_alpha` says. Both α go into
         ``alpha/pretrained_model``, the checkpoint the eval stage then uses."""
         import shutil
 
         import numpy as np
+
+        from .conformal import select_swept_alpha
 
         report = self.out / "detector" / "detector_report.json"
         if "compose_adaptive" not in self.cfg.modes:  # run again once it is (:meth:`_stale`)
@@ -747,39 +758,49 @@ class Pipeline:
         if self.detector_problem or not report.is_file():
             return {"alpha": None}
         runs = self.alpha_sweep_tasks()
-        alphas = [float(a) for a in json.loads(report.read_text())["top_alphas"]]
-        if not runs or len(alphas) < 2:
-            return {"alpha": None, "alphas": alphas}
+        det = json.loads(report.read_text())
+        top = [float(a) for a in det["top_alphas"]]
+        ranked = {"in_domain": top, "unseen_wording": [float(a) for a in det.get("top_alphas_unseen", top)]}
+        if not runs or len(top) < 2:
+            return {"alpha": None, "alphas": top}
         src = self.verified_ckpt
         fingerprint = self.ckpt_fingerprint(src)
         rephrases = self._alpha_sweep_rephrases()
-        out = {(alpha, task): self.out / "alpha" / f"alpha{alpha}" / task for alpha in alphas for _, task, _, _ in runs}
+        # (label, mode, extra --policy args, split, task, task file, episodes); a label's runs live in alpha/<label>
+        sweep = []
+        for split, task, task_file, episodes in runs:
+            for a in ranked[split]:
+                extra = (f"--policy.detector.alpha={a}", f"--policy.detector.unseen_alpha={a}")
+                sweep.append((f"alpha{a}", "compose_adaptive", extra, split, task, task_file, episodes))
+            sweep += [(mode, mode, (), split, task, task_file, episodes) for mode in ALPHA_SWEEP_REFERENCE_MODES]
         todo = []
-        for alpha in alphas:
-            for _, task, task_file, episodes in runs:
-                if _finished(out[alpha, task], fingerprint, ALPHA_SWEEP_SEED, episodes) is None:
-                    argv = self._eval_argv(src, "compose_adaptive", task, episodes, ALPHA_SWEEP_SEED, out[alpha, task],
-                                           task_file, rephrases, (f"--policy.detector.alpha={alpha}",))  # fmt: skip
-                    todo.append((argv, out[alpha, task], ALPHA_SWEEP_SEED))
-        self._evaluate("alpha", todo, src, fingerprint)
-        per_split: dict[str, dict[str, float]] = {}
-        for alpha in alphas:
-            rates: dict[str, list[float]] = {}
-            for split, task, _, episodes in runs:
-                overall = _finished(out[alpha, task], fingerprint, ALPHA_SWEEP_SEED, episodes)
-                rates.setdefault(split, []).append(float(overall["pc_success"]))
-            per_split[str(alpha)] = {split: float(np.mean(r)) for split, r in rates.items()}
-        scores = {a: float(np.mean(list(v.values()))) for a, v in per_split.items()}
-        best = max(alphas, key=lambda a: scores[str(a)])  # the first of the best: the better balanced accuracy
+        for label, mode, extra, _, task, task_file, episodes in sweep:
+            out = self.out / "alpha" / label / task
+            if _finished(out, fingerprint, ALPHA_SWEEP_SEED, episodes) is None:
+                argv = self._eval_argv(src, mode, task, episodes, ALPHA_SWEEP_SEED, out, task_file, rephrases, extra)
+                todo.append((argv, out, ALPHA_SWEEP_SEED, fingerprint))
+        self._evaluate("alpha", todo, src)
+        rates: dict[str, dict[str, list[float]]] = {}
+        for label, _, _, split, task, _, episodes in sweep:
+            overall = _finished(self.out / "alpha" / label / task, fingerprint, ALPHA_SWEEP_SEED, episodes)
+            rates.setdefault(split, {}).setdefault(label, []).append(float(overall["pc_success"]))
+        success = {split: {label: float(np.mean(r)) for label, r in per.items()} for split, per in rates.items()}
+        chosen, beats = {}, {}
+        for split, m in success.items():
+            gain = m["compose_always"] - m["vanilla"]
+            beats[split] = None if gain == 0 else bool(gain > 0)
+            chosen[split] = select_swept_alpha(ranked[split], {a: m[f"alpha{a}"] for a in ranked[split]}, beats[split])
+        alpha = chosen.get("in_domain", top[0])
+        unseen = chosen.get("unseen_wording", det.get("chosen_unseen_alpha", alpha))
         final = self.out / "alpha" / "pretrained_model"
         shutil.rmtree(final, ignore_errors=True)
         shutil.copytree(src, final)
         config = json.loads((final / "config.json").read_text())
-        config["detector"]["alpha"] = best
+        config["detector"]["alpha"], config["detector"]["unseen_alpha"] = alpha, unseen
         (final / "config.json").write_text(json.dumps(config, indent=4))
-        logger.info("alpha sweep: %s -> alpha %s", scores, best)
-        return {"alpha": best, "balanced_accuracy_alpha": alphas[0], "scores": scores, "per_split": per_split,
-                "seed": ALPHA_SWEEP_SEED}  # fmt: skip
+        logger.info("alpha sweep: %s -> alpha %s, unseen_alpha %s", success, alpha, unseen)
+        return {"alpha": alpha, "unseen_alpha": unseen, "ranked": {k: ranked[k] for k in success},
+                "success": success, "steering_beats_base": beats, "seed": ALPHA_SWEEP_SEED}  # fmt: skip
 
     def stage_report(self) -> None:
         from .plotting import plot_results
@@ -811,12 +832,12 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     s = p.s
     per_task: dict[str, dict[str, dict[str, Any]]] = {}
     evaluated = p.eval_modes()
-    fingerprint = p.ckpt_fingerprint()
+    fingerprints = {m: p.ckpt_fingerprint(mode=m) for m in evaluated}
     for task in s.in_domain + s.ood:
         for mode in p.cfg.modes:
             rates = []
             for seed in s.eval_seeds:
-                overall = p.finished_run(mode, task, seed, fingerprint)  # this size, this checkpoint
+                overall = mode in evaluated and p.finished_run(mode, task, seed, fingerprints[mode])  # this size, ckpt
                 if mode in evaluated and overall:
                     rates.append(float(overall["pc_success"]))
             per_task.setdefault(task, {})[mode] = {
@@ -832,7 +853,8 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
     done = p.done_file("alpha")
     alpha_sweep = json.loads(done.read_text()) if done.is_file() else {}
-    alpha_sweep = {k: alpha_sweep[k] for k in ("alpha", "balanced_accuracy_alpha", "scores") if k in alpha_sweep}
+    keys = ("alpha", "unseen_alpha", "ranked", "success", "steering_beats_base")
+    alpha_sweep = {k: alpha_sweep[k] for k in keys if k in alpha_sweep}
     # the table's columns in the usual order (--modes may list them in another: the order the runs are made)
     modes = sorted(p.cfg.modes, key=lambda m: MODES.index(m) if m in MODES else len(MODES))
     return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds,
@@ -862,10 +884,15 @@ def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
     for mode, why in r.get("not_evaluated", {}).items():
         lines += ["", f"`{mode}` was not evaluated ({why})."]
     sweep = r.get("alpha_sweep", {})
-    if sweep.get("alpha") is not None:
-        tried = ", ".join(f"{a}: {v:.1f}" for a, v in sweep["scores"].items())
-        lines += ["", f"Detector α = {sweep['alpha']}: the best `compose_adaptive` success (%, mean of the in-domain "
-                  f"and the unseen-wording tasks, from seed {ALPHA_SWEEP_SEED}) of the top α by balanced accuracy "
-                  f"({tried}); balanced accuracy alone picks {sweep['balanced_accuracy_alpha']}."]  # fmt: skip
+    if sweep.get("alpha") is not None and "success" in sweep:
+        lines += ["", f"Detector α = {sweep['alpha']} for the in-domain instructions (their own bands), "
+                  f"{sweep['unseen_alpha']} for unseen ones (the combined band): of each split's top α by balanced "
+                  f"accuracy, the best `compose_adaptive` success on the alpha stage's tasks (%, from seed "
+                  f"{ALPHA_SWEEP_SEED}); a tie goes to the larger α where `compose_always` beat `vanilla` there, to "
+                  "the smaller where it lost."]  # fmt: skip
+        for split, m in sweep["success"].items():
+            tried = ", ".join(f"{a}: {m[f'alpha{a}']:.1f}" for a in sweep["ranked"][split])
+            lines.append(f"- {split.replace('_', ' ')}: {tried}; `vanilla` {m['vanilla']:.1f}, `compose_always` "
+                         f"{m['compose_always']:.1f}.")  # fmt: skip
     lines += ["", f"Command: `{cfg.command()}`", ""]
     return "\n".join(lines)

@@ -15,6 +15,7 @@ from lerobot_rl2.conformal import (
     calibrate_band,
     evaluate_band,
     select_alphas,
+    select_swept_alpha,
 )
 from lerobot_rl2.detector import LSTMDetector, MLPDetector, detector_loss, make_detector
 
@@ -119,6 +120,15 @@ def test_alpha_selection_ties_follow_the_paper():
     assert select_alphas(ms, k=3, steering_beats_base=True) == [0.3, 0.15, 0.1]
     assert select_alphas(ms, k=3, steering_beats_base=False) == [0.1, 0.15, 0.3]
     assert select_alphas(ms, k=4, steering_beats_base=False)[-1] == 0.2
+
+
+def test_swept_alpha_takes_the_best_and_breaks_ties_by_steering_vs_base():
+    ranked = [0.1, 0.25, 0.3]  # best balanced accuracy first
+    assert select_swept_alpha(ranked, {0.1: 30.0, 0.25: 35.0, 0.3: 32.5}, steering_beats_base=False) == 0.25
+    tie = {0.1: 35.0, 0.25: 30.0, 0.3: 35.0}
+    assert select_swept_alpha(ranked, tie, steering_beats_base=True) == 0.3  # more steering
+    assert select_swept_alpha(ranked, tie, steering_beats_base=False) == 0.1  # less
+    assert select_swept_alpha([0.3, 0.1, 0.25], tie, steering_beats_base=None) == 0.3  # balanced accuracy
 
 
 def test_evaluate_band_metrics_and_errors():

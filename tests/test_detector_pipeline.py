@@ -81,6 +81,10 @@ def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_pat
     best = max(report["grid"], key=lambda g: g["mean_val_auc"])
     assert (report["step_agg"], report["lambda_reg"]) == (best["step_agg"], best["lambda_reg"])
     assert report["chosen_alpha"] == report["top_alphas"][0] and len(report["top_alphas"]) == 3
+    # the combined band's own ranking, for unseen instructions (the paper: pooled α for OOD tasks)
+    combined = max(report["metrics"]["combined"], key=lambda m: m["balanced_accuracy"])["balanced_accuracy"]
+    unseen = next(m for m in report["metrics"]["combined"] if m["alpha"] == report["chosen_unseen_alpha"])
+    assert report["chosen_unseen_alpha"] == report["top_alphas_unseen"][0] and unseen["balanced_accuracy"] == combined
     for name in ("scores_and_bands.png", "alpha_selection.png", "roc.png"):
         assert (out / "plots" / name).stat().st_size > 5000
 
@@ -88,6 +92,7 @@ def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_pat
     policy = RL2Policy.from_pretrained(ckpt)
     dc = policy.config.detector
     assert dc.alpha == report["chosen_alpha"] and dc.hidden_dim == 32 and dc.band_replan_steps == 5
+    assert dc.unseen_alpha == report["chosen_unseen_alpha"]
     assert COMBINED_BAND in dc.band_tasks and dc.band_alphas == [0.05, 0.1, 0.2, 0.3]
     i = dc.band_alphas.index(dc.alpha)
     for task, per_alpha in report["bands"].items():  # the checkpoint holds exactly the calibrated bands
@@ -146,6 +151,15 @@ def test_band_lookup_per_task_combined_fallback_and_env_time(tiny_base_dirs):
     assert policy.band_limits(9, ["seen task"]).tolist() == [205.0]  # held past the calibrated horizon
     policy.config.detector.band = "combined"
     assert policy.band_limits(1, ["seen task"]).tolist() == [12.0]
+    # an unseen instruction runs the combined band at unseen_alpha; a seen one its own band at alpha
+    policy.config.detector.band = "per_task"
+    policy.set_detector_bands({"*": {0.1: ramp, 0.2: ramp + 10}, "seen task": {0.1: ramp + 100, 0.2: ramp + 200}},
+                              alpha=0.2, replan_steps=5, unseen_alpha=0.1)  # fmt: skip
+    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [202.0, 2.0]
+    policy.config.detector.band = "combined"  # every instruction on the combined band: alpha for all
+    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [12.0, 12.0]
     with pytest.raises(Exception, match="no calibrated band"):
         policy.set_detector_bands({"*": {0.1: ramp}}, alpha=0.3)
+    with pytest.raises(Exception, match=r"unseen_alpha=0\.3 has no calibrated band"):
+        policy.set_detector_bands({"*": {0.1: ramp}}, alpha=0.1, unseen_alpha=0.3)
     assert torch.isfinite(policy.detector_bands).all()

@@ -79,12 +79,24 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert f"--seed={eval_start_seed(s.eval_seeds[0])} " in (out / "logs" / "eval.log").read_text()
     # the alpha stage ran compose_adaptive for each of the detector's top α on the in-domain and unseen-wording
     # tasks (never the evaluated OOD prompts) and evaluated every mode with the winner
-    sweep, top = json.loads((out / "alpha.done.json").read_text()), det["top_alphas"]
-    assert set(sweep["scores"]) == {str(a) for a in top} and sweep["balanced_accuracy_alpha"] == top[0]
-    assert sweep["scores"][str(sweep["alpha"])] == max(sweep["scores"].values())
-    assert RL2Config.from_pretrained(out / "alpha" / "pretrained_model").detector.alpha == sweep["alpha"]
-    swept = {p.name for p in (out / "alpha" / f"alpha{top[0]}").iterdir()}
-    assert swept >= set(s.in_domain) and any("_sweep_wording" in t for t in swept) and not swept & set(s.ood)
+    # (per split: the in-domain tasks for their own bands' α, the unseen wordings for the combined band's) and
+    # vanilla / compose_always on the same tasks, for the tie-break
+    sweep = json.loads((out / "alpha.done.json").read_text())
+    ranked = {"in_domain": det["top_alphas"], "unseen_wording": det["top_alphas_unseen"]}
+    assert sweep["ranked"] == ranked and set(sweep["success"]) == set(ranked)
+    for split, key in (("in_domain", "alpha"), ("unseen_wording", "unseen_alpha")):
+        m = sweep["success"][split]
+        assert set(m) == {f"alpha{a}" for a in ranked[split]} | {"vanilla", "compose_always"}
+        assert m[f"alpha{sweep[key]}"] == max(m[f"alpha{a}"] for a in ranked[split])
+    final = RL2Config.from_pretrained(out / "alpha" / "pretrained_model").detector
+    assert (final.alpha, final.unseen_alpha) == (sweep["alpha"], sweep["unseen_alpha"])
+    swept = {label: {p.name for p in (out / "alpha" / label).iterdir()}
+             for label in {f"alpha{a}" for a in ranked["in_domain"] + ranked["unseen_wording"]} | set(m)}  # fmt: skip
+    assert swept[f"alpha{ranked['in_domain'][0]}"] >= set(s.in_domain)
+    assert any("_sweep_wording" in t for t in swept[f"alpha{ranked['unseen_wording'][0]}"])
+    for mode in ("vanilla", "compose_always"):
+        assert swept[mode] >= set(s.in_domain) and any("_sweep_wording" in t for t in swept[mode])
+    assert not set().union(*swept.values()) & set(s.ood)
     assert f"--policy.path={out / 'alpha' / 'pretrained_model'} " in (out / "logs" / "eval.log").read_text()
     assert res["alpha_sweep"]["alpha"] == sweep["alpha"] and f"Detector α = {sweep['alpha']}" in table
 
@@ -286,3 +298,23 @@ def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_o
     assert Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # now it is: sweep
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3}))
     assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept: done
+
+
+def test_a_new_alpha_invalidates_only_the_runs_of_the_mode_that_detects(tmp_path):
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    p = Pipeline(PipelineConfig(output_dir=str(tmp_path / "run")))
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "model.safetensors").write_bytes(b"weights")
+
+    def fingerprints(**detector) -> dict[str, str]:
+        (ckpt / "config.json").write_text(json.dumps({"type": "rl2", "detector": {"hidden_dim": 8, **detector}}))
+        return {m: p.ckpt_fingerprint(ckpt, mode=m) for m in ("vanilla", "compose_always", "compose_adaptive")}
+
+    a, b, c = fingerprints(alpha=0.1), fingerprints(alpha=0.3, unseen_alpha=0.25), fingerprints(hidden_dim=16)
+    assert a["vanilla"] == b["vanilla"] and a["compose_always"] == b["compose_always"]
+    assert a["compose_adaptive"] != b["compose_adaptive"]
+    assert c["vanilla"] != a["vanilla"]  # anything else in the config still counts
+    (ckpt / "model.safetensors").write_bytes(b"other weights")
+    assert fingerprints(alpha=0.1)["vanilla"] != a["vanilla"]

@@ -101,7 +101,8 @@ def run(cfg: TrainDetectorConfig) -> dict:
     pcfg.detector.lr, pcfg.detector.lambda_reg, pcfg.detector.band = result.lr, result.lambda_reg, cfg.band
     policy.set_detector(result.model, step_agg=result.step_agg)
     policy.set_detector_bands({t: {a: b.upper for a, b in per.items()} for t, per in result.bands.items()},
-                              alpha=result.alpha, replan_steps=meta["n_action_steps"])  # fmt: skip
+                              alpha=result.alpha, replan_steps=meta["n_action_steps"],
+                              unseen_alpha=result.unseen_alpha if cfg.band == "per_task" else None)  # fmt: skip
     out = Path(cfg.output_dir)
     ckpt = out / "pretrained_model"
     policy.save_pretrained(ckpt)
@@ -123,6 +124,7 @@ def _print_summary(result, ckpt: Path) -> None:
         mark = " <- chosen" if m.alpha == result.alpha else (" (top-k)" if m.alpha in result.top_alphas else "")
         m_time = m.mean_detection_time
         print(f"{m.alpha:>6.2f} {m.balanced_accuracy:>8.3f} {m.tpr:>6.2f} {m.tnr:>6.2f} {m_time:>9.2f}{mark}")
+    print(f"unseen instructions (combined band): alpha {result.unseen_alpha} (top-k {result.top_alphas_unseen})")
     print(f"checkpoint: {ckpt}")
 
 
