@@ -387,17 +387,18 @@ class RL2Policy(PreTrainedPolicy):
         per_task``; the combined one for instructions it was not calibrated on) at the running α, with the
         step mapped through env time when this policy replans at another rate than calibration did."""
         dc = self.config.detector
+        own, combined = dc.alpha_index(), dc.alpha_index(unseen=dc.band == "per_task")
         rows, cols = [], []
         for t in tasks:
             if dc.band == "per_task" and t in dc.band_tasks:
                 rows.append(dc.band_tasks.index(t))
-                cols.append(dc.alpha_index())
+                cols.append(own)
                 continue
             if dc.band == "per_task" and t not in self._warned_tasks:
                 self._warned_tasks.add(t)
                 logging.getLogger(__name__).warning("no calibrated band for task %r: using the combined band", t)
             rows.append(dc.band_tasks.index(COMBINED_BAND))
-            cols.append(dc.alpha_index(unseen=dc.band == "per_task"))
+            cols.append(combined)
         pos = step * self.config.n_action_steps / (dc.band_replan_steps or self.config.n_action_steps)
         band = self.detector_bands[rows, cols]  # (B, L)
         lo = min(int(pos), dc.band_length - 1)

@@ -437,17 +437,11 @@ class Pipeline:
         """Identity of a checkpoint (default: the one the modes are evaluated with): its weights and config (less
         where it was loaded from, which LeRobot writes into the config). For a ``mode`` that runs no detector, less
         the detector's α too: its runs stay valid when the alpha stage picks another."""
-        import hashlib
+        return _fingerprints(ckpt or self.final_ckpt, [mode])[mode]
 
-        ckpt = ckpt or self.final_ckpt
-        config = json.loads((ckpt / "config.json").read_text())
-        config.pop("pretrained_path", None)
-        if mode is not None and mode != "compose_adaptive":
-            for key in ("alpha", "unseen_alpha"):
-                config.get("detector", {}).pop(key, None)
-        h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
-        h.update((ckpt / "model.safetensors").read_bytes())
-        return h.hexdigest()[:16]
+    def eval_fingerprints(self) -> dict[str, str]:
+        """:meth:`ckpt_fingerprint` of the evaluated checkpoint for each mode of the eval stage (weights read once)."""
+        return _fingerprints(self.final_ckpt, self.eval_modes())
 
     def finished_run(self, mode: str, task: str, seed: int, fingerprint: str) -> dict[str, Any] | None:
         """The ``overall`` block of a finished eval run of this size, checkpoint and start seed, else None."""
@@ -462,7 +456,7 @@ class Pipeline:
             return info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
         if stage != "eval":
             return False
-        fingerprints = {m: self.ckpt_fingerprint(mode=m) for m in self.eval_modes()}
+        fingerprints = self.eval_fingerprints()
         return any(not self.finished_run(m, t, k, fingerprints[m]) for m, t, k in self.eval_runs())
 
     # ------------------------------------------------------------------------------------ stages
@@ -671,7 +665,7 @@ class Pipeline:
 
     def stage_eval(self) -> None:
         s = self.s
-        fingerprints = {m: self.ckpt_fingerprint(mode=m) for m in self.eval_modes()}
+        fingerprints = self.eval_fingerprints()
         runs = []
         for mode, task, seed in self.eval_runs():
             if self.finished_run(mode, task, seed, fingerprints[mode]):
@@ -812,6 +806,25 @@ class Pipeline:
         print((self.out / "results.md").read_text())
 
 
+def _fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | None, str]:
+    """:meth:`Pipeline.ckpt_fingerprint` of ``ckpt`` for each of ``modes``, its weights read once."""
+    import hashlib
+
+    config = json.loads((ckpt / "config.json").read_text())
+    config.pop("pretrained_path", None)
+    weights = (ckpt / "model.safetensors").read_bytes()
+    out = {}
+    for mode in modes:
+        c = json.loads(json.dumps(config))
+        if mode is not None and mode != "compose_adaptive":
+            for key in ("alpha", "unseen_alpha"):
+                c.get("detector", {}).pop(key, None)
+        h = hashlib.sha256(json.dumps(c, sort_keys=True).encode())
+        h.update(weights)
+        out[mode] = h.hexdigest()[:16]
+    return out
+
+
 def _finished(out: Path, fingerprint: str, start_seed: int, episodes: int) -> dict[str, Any] | None:
     """The ``overall`` block of the lerobot-eval run in ``out`` if it was made from this checkpoint and start seed
     with this many episodes, else None."""
@@ -832,13 +845,13 @@ def collect_results(p: Pipeline) -> dict[str, Any]:
     s = p.s
     per_task: dict[str, dict[str, dict[str, Any]]] = {}
     evaluated = p.eval_modes()
-    fingerprints = {m: p.ckpt_fingerprint(mode=m) for m in evaluated}
+    fingerprints = p.eval_fingerprints()
     for task in s.in_domain + s.ood:
         for mode in p.cfg.modes:
             rates = []
             for seed in s.eval_seeds:
                 overall = mode in evaluated and p.finished_run(mode, task, seed, fingerprints[mode])  # this size, ckpt
-                if mode in evaluated and overall:
+                if overall:
                     rates.append(float(overall["pc_success"]))
             per_task.setdefault(task, {})[mode] = {
                 "mean": float(np.mean(rates)) if rates else None, "std": float(np.std(rates)) if rates else None,
