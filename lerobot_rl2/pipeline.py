@@ -202,17 +202,20 @@ class Suite:
 
 _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-v3", "button-press-topdown-wall-v3"])
 # Meta-World: LeRobot's env fixes 500-step episodes (success ends one) and 480² frames (~0.1 s a step on 2 CPU cores
-# with software rendering, so a failed episode costs ~1 min); the instruction is the task's own, so the detector has
-# no rephrased rollouts, and the OOD tasks are held-out members of the trained family (a wall in the way)
-_MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 0,
-       "detector_wording_episodes": 0, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
+# with software rendering, so a failed episode costs ~1 min); the OOD tasks are held-out members of the trained family
+# (a wall in the way). The base rarely fails in-domain, so the detector's failures come from its rollouts under unseen
+# wordings (one episode each: most fail, at ~1 min apiece); no alpha sweep (its wording runs would cost hours)
+_MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 1,
+       "detector_wording_episodes": 1, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
        "env_batch": 1}  # fmt: skip
 SUITES = {
     "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS,
                     detector_wordings=DEFAULT_DETECTOR_WORDINGS, alpha_wordings=DEFAULT_ALPHA_WORDINGS),
     "metaworld": Suite("metaworld", "Meta-World (button-press family)", CONFIGS / "rephrases_metaworld.yaml",
-                       CONFIGS / "instructions_metaworld_train.yaml", overrides={
-                           "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1},
+                       CONFIGS / "instructions_metaworld_train.yaml",
+                       detector_wordings=CONFIGS / "detector_wordings_metaworld.yaml", overrides={
+                           "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1,
+                                     "detector_rephrase_episodes": 0, "detector_wording_episodes": 0},
                            # sized so that a run ends within a few hours on 2 CPU cores: most of it is rendering
                            "small": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1], "demos_per_task": 30,
                                      "rollout_episodes": 10, "eval_episodes": 10, "eval_seeds": [0]},
@@ -556,7 +559,21 @@ class Pipeline:
                 f"--policy.sampling.num_prompts={s.num_prompts}",
                 f"--policy.sampling.samples_per_prompt={s.samples_per_prompt}"]  # fmt: skip
 
-    def stage_detector(self) -> dict[str, Any] | None:
+    def instruction(self, task: str, task_file: str | None = None) -> str:
+        """The instruction the suite's env gives ``task`` (PiperX: from ``task_file`` or the bundled tasks)."""
+        if self.cfg.suite_spec.env_type == "metaworld":
+            from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+            return TASK_DESCRIPTIONS[task.removeprefix("metaworld-")]
+        from .sim.tasks import get_task
+
+        return get_task(task, task_file).instruction
+
+    def detector_collections(self) -> tuple[list[list[str]], list[Path]]:
+        """The detector stage's ``rl2-collect-rollouts`` commands and their roots: the base's own rollouts on its
+        tasks, then the same tasks under other wordings of their instructions (the rephrases table, the unseen
+        detector wordings). PiperX takes a reworded task as a task file (``--env.task_file``); envs that fix their
+        instruction (Meta-World) are told it by ``rl2-collect-rollouts --reworded_tasks``."""
         s = self.s
         tasks = s.in_domain
         task_file = s.detector_task_file
@@ -564,8 +581,6 @@ class Pipeline:
             from .sim.tasks import load_task_file
 
             tasks = list(load_task_file(task_file))
-        from .sim.tasks import rephrased_tasks, save_task_file
-
         roots = [self.out / "rollouts"]
         collect = [self._rollouts_argv(tasks, task_file, s.rollout_episodes, s.rollout_seeds, roots[0])]
         # rollouts under other wordings of the instructions: (wordings table, name, task suffix, episodes, seed offset)
@@ -579,11 +594,32 @@ class Pipeline:
             wordings = self.unseen_wordings(self.cfg.detector_wordings_path, tasks, task_file)
             variants.append((wordings, "unseen_wordings", "wording", s.detector_wording_episodes, 2))
         for table, name, suffix, episodes, seed in variants:
-            reworded = rephrased_tasks(tasks, table, task_file, suffix=suffix)
-            path = save_task_file(reworded, self.out / DETECTOR_VARIANT_TASKS[name])
+            path = self.out / DETECTOR_VARIANT_TASKS[name]
+            if self.cfg.suite_spec.env_type == "piperx":
+                from .sim.tasks import rephrased_tasks, save_task_file
+
+                specs = rephrased_tasks(tasks, table, task_file, suffix=suffix)
+                names, env_file, reworded = list(specs), str(save_task_file(specs, path)), None
+            else:
+                from .rephrases import RephraseError, phrasings
+                from .rollouts import save_reworded_tasks
+
+                told = {}
+                for task in tasks:
+                    others = phrasings(table, self.instruction(task))[1:]
+                    if not others:
+                        raise RephraseError(f"no {name} wordings of {self.instruction(task)!r} ({task}): add them "
+                                            "to the suite's table")  # fmt: skip
+                    told |= {f"{task}_{suffix}{k}": (task, w) for k, w in enumerate(others, 1)}
+                names, env_file, reworded = list(told), task_file, save_reworded_tasks(told, path)
             roots.append(self.out / f"rollouts_{name}")
-            collect.append(self._rollouts_argv(list(reworded), str(path), episodes, [max(s.rollout_seeds) + seed],
-                                               roots[-1]))  # fmt: skip
+            collect.append(self._rollouts_argv(names, env_file, episodes, [max(s.rollout_seeds) + seed], roots[-1],
+                                               reworded))  # fmt: skip
+        return collect, roots
+
+    def stage_detector(self) -> dict[str, Any] | None:
+        s = self.s
+        collect, roots = self.detector_collections()
         self.sh_many("detector", collect)  # ``--jobs`` at a time
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
@@ -607,16 +643,15 @@ class Pipeline:
         or of ``tasks``, from ``task_file``, or one of their rephrases), or, for the alpha stage's, a detector
         wording."""
         from .rephrases import load_rephrases, phrasings, shared_wordings
-        from .sim.tasks import get_task
 
         wordings = load_rephrases(path)
         rephrases = load_rephrases(self.cfg.rephrases_path)
         known = [p for ps in load_rephrases(self.cfg.instructions_path).values() for p in ps] if (
             self.cfg.instructions_path) else []  # fmt: skip
         for task in [*self.s.in_domain, *self.s.ood]:
-            known += phrasings(rephrases, get_task(task).instruction)
+            known += phrasings(rephrases, self.instruction(task))
         for task in tasks:
-            known += phrasings(rephrases, get_task(task, task_file).instruction)
+            known += phrasings(rephrases, self.instruction(task, task_file))
         if path == self.cfg.alpha_wordings_path and self.cfg.detector_wordings_path:
             known += [w for ws in load_rephrases(self.cfg.detector_wordings_path).values() for w in ws[1:]]
         clash = shared_wordings([w for ws in wordings.values() for w in ws[1:]], known)
@@ -627,11 +662,13 @@ class Pipeline:
         return wordings
 
     def _rollouts_argv(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
-                       root: Path) -> list[str]:  # fmt: skip
+                       root: Path, reworded: Path | None = None) -> list[str]:  # fmt: skip
         """The command collecting the base's own rollouts (``vanilla``) on ``tasks``, with latents, for the
-        detector."""
-        env = self.env_args(tasks[0], rollouts=True, task_file=task_file)
-        return ["rl2-collect-rollouts", f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
+        detector (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``)."""
+        first = tasks[0] if reworded is None else self.s.in_domain[0]  # the env's own task, not a reworded name
+        env = self.env_args(first, rollouts=True, task_file=task_file)
+        return ["rl2-collect-rollouts", *([f"--reworded_tasks={reworded}"] if reworded else []),
+                f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
                 *self._sampling_args(), *env, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
                 f"--seeds=[{','.join(map(str, seeds))}]", f"--batch_size={self.s.env_batch}", f"--root={root}",
                 f"--device={self.cfg.device}"]  # fmt: skip

@@ -115,8 +115,12 @@ def _check_success_key(info: dict, env_name: str) -> None:
 def collect_rollouts(
     policy: Any, env_cfg: Any, env_tasks: list[str], root: Path, episodes_per_seed: int, seeds: list[int],
     batch_size: int = 10, repo_id: str = "local/rl2_rollouts", preprocessor: Any = None, postprocessor: Any = None,
+    reworded: dict[str, tuple[str, str]] | None = None,
 ) -> Any:  # fmt: skip
-    """Run ``policy`` on every (task, seed, episode) not yet in ``root`` and record it (see the module doc)."""
+    """Run ``policy`` on every (task, seed, episode) not yet in ``root`` and record it (see the module doc).
+    ``reworded``: ``{name: (env task, instruction)}``: an ``env_tasks`` entry named there runs that env task with
+    that instruction in place of the env's own (for envs, like LeRobot's Meta-World, that fix their instruction)."""
+    reworded = reworded or {}
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
 
@@ -131,6 +135,7 @@ def collect_rollouts(
         "env_type": env_cfg.type, "env_tasks": list(env_tasks), "mode": policy.config.mode,
         "base_policy_path": str(policy.config.base_policy_path), "latent": dataclasses.asdict(policy.config.latent),
         "n_action_steps": policy.config.n_action_steps, "per_step_shape": None,
+        **({"reworded": {k: list(v) for k, v in reworded.items() if k in env_tasks}} if reworded else {}),
     }  # fmt: skip
     ds = None
     if meta_file.is_file():
@@ -153,10 +158,13 @@ def collect_rollouts(
     try:
         for ti in range(len(env_tasks)):
             mine = [k for k in todo if k[0] == ti]
-            cfg = dataclasses.replace(env_cfg, task=env_tasks[ti]) if hasattr(env_cfg, "task") else env_cfg
+            env_task, instruction = reworded.get(env_tasks[ti], (env_tasks[ti], None))
+            cfg = dataclasses.replace(env_cfg, task=env_task) if hasattr(env_cfg, "task") else env_cfg
             for start in range(0, len(mine), batch_size):
                 group = mine[start : start + batch_size]
                 vec = _one_vec_env(make_env(cfg, n_envs=len(group)))
+                if instruction is not None:
+                    _set_instruction(vec, instruction)
                 torch.manual_seed(env_seed(group[0][1], group[0][2]) + 7919 * ti)
                 procs = (preprocessor, postprocessor, env_pre, env_post)
                 episodes = _run_group(policy, vec, [env_seed(s, e) for _, s, e in group], procs, cfg.type)
@@ -181,6 +189,37 @@ def collect_rollouts(
     if ds is None:
         raise RolloutError(f"nothing to collect: {root} already holds all {len(plan)} episodes")
     return ds
+
+
+def load_reworded_tasks(path: str | Path) -> dict[str, tuple[str, str]]:
+    """``{name: {task: <env task>, instruction: <text>}}`` from a YAML file (``rl2-collect-rollouts --reworded_tasks``)
+    as ``{name: (env task, instruction)}``."""
+    import yaml
+
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    bad = [k for k, v in data.items() if not (isinstance(v, dict) and {"task", "instruction"} <= set(v))]
+    if bad:
+        raise RolloutError(f"{path}: entries {bad} need a `task` (the env task) and an `instruction`")
+    return {k: (str(v["task"]), str(v["instruction"])) for k, v in data.items()}
+
+
+def save_reworded_tasks(reworded: dict[str, tuple[str, str]], path: str | Path) -> Path:
+    """Write what :func:`load_reworded_tasks` reads back."""
+    import yaml
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(yaml.safe_dump({k: {"task": t, "instruction": i} for k, (t, i) in reworded.items()}, sort_keys=False))
+    return p
+
+
+def _set_instruction(vec: Any, instruction: str) -> None:
+    """Tell every sub-env of ``vec`` ``instruction`` instead of its own (what ``task_description`` answers)."""
+    vec.set_attr("task_description", [instruction] * vec.num_envs)
+    told = list(vec.call("task_description"))
+    if told != [instruction] * vec.num_envs:
+        raise RolloutError(f"this env does not take another instruction (it still says {told[0]!r}); use its own "
+                           "task file if it has one (PiperX: --env.task_file)")  # fmt: skip
 
 
 def _one_vec_env(envs: dict) -> Any:

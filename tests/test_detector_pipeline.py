@@ -66,6 +66,31 @@ def test_collect_rollouts_refuses_a_different_policy_setup_on_resume(rollouts_ro
                    f"--env.task_file={TASK_FILE}", f"--tasks=[{','.join(TASKS)}]", f"--root={root}")  # fmt: skip
 
 
+def test_reworded_tasks_tell_the_env_another_instruction_and_nothing_else(rollouts_root, tiny_base_dirs, tmp_path):
+    """``--reworded_tasks`` (how rollouts run Meta-World under other wordings): told its own instruction, a task
+    gives the first collection's episodes bit for bit; told another, the same episodes record it and its latents."""
+    from lerobot_rl2.rollouts import save_reworded_tasks
+
+    _, first = rollouts_root
+    told = {"same_words": (TASKS[0], "put the red cube on the towel"), "new_words": (TASKS[1], "plate up the carrot")}
+    root = tmp_path / "reworded"
+    run_script("collect_rollouts", f"--policy.path={tiny_base_dirs['smolvla']}", "--policy.n_action_steps=5",
+               "--env.type=piperx", f"--env.task_file={TASK_FILE}", "--env.terminate_on_success=false",
+               "--env.episode_length=20", "--env.image_size=32", "--tasks=[same_words,new_words]",
+               f"--reworded_tasks={save_reworded_tasks(told, tmp_path / 'told.yaml')}", "--episodes_per_seed=4",
+               "--seeds=[0,1]", "--batch_size=8", f"--root={root}")  # fmt: skip
+    rollouts, meta = load_rollouts(root)
+    assert meta["reworded"] == {k: list(v) for k, v in told.items()}
+    before = {(r.env_task, r.seed, r.episode): r for r in first}
+    for r in rollouts:
+        orig = before[(told[r.env_task][0], r.seed, r.episode)]  # the same env task, seeds and noise
+        assert r.task == told[r.env_task][1]
+        if r.env_task == "same_words":
+            np.testing.assert_array_equal(r.latents, orig.latents)
+        else:
+            assert orig.task == "put the carrot on the plate" and not np.allclose(r.latents[0], orig.latents[0])
+
+
 def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_path):
     from eval_helpers import lerobot_eval
 

@@ -23,6 +23,9 @@ class CollectRolloutsConfig:
     env: envs.EnvConfig
     policy: PreTrainedConfig | None = None  # --policy.path=..., plus --policy.* overrides
     tasks: list[str] = field(default_factory=list)  # env tasks to run (default: --env.task)
+    # YAML {name: {task: <env task>, instruction: <text>}}: a --tasks entry named there runs that env task told that
+    # instruction (for envs that fix their own, like LeRobot's Meta-World; PiperX takes --env.task_file instead)
+    reworded_tasks: str | None = None
     episodes_per_seed: int = 100
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     batch_size: int = 10  # vectorised envs per policy call
@@ -51,12 +54,13 @@ class CollectRolloutsConfig:
 def collect(cfg: CollectRolloutsConfig):
     from pathlib import Path
 
-    from lerobot_rl2.rollouts import collect_rollouts
+    from lerobot_rl2.rollouts import collect_rollouts, load_reworded_tasks
     from lerobot_rl2.scripts.common import load_rl2_policy
 
+    reworded = load_reworded_tasks(cfg.reworded_tasks) if cfg.reworded_tasks else None
     policy = load_rl2_policy(cfg.policy).eval()
     ds = collect_rollouts(policy, cfg.env, cfg.tasks, Path(cfg.root), cfg.episodes_per_seed, cfg.seeds,
-                          batch_size=cfg.batch_size, repo_id=cfg.repo_id)  # fmt: skip
+                          batch_size=cfg.batch_size, repo_id=cfg.repo_id, reworded=reworded)  # fmt: skip
     print(f"{ds.meta.total_episodes} rollouts, {ds.meta.total_frames} frames in {ds.root}")
     return ds
 
