@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from lerobot_rl2.pipeline import MODES, SCALES, STAGES, eval_start_seed
-from lerobot_rl2.rollouts import env_seed
+from lerobot_rl2.rollouts import env_seed, load_reworded_tasks
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -274,7 +274,18 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     with pytest.raises(ValueError, match="the detector's"):
         Pipeline(cfg).unseen_wordings(cfg.alpha_wordings_path, ["cube_in_toolbox"])
     assert PipelineConfig(output_dir=str(tmp_path / "no"), detector_wordings_path="none").detector_wordings_path == ""
-    assert PipelineConfig(output_dir=str(tmp_path / "mw"), suite="metaworld").detector_wordings_path == ""
+    mw = Pipeline(PipelineConfig(output_dir=str(tmp_path / "mw"), suite="metaworld"))
+    assert mw.cfg.detector_wordings_path == str(SUITES["metaworld"].detector_wordings)
+    # LeRobot's Meta-World env fixes its instruction: the reworded rollouts tell it theirs (--reworded_tasks)
+    (own, *reworded), _ = mw.detector_collections()
+    assert not any(a.startswith("--reworded_tasks") for a in own)
+    for argv, table in zip(reworded, (SUITES["metaworld"].rephrases, SUITES["metaworld"].detector_wordings)):
+        path = next(a.split("=", 1)[1] for a in argv if a.startswith("--reworded_tasks="))
+        told = load_reworded_tasks(path)
+        assert f"--tasks=[{','.join(told)}]" in argv and "--env.task=button-press-v3" in argv
+        for task in mw.s.in_domain:
+            words = [w for t, w in told.values() if t == task]
+            assert words == phrasings(load_rephrases(table), mw.instruction(task))[1:] and len(words) >= 7
     # a rephrase of an OOD prompt (what `rephrase` mode samples at test time), in another case and spacing
     ood = get_task("cube_in_toolbox_ood_prompt").instruction
     leaked = phrasings(load_rephrases(SUITES["piperx"].rephrases), ood)[2]
