@@ -6,6 +6,8 @@ training the failure detector (``rl2-train-detector``). See :mod:`lerobot_rl2.ro
         --root=data/rl2_rollouts
 
 A base VLA runs alone (``vanilla``); an rl2 checkpoint runs in its mode (``--policy.mode=...`` to change it).
+``--reworded_tasks=told.yaml`` (``{name: {task: <env task>, instruction: <text>}}``) runs the ``--tasks`` entries
+named there as their env task told another instruction (LeRobot's Meta-World env fixes its own).
 Re-running the same command resumes after the last complete episode.
 """
 
