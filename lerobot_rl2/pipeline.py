@@ -204,9 +204,10 @@ _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-
 # Meta-World: LeRobot's env fixes 500-step episodes (success ends one) and 480² frames (~0.1 s a step on 2 CPU cores
 # with software rendering, so a failed episode costs ~1 min); the OOD tasks are held-out members of the trained family
 # (a wall in the way). The base rarely fails in-domain, so the detector's failures come from its rollouts under unseen
-# wordings (one episode each: most fail, at ~1 min apiece); no alpha sweep (its wording runs would cost hours)
+# wordings (two episodes each, so that validation holds some too: most fail, at ~1 min apiece); no alpha sweep (its
+# wording runs would cost hours)
 _MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 1,
-       "detector_wording_episodes": 1, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
+       "detector_wording_episodes": 2, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
        "env_batch": 1}  # fmt: skip
 SUITES = {
     "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS,
@@ -594,12 +595,14 @@ class Pipeline:
             wordings = self.unseen_wordings(self.cfg.detector_wordings_path, tasks, task_file)
             variants.append((wordings, "unseen_wordings", "wording", s.detector_wording_episodes, 2))
         for table, name, suffix, episodes, seed in variants:
-            path = self.out / DETECTOR_VARIANT_TASKS[name]
+            path, seeds = self.out / DETECTOR_VARIANT_TASKS[name], [max(s.rollout_seeds) + seed]
             if self.cfg.suite_spec.env_type == "piperx":
                 from .sim.tasks import rephrased_tasks, save_task_file
 
                 specs = rephrased_tasks(tasks, table, task_file, suffix=suffix)
-                names, env_file, reworded = list(specs), str(save_task_file(specs, path)), None
+                roots.append(self.out / f"rollouts_{name}")
+                collect.append(self._rollouts_argv(list(specs), str(save_task_file(specs, path)), episodes, seeds,
+                                                   roots[-1]))  # fmt: skip
             else:
                 from .rephrases import RephraseError, phrasings
                 from .rollouts import save_reworded_tasks
@@ -611,10 +614,11 @@ class Pipeline:
                         raise RephraseError(f"no {name} wordings of {self.instruction(task)!r} ({task}): add them "
                                             "to the suite's table")  # fmt: skip
                     told |= {f"{task}_{suffix}{k}": (task, w) for k, w in enumerate(others, 1)}
-                names, env_file, reworded = list(told), task_file, save_reworded_tasks(told, path)
-            roots.append(self.out / f"rollouts_{name}")
-            collect.append(self._rollouts_argv(names, env_file, episodes, [max(s.rollout_seeds) + seed], roots[-1],
-                                               reworded))  # fmt: skip
+                save_reworded_tasks(told, path)
+                for task in tasks:  # one collection per env task (a failed Meta-World episode costs a minute)
+                    roots.append(self.out / f"rollouts_{name}" / task)
+                    names = [n for n, (t, _) in told.items() if t == task]
+                    collect.append(self._rollouts_argv(names, task_file, episodes, seeds, roots[-1], path))
         return collect, roots
 
     def stage_detector(self) -> dict[str, Any] | None:
@@ -665,7 +669,9 @@ class Pipeline:
                        root: Path, reworded: Path | None = None) -> list[str]:  # fmt: skip
         """The command collecting the base's own rollouts (``vanilla``) on ``tasks``, with latents, for the
         detector (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``)."""
-        first = tasks[0] if reworded is None else self.s.in_domain[0]  # the env's own task, not a reworded name
+        from .rollouts import load_reworded_tasks
+
+        first = load_reworded_tasks(reworded)[tasks[0]][0] if reworded else tasks[0]  # an env task, not a new name
         env = self.env_args(first, rollouts=True, task_file=task_file)
         return ["rl2-collect-rollouts", *([f"--reworded_tasks={reworded}"] if reworded else []),
                 f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",

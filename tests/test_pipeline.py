@@ -277,15 +277,15 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     mw = Pipeline(PipelineConfig(output_dir=str(tmp_path / "mw"), suite="metaworld"))
     assert mw.cfg.detector_wordings_path == str(SUITES["metaworld"].detector_wordings)
     # LeRobot's Meta-World env fixes its instruction: the reworded rollouts tell it theirs (--reworded_tasks)
-    (own, *reworded), _ = mw.detector_collections()
-    assert not any(a.startswith("--reworded_tasks") for a in own)
-    for argv, table in zip(reworded, (SUITES["metaworld"].rephrases, SUITES["metaworld"].detector_wordings)):
-        path = next(a.split("=", 1)[1] for a in argv if a.startswith("--reworded_tasks="))
-        told = load_reworded_tasks(path)
-        assert f"--tasks=[{','.join(told)}]" in argv and "--env.task=button-press-v3" in argv
-        for task in mw.s.in_domain:
-            words = [w for t, w in told.values() if t == task]
-            assert words == phrasings(load_rephrases(table), mw.instruction(task))[1:] and len(words) >= 7
+    (own, *reworded), roots = mw.detector_collections()
+    assert not any(a.startswith("--reworded_tasks") for a in own) and len(set(roots)) == len(roots) == 5
+    tables = [SUITES["metaworld"].rephrases] * 2 + [SUITES["metaworld"].detector_wordings] * 2  # one run per task
+    for argv, table, task in zip(reworded, tables, mw.s.in_domain * 2, strict=True):
+        told = load_reworded_tasks(next(a.split("=", 1)[1] for a in argv if a.startswith("--reworded_tasks=")))
+        names = [n for n, (t, _) in told.items() if t == task]
+        assert f"--tasks=[{','.join(names)}]" in argv and f"--env.task={task}" in argv
+        words = [told[n][1] for n in names]
+        assert words == phrasings(load_rephrases(table), mw.instruction(task))[1:] and len(words) >= 7
     # a rephrase of an OOD prompt (what `rephrase` mode samples at test time), in another case and spacing
     ood = get_task("cube_in_toolbox_ood_prompt").instruction
     leaked = phrasings(load_rephrases(SUITES["piperx"].rephrases), ood)[2]
