@@ -15,7 +15,8 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    detector predicts *the base's* failure, and its band is calibrated on the base's successes (rollouts in
    ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band), under the in-domain
    instructions, their test-time rephrases and unseen wordings of them (``configs/detector_wordings_piperx.yaml``:
-   failures the wording predicts from step 0); then the SAFE detector and its conformal bands
+   failures the wording predicts from step 0; Meta-World: ``configs/detector_wordings_metaworld.yaml``, told to
+   LeRobot's env by ``rl2-collect-rollouts --reworded_tasks``); then the SAFE detector and its conformal bands
    (``rl2-train-detector``), giving the final rl2 checkpoint;
 6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
    at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
