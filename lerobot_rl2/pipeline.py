@@ -605,21 +605,15 @@ class Pipeline:
                 collect.append(self._rollouts_argv(list(specs), str(save_task_file(specs, path)), episodes, seeds,
                                                    roots[-1]))  # fmt: skip
             else:
-                from .rephrases import RephraseError, phrasings
+                from .rephrases import reworded
                 from .rollouts import save_reworded_tasks
 
-                told = {}
-                for task in tasks:
-                    others = phrasings(table, self.instruction(task))[1:]
-                    if not others:
-                        raise RephraseError(f"no {name} wordings of {self.instruction(task)!r} ({task}): add them "
-                                            "to the suite's table")  # fmt: skip
-                    told |= {f"{task}_{suffix}{k}": (task, w) for k, w in enumerate(others, 1)}
+                told = reworded({task: self.instruction(task) for task in tasks}, table, suffix)
                 save_reworded_tasks(told, path)
                 for task in tasks:  # one collection per env task (a failed Meta-World episode costs a minute)
                     roots.append(self.out / f"rollouts_{name}" / task)
                     names = [n for n, (t, _) in told.items() if t == task]
-                    collect.append(self._rollouts_argv(names, task_file, episodes, seeds, roots[-1], path))
+                    collect.append(self._rollouts_argv(names, task_file, episodes, seeds, roots[-1], path, task))
         return collect, roots
 
     def stage_detector(self) -> dict[str, Any] | None:
@@ -667,13 +661,11 @@ class Pipeline:
         return wordings
 
     def _rollouts_argv(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
-                       root: Path, reworded: Path | None = None) -> list[str]:  # fmt: skip
+                       root: Path, reworded: Path | None = None, env_task: str | None = None) -> list[str]:  # fmt: skip
         """The command collecting the base's own rollouts (``vanilla``) on ``tasks``, with latents, for the
-        detector (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``)."""
-        from .rollouts import load_reworded_tasks
-
-        first = load_reworded_tasks(reworded)[tasks[0]][0] if reworded else tasks[0]  # an env task, not a new name
-        env = self.env_args(first, rollouts=True, task_file=task_file)
+        detector (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``, all of them the
+        env task ``env_task``)."""
+        env = self.env_args(env_task or tasks[0], rollouts=True, task_file=task_file)
         return ["rl2-collect-rollouts", *([f"--reworded_tasks={reworded}"] if reworded else []),
                 f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
                 *self._sampling_args(), *env, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",

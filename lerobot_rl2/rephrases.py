@@ -40,6 +40,19 @@ def phrasings(table: dict[str, list[str]], instruction: str) -> list[str]:
     return [instruction, *table.get(_key(instruction), [instruction])[1:]]
 
 
+def reworded(instructions: dict[str, str], table: dict[str, list[str]], suffix: str) -> dict[str, tuple[str, str]]:
+    """Each task of ``{task: instruction}`` once per other wording of its instruction in ``table``, as
+    ``{<task>_<suffix><k>: (task, wording)}``; a task without any is an error."""
+    out = {}
+    for name, instruction in instructions.items():
+        others = phrasings(table, instruction)[1:]
+        if not others:
+            raise RephraseError(f"the rephrases table has no rephrases of task {name!r} ({instruction!r}): add them "
+                                "to --rephrases_path")  # fmt: skip
+        out |= {f"{name}_{suffix}{k}": (name, w) for k, w in enumerate(others, 1)}
+    return out
+
+
 def _key(s: str) -> str:
     return " ".join(s.lower().split()).rstrip(".")
 

@@ -136,16 +136,8 @@ def rephrased_tasks(names: list[str], rephrases: dict[str, list[str]], task_file
                     suffix: str = "rephrase") -> dict[str, TaskSpec]:  # fmt: skip
     """Each task once per rephrase of its instruction in ``rephrases`` (a :func:`~lerobot_rl2.rephrases.
     load_rephrases` table), named ``<task>_<suffix><k>``: the same scene, told in other words."""
-    from ..rephrases import RephraseError, phrasings
+    from ..rephrases import reworded
 
-    out = {}
-    for name in names:
-        task = get_task(name, task_file)
-        others = phrasings(rephrases, task.instruction)[1:]
-        if not others:
-            raise RephraseError(f"the rephrases table has no rephrases of task {name!r} ({task.instruction!r}): add "
-                                "them to --rephrases_path")  # fmt: skip
-        for k, instruction in enumerate(others, 1):
-            out[f"{name}_{suffix}{k}"] = replace(task, name=f"{name}_{suffix}{k}", instruction=instruction,
-                                                 split="custom")  # fmt: skip
-    return out
+    specs = {name: get_task(name, task_file) for name in names}
+    told = reworded({name: t.instruction for name, t in specs.items()}, rephrases, suffix)
+    return {new: replace(specs[name], name=new, instruction=w, split="custom") for new, (name, w) in told.items()}
