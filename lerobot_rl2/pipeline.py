@@ -16,8 +16,10 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band), under the in-domain
    instructions, their test-time rephrases and unseen wordings of them (``configs/detector_wordings_piperx.yaml``:
    failures the wording predicts from step 0; Meta-World: ``configs/detector_wordings_metaworld.yaml``, told to
-   LeRobot's env by ``rl2-collect-rollouts --reworded_tasks``); then the SAFE detector and its conformal bands
-   (``rl2-train-detector``), giving the final rl2 checkpoint;
+   LeRobot's env by ``rl2-collect-rollouts --reworded_tasks``), and, where OOD means held-out tasks (Meta-World), on
+   other tasks of the suite that are never trained nor evaluated on (failures the scene predicts:
+   :attr:`Scale.detector_other_tasks`); then the SAFE detector and its conformal bands (``rl2-train-detector``),
+   giving the final rl2 checkpoint;
 6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
    at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
    installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
@@ -60,12 +62,13 @@ DETECTOR_VARIANT_TASKS = {
     "rephrased": "detector_rephrased_tasks.yaml",
     "unseen_wordings": "detector_wording_tasks.yaml",
 }
+DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on tasks never trained nor evaluated on
 STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "alpha", "eval", "report")
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
                  "detector": ["rollouts", *(f"rollouts_{name}" for name in DETECTOR_VARIANT_TASKS),
-                              *DETECTOR_VARIANT_TASKS.values(), "detector"],
+                              *DETECTOR_VARIANT_TASKS.values(), DETECTOR_OTHER_TASKS, "detector"],
                  "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],
                  "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
@@ -130,6 +133,11 @@ class Scale:
     # trained on, never evaluated), one more seed: the base fails under most of them from the first steps, so the
     # detector learns what a failure that the wording alone predicts looks like at step 0. 0: none
     detector_wording_episodes: int = 0
+    # env tasks the base is never trained nor evaluated on, under their own instructions, episodes each (one more
+    # seed): failures that the *scene* predicts, as the OOD tasks' are where OOD means held-out tasks (Meta-World:
+    # other tasks of the benchmark, a wall in one of them); the wordings' failures are the base's own scenes. 0: none
+    detector_other_tasks: list[str] = field(default_factory=list)
+    detector_other_episodes: int = 0
     # the paper's α heuristic, second half: the detector's top-k α by balanced accuracy are each run in
     # compose_adaptive and the one with the best success wins (the alpha stage). Episodes per in-domain task and per
     # unseen wording (the suite's alpha wordings: not the detector's, never the evaluated OOD prompts); 0 / 0: keep
@@ -206,10 +214,13 @@ _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-
 # with software rendering, so a failed episode costs ~1 min); the OOD tasks are held-out members of the trained family
 # (a wall in the way). The base rarely fails in-domain, so the detector's failures come from its rollouts under unseen
 # wordings (two episodes each, so that validation holds some too: most fail, at ~1 min apiece); no alpha sweep (its
-# wording runs would cost hours)
+# wording runs would cost hours). Those failures are of scenes the base knows, and its band fired too late on the wall
+# tasks (session 13's run), so the detector also sees the base fail on other Meta-World tasks, a scene it does not
+# know: a button on a coffee machine, a handle, a wall before a goal (never trained nor evaluated on)
 _MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 1,
        "detector_wording_episodes": 2, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
-       "env_batch": 1}  # fmt: skip
+       "env_batch": 1, "detector_other_tasks": ["coffee-button-v3", "handle-press-v3", "reach-wall-v3"],
+       "detector_other_episodes": 4}  # fmt: skip
 SUITES = {
     "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS,
                     detector_wordings=DEFAULT_DETECTOR_WORDINGS, alpha_wordings=DEFAULT_ALPHA_WORDINGS),
@@ -217,7 +228,8 @@ SUITES = {
                        CONFIGS / "instructions_metaworld_train.yaml",
                        detector_wordings=CONFIGS / "detector_wordings_metaworld.yaml", overrides={
                            "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1,
-                                     "detector_rephrase_episodes": 0, "detector_wording_episodes": 0},
+                                     "detector_rephrase_episodes": 0, "detector_wording_episodes": 0,
+                                     "detector_other_episodes": 0},
                            # sized so that a run ends within a few hours on 2 CPU cores: most of it is rendering
                            "small": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1], "demos_per_task": 30,
                                      "rollout_episodes": 10, "eval_episodes": 10, "eval_seeds": [0]},
@@ -441,7 +453,8 @@ class Pipeline:
     def ckpt_fingerprint(self, ckpt: Path | None = None, mode: str | None = None) -> str:
         """Identity of a checkpoint (default: the one the modes are evaluated with): its weights and config (less
         where it was loaded from, which LeRobot writes into the config). For a ``mode`` that runs no detector, less
-        the detector's α too: its runs stay valid when the alpha stage picks another."""
+        the detector (its weights, bands, α): its runs stay valid when the detector is retrained or the alpha stage
+        picks another α."""
         return _fingerprints(ckpt or self.final_ckpt, [mode])[mode]
 
     def eval_fingerprints(self) -> dict[str, str]:
@@ -614,7 +627,28 @@ class Pipeline:
                     roots.append(self.out / f"rollouts_{name}" / task)
                     names = [n for n, (t, _) in told.items() if t == task]
                     collect.append(self._rollouts_argv(names, task_file, episodes, seeds, roots[-1], path, task))
+        if s.detector_other_episodes:
+            for task in self.detector_other_tasks():  # one collection per env task, as above
+                roots.append(self.out / DETECTOR_OTHER_TASKS / task)
+                collect.append(self._rollouts_argv([task], None, s.detector_other_episodes,
+                                                   [max(s.rollout_seeds) + 3], roots[-1]))  # fmt: skip
         return collect, roots
+
+    def detector_other_tasks(self) -> list[str]:
+        """:attr:`Scale.detector_other_tasks`, refused if one of them is trained or evaluated on, or its
+        instruction is a wording the base was trained on or a mode is evaluated with (it would leak the test)."""
+        from .rephrases import shared_wordings
+
+        s = self.s
+        clash = [t for t in s.detector_other_tasks if t in [*s.in_domain, *s.ood]]
+        if clash:
+            raise ValueError(f"detector_other_tasks {clash} are trained or evaluated on: the detector's other tasks "
+                             "must be ones the base never saw and no mode is evaluated on")  # fmt: skip
+        clash = shared_wordings([self.instruction(t) for t in s.detector_other_tasks], self.known_wordings([]))
+        if clash:
+            raise ValueError(f"the instructions {clash} of detector_other_tasks are trained on or evaluated: pick "
+                             "other tasks for the detector's rollouts")  # fmt: skip
+        return list(s.detector_other_tasks)
 
     def stage_detector(self) -> dict[str, Any] | None:
         s = self.s
@@ -641,16 +675,10 @@ class Pipeline:
         them is a wording the base was trained on or a mode is evaluated with (the instruction of an evaluated task
         or of ``tasks``, from ``task_file``, or one of their rephrases), or, for the alpha stage's, a detector
         wording."""
-        from .rephrases import load_rephrases, phrasings, shared_wordings
+        from .rephrases import load_rephrases, shared_wordings
 
         wordings = load_rephrases(path)
-        rephrases = load_rephrases(self.cfg.rephrases_path)
-        known = [p for ps in load_rephrases(self.cfg.instructions_path).values() for p in ps] if (
-            self.cfg.instructions_path) else []  # fmt: skip
-        for task in [*self.s.in_domain, *self.s.ood]:
-            known += phrasings(rephrases, self.instruction(task))
-        for task in tasks:
-            known += phrasings(rephrases, self.instruction(task, task_file))
+        known = self.known_wordings(tasks, task_file)
         if path == self.cfg.alpha_wordings_path and self.cfg.detector_wordings_path:
             known += [w for ws in load_rephrases(self.cfg.detector_wordings_path).values() for w in ws[1:]]
         clash = shared_wordings([w for ws in wordings.values() for w in ws[1:]], known)
@@ -659,6 +687,21 @@ class Pipeline:
                              "evaluated instruction, or, for the alpha stage, the detector's); they would leak the "
                              "test prompts into the detector or its α. Remove them from that file.")  # fmt: skip
         return wordings
+
+    def known_wordings(self, tasks: list[str], task_file: str | None = None) -> list[str]:
+        """The wordings the base was trained on (``--instructions_path``) and every phrasing (the instruction and its
+        rephrases) of the evaluated tasks and of ``tasks`` (from ``task_file``): what the detector's unseen data must
+        not hold."""
+        from .rephrases import load_rephrases, phrasings
+
+        rephrases = load_rephrases(self.cfg.rephrases_path)
+        known = [p for ps in load_rephrases(self.cfg.instructions_path).values() for p in ps] if (
+            self.cfg.instructions_path) else []  # fmt: skip
+        for task in [*self.s.in_domain, *self.s.ood]:
+            known += phrasings(rephrases, self.instruction(task))
+        for task in tasks:
+            known += phrasings(rephrases, self.instruction(task, task_file))
+        return known
 
     def _rollouts_argv(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
                        root: Path, reworded: Path | None = None, env_task: str | None = None) -> list[str]:  # fmt: skip
@@ -843,22 +886,41 @@ class Pipeline:
 
 
 def _fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | None, str]:
-    """:meth:`Pipeline.ckpt_fingerprint` of ``ckpt`` for each of ``modes``, its weights read once."""
+    """:meth:`Pipeline.ckpt_fingerprint` of ``ckpt`` for each of ``modes``, its weights read once. A mode that runs no
+    detector (all but ``compose_adaptive``; ``None``: the whole checkpoint) leaves out the detector's config and
+    weights, so its runs stay valid when the detector is retrained or the alpha stage picks another α."""
     import hashlib
 
     config = json.loads((ckpt / "config.json").read_text())
     config.pop("pretrained_path", None)
-    weights = (ckpt / "model.safetensors").read_bytes()
+    tensors = _safetensors_parts(ckpt / "model.safetensors")
     out = {}
     for mode in modes:
-        c = json.loads(json.dumps(config))
-        if mode is not None and mode != "compose_adaptive":
-            for key in ("alpha", "unseen_alpha"):
-                c.get("detector", {}).pop(key, None)
+        detects = mode is None or mode == "compose_adaptive"
+        c = {k: v for k, v in config.items() if detects or k != "detector"}
         h = hashlib.sha256(json.dumps(c, sort_keys=True).encode())
-        h.update(weights)
+        for name in sorted(tensors):
+            if detects or not name.startswith(DETECTOR_WEIGHTS):
+                h.update(name.encode())
+                h.update(tensors[name][0])
+                h.update(tensors[name][1])
         out[mode] = h.hexdigest()[:16]
     return out
+
+
+DETECTOR_WEIGHTS = ("detector.", "detector_bands")  # the rl2 state dict's detector entries
+
+
+def _safetensors_parts(path: Path) -> dict[str, tuple[bytes, memoryview]]:
+    """Each tensor of a safetensors file: its dtype and shape (JSON) and its raw bytes, read without a framework (the
+    format: an 8-byte little-endian header size, a JSON header of data offsets, the data)."""
+    raw = memoryview(path.read_bytes())
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(bytes(raw[8 : 8 + n]))
+    header.pop("__metadata__", None)
+    data = raw[8 + n :]
+    return {name: (json.dumps([t["dtype"], t["shape"]]).encode(), data[t["data_offsets"][0] : t["data_offsets"][1]])
+            for name, t in header.items()}  # fmt: skip
 
 
 def _finished(out: Path, fingerprint: str, start_seed: int, episodes: int) -> dict[str, Any] | None:

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -278,7 +279,8 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     assert mw.cfg.detector_wordings_path == str(SUITES["metaworld"].detector_wordings)
     # LeRobot's Meta-World env fixes its instruction: the reworded rollouts tell it theirs (--reworded_tasks)
     (own, *reworded), roots = mw.detector_collections()
-    assert not any(a.startswith("--reworded_tasks") for a in own) and len(set(roots)) == len(roots) == 5
+    reworded, others = reworded[:4], reworded[4:]
+    assert not any(a.startswith("--reworded_tasks") for a in own) and len(set(roots)) == len(roots) == 8
     tables = [SUITES["metaworld"].rephrases] * 2 + [SUITES["metaworld"].detector_wordings] * 2  # one run per task
     for argv, table, task in zip(reworded, tables, mw.s.in_domain * 2, strict=True):
         told = load_reworded_tasks(next(a.split("=", 1)[1] for a in argv if a.startswith("--reworded_tasks=")))
@@ -286,6 +288,22 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
         assert f"--tasks=[{','.join(names)}]" in argv and f"--env.task={task}" in argv
         words = [told[n][1] for n in names]
         assert words == phrasings(load_rephrases(table), mw.instruction(task))[1:] and len(words) >= 7
+    # and the base on tasks it never saw and no mode is evaluated on, under their own instructions: scene failures
+    assert len(others) == len(mw.s.detector_other_tasks) == 3
+    for argv, task in zip(others, mw.s.detector_other_tasks, strict=True):
+        assert task not in [*mw.s.in_domain, *mw.s.ood] and f"--env.task={task}" in argv and f"--tasks=[{task}]" in argv
+        assert not any(a.startswith("--reworded_tasks") for a in argv)
+    mw.s = replace(mw.s, detector_other_tasks=[*mw.s.detector_other_tasks, mw.s.ood[0]])
+    with pytest.raises(ValueError, match=r"\['button-press-wall-v3'\] are trained or evaluated on"):
+        mw.detector_collections()
+    # an other task whose instruction is a test-time rephrase of an evaluated one is refused too
+    table = yaml.safe_load(SUITES["metaworld"].rephrases.read_text())
+    table["Press a button"] = [*table["Press a button"], mw.instruction("coffee-button-v3").lower()]
+    (tmp_path / "mw_rephrases.yaml").write_text(yaml.safe_dump(table))
+    cfg = PipelineConfig(output_dir=str(tmp_path / "mw2"), suite="metaworld",
+                         rephrases_path=str(tmp_path / "mw_rephrases.yaml"))  # fmt: skip
+    with pytest.raises(ValueError, match="Push a button on the coffee machine"):
+        Pipeline(cfg).detector_collections()
     # a rephrase of an OOD prompt (what `rephrase` mode samples at test time), in another case and spacing
     ood = get_task("cube_in_toolbox_ood_prompt").instruction
     leaked = phrasings(load_rephrases(SUITES["piperx"].rephrases), ood)[2]
@@ -311,21 +329,37 @@ def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_o
     assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept: done
 
 
-def test_a_new_alpha_invalidates_only_the_runs_of_the_mode_that_detects(tmp_path):
+def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_detects(tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
     from lerobot_rl2.pipeline import Pipeline, PipelineConfig
 
     p = Pipeline(PipelineConfig(output_dir=str(tmp_path / "run")))
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
-    (ckpt / "model.safetensors").write_bytes(b"weights")
+    weights = {"steering.w": torch.zeros(3), "detector.lstm.w": torch.zeros(2), "detector_bands": torch.zeros(1, 1, 4)}
 
-    def fingerprints(**detector) -> dict[str, str]:
-        (ckpt / "config.json").write_text(json.dumps({"type": "rl2", "detector": {"hidden_dim": 8, **detector}}))
+    def fingerprints(config: dict | None = None, **changed: torch.Tensor) -> dict[str, str]:
+        save_file({**weights, **changed}, str(ckpt / "model.safetensors"))
+        config = config or {"type": "rl2", "detector": {"hidden_dim": 8, "alpha": 0.1}}
+        (ckpt / "config.json").write_text(json.dumps(config))
         return {m: p.ckpt_fingerprint(ckpt, mode=m) for m in ("vanilla", "compose_always", "compose_adaptive")}
 
-    a, b, c = fingerprints(alpha=0.1), fingerprints(alpha=0.3, unseen_alpha=0.25), fingerprints(hidden_dim=16)
-    assert a["vanilla"] == b["vanilla"] and a["compose_always"] == b["compose_always"]
-    assert a["compose_adaptive"] != b["compose_adaptive"]
-    assert c["vanilla"] != a["vanilla"]  # anything else in the config still counts
-    (ckpt / "model.safetensors").write_bytes(b"other weights")
-    assert fingerprints(alpha=0.1)["vanilla"] != a["vanilla"]
+    a = fingerprints()
+    for other in (
+        fingerprints({"type": "rl2", "detector": {"hidden_dim": 8, "alpha": 0.3, "unseen_alpha": 0.25}}),
+        fingerprints({"type": "rl2", "detector": {"hidden_dim": 16, "alpha": 0.1}}),
+        fingerprints(**{"detector.lstm.w": torch.ones(2)}),
+        fingerprints(detector_bands=torch.ones(1, 1, 4)),
+    ):
+        assert other["vanilla"] == a["vanilla"] and other["compose_always"] == a["compose_always"]
+        assert other["compose_adaptive"] != a["compose_adaptive"]
+    assert fingerprints() == a
+    # anything else in the config or the weights still counts, for every mode
+    for other in (
+        fingerprints({"type": "rl2", "n_action_steps": 5, "detector": {"hidden_dim": 8, "alpha": 0.1}}),
+        fingerprints(**{"steering.w": torch.ones(3)}),
+        fingerprints(**{"steering.w": torch.zeros(1, 3)}),
+    ):
+        assert all(other[m] != a[m] for m in a)
