@@ -214,9 +214,10 @@ _BUTTONS = (["button-press-v3", "button-press-topdown-v3"], ["button-press-wall-
 # with software rendering, so a failed episode costs ~1 min); the OOD tasks are held-out members of the trained family
 # (a wall in the way). The base rarely fails in-domain, so the detector's failures come from its rollouts under unseen
 # wordings (two episodes each, so that validation holds some too: most fail, at ~1 min apiece); no alpha sweep (its
-# wording runs would cost hours). Those failures are of scenes the base knows, and its band fired too late on the wall
-# tasks (session 13's run), so the detector also sees the base fail on other Meta-World tasks, a scene it does not
-# know: a button on a coffee machine, a handle, a wall before a goal (never trained nor evaluated on)
+# wording runs would cost hours). Those failures are of scenes the base knows, and a detector trained on them alone
+# fired too late on the wall tasks (the README's Meta-World run), so the detector also sees the base fail on other
+# Meta-World tasks, scenes it does not know: a button on a coffee machine, a handle, a wall before a goal (never
+# trained nor evaluated on)
 _MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_episodes": 1,
        "detector_wording_episodes": 2, "alpha_sweep_episodes": 0, "alpha_sweep_wording_episodes": 0,
        "env_batch": 1, "detector_other_tasks": ["coffee-button-v3", "handle-press-v3", "reach-wall-v3"],
