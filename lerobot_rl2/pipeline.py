@@ -63,6 +63,7 @@ DETECTOR_VARIANT_TASKS = {
     "unseen_wordings": "detector_wording_tasks.yaml",
 }
 DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on tasks never trained nor evaluated on
+DETECTOR_WEIGHTS = ("detector.", "detector_bands")  # the rl2 state dict's detector entries
 STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "alpha", "eval", "report")
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
@@ -645,7 +646,7 @@ class Pipeline:
         if clash:
             raise ValueError(f"detector_other_tasks {clash} are trained or evaluated on: the detector's other tasks "
                              "must be ones the base never saw and no mode is evaluated on")  # fmt: skip
-        clash = shared_wordings([self.instruction(t) for t in s.detector_other_tasks], self.known_wordings([]))
+        clash = shared_wordings([self.instruction(t) for t in s.detector_other_tasks], self.known_wordings())
         if clash:
             raise ValueError(f"the instructions {clash} of detector_other_tasks are trained on or evaluated: pick "
                              "other tasks for the detector's rollouts")  # fmt: skip
@@ -689,7 +690,7 @@ class Pipeline:
                              "test prompts into the detector or its α. Remove them from that file.")  # fmt: skip
         return wordings
 
-    def known_wordings(self, tasks: list[str], task_file: str | None = None) -> list[str]:
+    def known_wordings(self, tasks: tuple[str, ...] | list[str] = (), task_file: str | None = None) -> list[str]:
         """The wordings the base was trained on (``--instructions_path``) and every phrasing (the instruction and its
         rephrases) of the evaluated tasks and of ``tasks`` (from ``task_file``): what the detector's unseen data must
         not hold."""
@@ -907,9 +908,6 @@ def _fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | None, str]:
                 h.update(tensors[name][1])
         out[mode] = h.hexdigest()[:16]
     return out
-
-
-DETECTOR_WEIGHTS = ("detector.", "detector_bands")  # the rl2 state dict's detector entries
 
 
 def _safetensors_parts(path: Path) -> dict[str, tuple[bytes, memoryview]]:
