@@ -16,6 +16,15 @@ import torch
 from lerobot_rl2.tiny_bases import SUPPORTED_KINDS, make_tiny_base
 
 B = 2
+# The slowest files first. scripts/run_tests.sh runs the files on two pytest-xdist workers (--dist=loadfile: a file's
+# tests stay on one worker, so its module fixtures are built once) in collection order (--no-loadscope-reorder; by
+# default xdist hands out the files with the most tests first): a long file handed out last would be the run's tail.
+SLOW_FILES_FIRST = ("test_metaworld.py", "test_pipeline.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order is kept
 
 
 @pytest.fixture(scope="session")
