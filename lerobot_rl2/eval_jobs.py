@@ -34,15 +34,34 @@ def threads_per_job(jobs: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, jobs))
 
 
+EPISODE_LENGTHS = "episode_lengths.json"  # written next to lerobot-eval's eval_info.json
+
+
 def run_lerobot_eval(argv: list[str]) -> None:
     """``lerobot-eval`` exactly as its console script runs it, in this process: the pipeline runs dozens of
-    evaluations and each fresh process would re-import torch and LeRobot."""
+    evaluations and each fresh process would re-import torch and LeRobot. The length of every episode (env steps up
+    to and including its first done, which LeRobot computes and drops) is written to ``<--output_dir>/``
+    :data:`EPISODE_LENGTHS`, in episode order, for the episode records (:mod:`lerobot_rl2.evidence.records`)."""
+    import json
     from unittest import mock
 
     from lerobot.scripts import lerobot_eval
 
-    with mock.patch.object(sys, "argv", argv):
+    lengths: list[int] = []
+    lerobot_rollout = lerobot_eval.rollout
+
+    def rollout(*args, **kwargs) -> dict:
+        data = lerobot_rollout(*args, **kwargs)
+        done = data["done"].bool()
+        lengths.extend(int(d.int().argmax()) + 1 if d.any() else d.numel() for d in done)
+        return data
+
+    with mock.patch.object(sys, "argv", argv), mock.patch.object(lerobot_eval, "rollout", rollout):
         lerobot_eval.main()
+    out = next((a.split("=", 1)[1] for a in argv if a.startswith("--output_dir=")), None)
+    episodes = next((int(a.split("=", 1)[1]) for a in argv if a.startswith("--eval.n_episodes=")), len(lengths))
+    if out is not None:
+        (Path(out) / EPISODE_LENGTHS).write_text(json.dumps(lengths[:episodes]))
 
 
 def _init_worker(log: str, threads: int) -> None:

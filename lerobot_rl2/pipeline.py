@@ -28,10 +28,14 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    (``configs/alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD prompts; seeds of their own); the best one
    is written into the final checkpoint (``alpha/pretrained_model``);
 8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (``--jobs`` at a time, in worker processes that
-   import LeRobot once: :mod:`lerobot_rl2.eval_jobs`; seed k resets from its own block of initial states,
-   :func:`eval_start_seed`);
-9. ``report``   — ``results.md`` / ``results.json`` (success rate mean ± std per task and mode, per-mode averages
-   in-domain and OOD) and ``results.png``.
+   import LeRobot once: :mod:`lerobot_rl2.eval_jobs`; seed k resets from its own part of the test seed block,
+   :func:`eval_start_seed`), after the run's choices are written to ``run.json``;
+9. ``report``   — the episode records ``episodes.jsonl`` and, from them alone, ``rl2-report``'s ``results.md`` /
+   ``results.json`` / ``results.png`` (:mod:`lerobot_rl2.evidence.report`).
+
+Seeds come in three blocks, defined once in the suite's table (:mod:`lerobot_rl2.evidence.seeds`): demos and
+rollouts use the training block, the alpha stage (every choice) the validation block, the eval stage the test block;
+a run outside its stage's block is refused.
 
 Every external step is the command a user would type; each stage's commands and output go to
 ``<output_dir>/logs/<stage>.log`` and a stage is complete once ``<output_dir>/<stage>.done.json`` exists.
@@ -54,6 +58,7 @@ from typing import Any
 from tqdm import tqdm
 
 from .eval_jobs import default_jobs, run_lerobot_evals
+from .evidence.seeds import SeedBlocks, seed_blocks
 
 logger = logging.getLogger(__name__)
 
@@ -71,7 +76,7 @@ STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": [
                  "detector": ["rollouts", *(f"rollouts_{name}" for name in DETECTOR_VARIANT_TASKS),
                               *DETECTOR_VARIANT_TASKS.values(), DETECTOR_OTHER_TASKS, "detector"],
                  "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],
-                 "report": ["results.md", "results.json", "results.png"]}  # fmt: skip
+                 "report": ["episodes.jsonl", "results.md", "results.json", "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = REPO_ROOT / "configs"
@@ -80,19 +85,14 @@ DEFAULT_INSTRUCTIONS = CONFIGS / "instructions_piperx_train.yaml"  # the demos' 
 DEFAULT_DETECTOR_WORDINGS = CONFIGS / "detector_wordings_piperx.yaml"  # unseen wordings, detector rollouts only
 DEFAULT_ALPHA_WORDINGS = CONFIGS / "alpha_sweep_wordings_piperx.yaml"  # unseen by the detector too: the alpha stage
 DEMOS_REPO = "local/rl2_pipeline_demos"
-# lerobot-eval resets episode i with --seed + i (and seeds torch with --seed): eval seed k starts its episodes at
-# EVAL_SEED_BASE + k * EVAL_SEED_STRIDE, so the seeds see disjoint initial states, none of them a demo's or a
-# detector rollout's (those reset with seeds below 10^8)
-EVAL_SEED_BASE, EVAL_SEED_STRIDE = 1_000_000_000, 1_000_000
-# the alpha stage's runs: a block of their own, below every eval seed's and above every rollout's
-ALPHA_SWEEP_SEED = 500_000_000
 ALPHA_SWEEP_REFERENCE_MODES = ("vanilla", "compose_always")  # the base alone, the steering alone: the tie-break
 ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
 
 
-def eval_start_seed(seed: int) -> int:
-    """lerobot-eval's ``--seed`` for the pipeline's eval seed ``seed``."""
-    return EVAL_SEED_BASE + seed * EVAL_SEED_STRIDE
+def eval_start_seed(seed: int, suite: str = "piperx") -> int:
+    """lerobot-eval's ``--seed`` for the pipeline's eval seed ``seed`` (lerobot-eval resets episode i with
+    ``--seed`` + i): its part of the suite's test seed block."""
+    return seed_blocks(suite).test_start(seed)
 
 
 @dataclass
@@ -320,6 +320,7 @@ class Pipeline:
         self.bin = Path(sys.executable).parent
         self.env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
         self.jobs = cfg.jobs or default_jobs()  # runs made at a time (--jobs)
+        self.blocks: SeedBlocks = seed_blocks(cfg.suite)
 
     # ---------------------------------------------------------------------------------- paths
     @property
@@ -465,7 +466,8 @@ class Pipeline:
 
     def finished_run(self, mode: str, task: str, seed: int, fingerprint: str) -> dict[str, Any] | None:
         """The ``overall`` block of a finished eval run of this size, checkpoint and start seed, else None."""
-        return _finished(self.eval_dir(mode, task, seed), fingerprint, eval_start_seed(seed), self.s.eval_episodes)
+        start = self.blocks.test_start(seed)
+        return _finished(self.eval_dir(mode, task, seed), fingerprint, start, self.s.eval_episodes)
 
     def _stale(self, stage: str) -> bool:
         """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
@@ -751,26 +753,50 @@ class Pipeline:
         for mode, task, seed in self.eval_runs():
             if self.finished_run(mode, task, seed, fingerprints[mode]):
                 continue
-            out, start = self.eval_dir(mode, task, seed), eval_start_seed(seed)
+            out, start = self.eval_dir(mode, task, seed), self.blocks.test_start(seed)
             argv = self._eval_argv(self.final_ckpt, mode, task, s.eval_episodes, start, out)
             runs.append((argv, out, start, fingerprints[mode]))
-        self._evaluate("eval", runs, self.final_ckpt)
+        self.write_run_info()  # the choices, before any test seed is read
+        self._evaluate("eval", runs, self.final_ckpt, block="test")
+
+    def write_run_info(self) -> dict[str, Any]:
+        """``run.json``: what the run chose before its test eval (verifier, α and the validation runs behind it,
+        modes left out and why) and its command; ``rl2-report`` shows it beside the numbers."""
+        done = self.done_file("alpha")
+        sweep = json.loads(done.read_text()) if done.is_file() else {}
+        keys = ("alpha", "unseen_alpha", "ranked", "success", "steering_beats_base", "seed")
+        info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
+                "command": self.cfg.command(), "verifier": self.cfg.verifier,
+                "alpha": {k: sweep[k] for k in keys if k in sweep},
+                "seed_blocks": {name: list(getattr(self.blocks, name)) for name in ("train", "validation", "test")},
+                "eval_seeds": list(self.s.eval_seeds), "episodes_per_seed": self.s.eval_episodes,
+                "not_evaluated": {m: f"no failure detector: {self.detector_problem}"
+                                  for m in self.cfg.modes if m not in self.eval_modes()}}  # fmt: skip
+        (self.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
+        return info
 
     def _eval_argv(self, ckpt: Path, mode: str, task: str, episodes: int, seed: int, out: Path,
                    task_file: str | None = None, rephrases: Path | None = None, extra: tuple[str, ...] = ()
                    ) -> list[str]:  # fmt: skip
-        """The ``lerobot-eval`` command of one run (``extra``: more ``--policy.*`` arguments)."""
+        """The ``lerobot-eval`` command of one run (``extra``: more ``--policy.*`` arguments). ``compose_adaptive``
+        runs write their telemetry to ``<out>/telemetry``: the episode records take the first flagged step from it."""
+        if mode == "compose_adaptive":
+            extra = (*extra, f"--policy.telemetry_dir={out / 'telemetry'}")
         return ["lerobot-eval", f"--policy.path={ckpt}", f"--policy.mode={mode}", *extra,
                 *self._sampling_args(rephrases), f"--policy.device={self.cfg.device}",
                 *self.env_args(task, task_file=task_file), f"--eval.n_episodes={episodes}",
                 f"--eval.batch_size={min(episodes, self.s.env_batch)}", "--eval.use_async_envs=false",
                 f"--seed={seed}", f"--output_dir={out}"]  # fmt: skip
 
-    def _evaluate(self, stage: str, runs: list[tuple[list[str], Path, int, str]], ckpt: Path) -> None:
+    def _evaluate(self, stage: str, runs: list[tuple[list[str], Path, int, str]], ckpt: Path, block: str) -> None:
         """Run ``lerobot-eval`` (argv, output dir, start seed, checkpoint fingerprint) for ``ckpt``, ``--jobs`` at a
-        time; each finished run records the checkpoint and start seed it was made from (:func:`_finished`)."""
+        time; each finished run records the checkpoint and start seed it was made from (:func:`_finished`). Every
+        run's seeds must lie in the seed ``block`` (validation for a selection stage, test for the eval stage)."""
         import shutil
 
+        for argv, out, seed, _ in runs:
+            episodes = int(next(a for a in argv if a.startswith("--eval.n_episodes=")).split("=", 1)[1])
+            self.blocks.require(block, seed, episodes, f"stage {stage}: the run in {out}")
         log = self.out / "logs" / f"{stage}.log"
         with log.open("a") as f:
             for argv, out, _, _ in runs:
@@ -848,16 +874,16 @@ class Pipeline:
                 extra = (f"--policy.detector.alpha={a}", f"--policy.detector.unseen_alpha={a}")
                 sweep.append((f"alpha{a}", "compose_adaptive", extra, split, task, task_file, episodes))
             sweep += [(mode, mode, (), split, task, task_file, episodes) for mode in ALPHA_SWEEP_REFERENCE_MODES]
-        todo = []
+        todo, start = [], self.blocks.validation_start()
         for label, mode, extra, _, task, task_file, episodes in sweep:
             out = self.out / "alpha" / label / task
-            if _finished(out, fingerprint, ALPHA_SWEEP_SEED, episodes) is None:
-                argv = self._eval_argv(src, mode, task, episodes, ALPHA_SWEEP_SEED, out, task_file, rephrases, extra)
-                todo.append((argv, out, ALPHA_SWEEP_SEED, fingerprint))
-        self._evaluate("alpha", todo, src)
+            if _finished(out, fingerprint, start, episodes) is None:
+                argv = self._eval_argv(src, mode, task, episodes, start, out, task_file, rephrases, extra)
+                todo.append((argv, out, start, fingerprint))
+        self._evaluate("alpha", todo, src, block="validation")
         rates: dict[str, dict[str, list[float]]] = {}
         for label, _, _, split, task, _, episodes in sweep:
-            overall = _finished(self.out / "alpha" / label / task, fingerprint, ALPHA_SWEEP_SEED, episodes)
+            overall = _finished(self.out / "alpha" / label / task, fingerprint, start, episodes)
             rates.setdefault(split, {}).setdefault(label, []).append(float(overall["pc_success"]))
         success = {split: {label: float(np.mean(r)) for label, r in per.items()} for split, per in rates.items()}
         chosen, beats = {}, {}
@@ -875,16 +901,26 @@ class Pipeline:
         (final / "config.json").write_text(json.dumps(config, indent=4))
         logger.info("alpha sweep: %s -> alpha %s, unseen_alpha %s", success, alpha, unseen)
         return {"alpha": alpha, "unseen_alpha": unseen, "ranked": {k: ranked[k] for k in success},
-                "success": success, "steering_beats_base": beats, "seed": ALPHA_SWEEP_SEED}  # fmt: skip
+                "success": success, "steering_beats_base": beats, "seed": start}  # fmt: skip
 
     def stage_report(self) -> None:
-        from .plotting import plot_results
+        """The episode records of every eval run (``episodes.jsonl``), then ``rl2-report`` on them."""
+        from .evidence.records import run_records, write_episodes
+        from .evidence.report import write_report
 
-        results = collect_results(self)
-        (self.out / "results.json").write_text(json.dumps(results, indent=2))
-        (self.out / "results.md").write_text(results_markdown(results, self.cfg))
-        plot_results(results, self.out / "results.png")
-        print((self.out / "results.md").read_text())
+        records, fingerprints = [], self.eval_fingerprints()
+        for mode, task, seed in self.eval_runs():
+            if self.finished_run(mode, task, seed, fingerprints[mode]):  # this size, checkpoint and start seed
+                split = "in_domain" if task in self.s.in_domain else "ood"
+                records += run_records(self.eval_dir(mode, task, seed), suite=self.cfg.suite, scale=self.cfg.scale,
+                                       task=task, split=split, mode=mode, seed_block="test", seed=seed)  # fmt: skip
+        if not records:
+            raise RuntimeError(f"no finished eval run in {self.out / 'eval'}: run the eval stage first "
+                               "(rl2-pipeline --stages='[eval,report]')")  # fmt: skip
+        if not (self.out / "run.json").is_file():
+            self.write_run_info()
+        write_episodes(records, self.out / "episodes.jsonl")
+        print(write_report(self.out / "episodes.jsonl").read_text())
 
 
 def _fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | None, str]:
@@ -933,76 +969,3 @@ def _finished(out: Path, fingerprint: str, start_seed: int, episodes: int) -> di
         return None
     overall = json.loads(info.read_text())["overall"]
     return overall if overall["n_episodes"] == episodes else None
-
-
-def collect_results(p: Pipeline) -> dict[str, Any]:
-    """Success rate per (task, mode): mean ± std over seeds, and per-mode averages over in-domain / OOD tasks."""
-    import numpy as np
-
-    s = p.s
-    per_task: dict[str, dict[str, dict[str, Any]]] = {}
-    evaluated = p.eval_modes()
-    fingerprints = p.eval_fingerprints()
-    for task in s.in_domain + s.ood:
-        for mode in p.cfg.modes:
-            rates = []
-            for seed in s.eval_seeds:
-                overall = mode in evaluated and p.finished_run(mode, task, seed, fingerprints[mode])  # this size, ckpt
-                if overall:
-                    rates.append(float(overall["pc_success"]))
-            per_task.setdefault(task, {})[mode] = {
-                "mean": float(np.mean(rates)) if rates else None, "std": float(np.std(rates)) if rates else None,
-                "seeds": rates,
-            }  # fmt: skip
-    averages = {}
-    for split, tasks in (("in_domain", s.in_domain), ("ood", s.ood)):
-        averages[split] = {}
-        for mode in p.cfg.modes:
-            means = [per_task[t][mode]["mean"] for t in tasks if per_task[t][mode]["mean"] is not None]
-            averages[split][mode] = float(np.mean(means)) if means else None
-    not_evaluated = {m: f"no failure detector: {p.detector_problem}" for m in p.cfg.modes if m not in p.eval_modes()}
-    done = p.done_file("alpha")
-    alpha_sweep = json.loads(done.read_text()) if done.is_file() else {}
-    keys = ("alpha", "unseen_alpha", "ranked", "success", "steering_beats_base")
-    alpha_sweep = {k: alpha_sweep[k] for k in keys if k in alpha_sweep}
-    # the table's columns in the usual order (--modes may list them in another: the order the runs are made)
-    modes = sorted(p.cfg.modes, key=lambda m: MODES.index(m) if m in MODES else len(MODES))
-    return {"scale": p.cfg.scale, "episodes_per_seed": s.eval_episodes, "seeds": s.eval_seeds,
-            "start_seeds": [eval_start_seed(k) for k in s.eval_seeds], "modes": modes,
-            "in_domain": s.in_domain, "ood": s.ood, "per_task": per_task, "averages": averages,
-            "not_evaluated": not_evaluated, "verifier": p.cfg.verifier,
-            "suite": p.cfg.suite_spec.title, "alpha_sweep": alpha_sweep}  # fmt: skip
-
-
-def results_markdown(r: dict[str, Any], cfg: PipelineConfig) -> str:
-    def cell(v: dict[str, Any]) -> str:
-        return "n/a" if v["mean"] is None else f"{v['mean']:.1f} ± {v['std']:.1f}"
-
-    modes = r["modes"]
-    lines = [f"# RL² on {r.get('suite', 'the PiperX sim')} — success rate (%), `--scale={r['scale']}`", "",
-             f"{r['episodes_per_seed']} episodes × seeds {r['seeds']} per cell (mean ± std over seeds; seed k resets "
-             f"its episodes from `--seed={EVAL_SEED_BASE} + {EVAL_SEED_STRIDE}·k`, so no two share an initial state); "
-             f"candidates ranked by the {r['verifier']} verifier.", "",
-             "| task | split | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]  # fmt: skip
-    for split in ("in_domain", "ood"):
-        for task in r[split]:
-            lines.append(f"| {task} | {split} | " + " | ".join(cell(r["per_task"][task][m]) for m in modes) + " |")
-    for split in ("in_domain", "ood"):
-        avg = r["averages"][split]
-        lines.append(f"| **average** | {split} | "
-                     + " | ".join("n/a" if avg[m] is None else f"**{avg[m]:.1f}**" for m in modes) + " |")  # fmt: skip
-    for mode, why in r.get("not_evaluated", {}).items():
-        lines += ["", f"`{mode}` was not evaluated ({why})."]
-    sweep = r.get("alpha_sweep", {})
-    if sweep.get("alpha") is not None and "success" in sweep:
-        lines += ["", f"Detector α = {sweep['alpha']} for the in-domain instructions (their own bands), "
-                  f"{sweep['unseen_alpha']} for unseen ones (the combined band): of each split's top α by balanced "
-                  f"accuracy, the best `compose_adaptive` success on the alpha stage's tasks (%, from seed "
-                  f"{ALPHA_SWEEP_SEED}); a tie goes to the larger α where `compose_always` beat `vanilla` there, to "
-                  "the smaller where it lost."]  # fmt: skip
-        for split, m in sweep["success"].items():
-            tried = ", ".join(f"{a}: {m[f'alpha{a}']:.1f}" for a in sweep["ranked"][split])
-            lines.append(f"- {split.replace('_', ' ')}: {tried}; `vanilla` {m['vanilla']:.1f}, `compose_always` "
-                         f"{m['compose_always']:.1f}.")  # fmt: skip
-    lines += ["", f"Command: `{cfg.command()}`", ""]
-    return "\n".join(lines)

@@ -119,28 +119,27 @@ def plot_telemetry(steps: list[Any], path: str | Path, n_action_steps: int = 1, 
     return path
 
 
-def plot_results(results: dict[str, Any], path: str | Path) -> Path:
-    """``rl2-pipeline``'s figure: success rate per mode (mean ± std over seeds), one panel per task plus the
-    in-domain and OOD averages."""
-    modes = results["modes"]
-    tasks = results["in_domain"] + results["ood"]
-    panels = [(t, [results["per_task"][t][m]["mean"] for m in modes], [results["per_task"][t][m]["std"] for m in modes])
-              for t in tasks]  # fmt: skip
-    for split in ("in_domain", "ood"):
-        panels.append((f"average ({split})", [results["averages"][split][m] for m in modes], [0.0] * len(modes)))
+def plot_report(rep: dict[str, Any], path: str | Path) -> Path:
+    """``rl2-report``'s figure: success rate per mode with its 95 % Wilson interval, one panel per task plus the
+    in-domain and OOD averages (:func:`lerobot_rl2.evidence.report.build_report`)."""
+    modes = rep["modes"]
+    panels = [(t, rep["cells"][t]) for ts in rep["tasks"].values() for t in ts]
+    panels += [(f"average ({split})", avg) for split, avg in rep["averages"].items()]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.4), sharey=True, squeeze=False)
     colors = plt.cm.tab10(np.arange(len(modes)))
-    for ax, (title, means, stds) in zip(axes[0], panels, strict=True):
-        m = np.array([np.nan if v is None else v for v in means], dtype=float)
-        e = np.array([0.0 if v is None else v for v in stds], dtype=float)
-        ax.bar(np.arange(len(modes)), np.nan_to_num(m), yerr=e, color=colors, capsize=3)
+    for ax, (title, cells) in zip(axes[0], panels, strict=True):
+        rate = np.array([cells[m]["rate"] if m in cells else np.nan for m in modes], dtype=float)
+        lo = np.array([cells[m]["ci"][0] if m in cells else np.nan for m in modes], dtype=float)
+        hi = np.array([cells[m]["ci"][1] if m in cells else np.nan for m in modes], dtype=float)
+        err = np.nan_to_num(np.stack([rate - lo, hi - rate]))
+        ax.bar(np.arange(len(modes)), np.nan_to_num(rate), yerr=err, color=colors, capsize=3)
         ax.set_xticks(np.arange(len(modes)), modes, rotation=60, ha="right", fontsize=7)
         ax.set_title(title, fontsize=8)
         ax.set_ylim(0, 100)
-    axes[0][0].set_ylabel("success rate (%)")
-    fig.suptitle(f"RL² on {results.get('suite', 'the PiperX sim')}, --scale={results['scale']}", fontsize=9)
+    axes[0][0].set_ylabel("success rate (%), 95 % Wilson interval")
+    fig.suptitle(f"RL² on {rep['run'].get('suite_title', rep['suite'])}, --scale={rep['scale']}", fontsize=9)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, metadata={"Software": None})  # no version stamp: the same records, the same bytes
     plt.close(fig)
     return path

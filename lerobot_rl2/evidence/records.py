@@ -1,0 +1,126 @@
+"""Episode records: one JSON line per evaluated episode (``episodes.jsonl``), the only input of ``rl2-report``.
+
+A record holds the suite, scale, task, split (``in_domain`` / ``ood``), mode, seed block, eval seed, the run's start
+seed, the episode's index and env seed, its success and length (env steps), the first replanning step at which the
+detector flagged it (``compose_adaptive``; None if never, or another mode) and the checkpoint fingerprint. They are
+made from a finished ``lerobot-eval`` run directory: LeRobot's ``eval_info.json`` (success, seed per episode), the
+lengths :func:`lerobot_rl2.eval_jobs.run_lerobot_eval` writes beside it, the rl2 telemetry (``telemetry/``) and the
+pipeline's ``rl2_checkpoint.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ..eval_jobs import EPISODE_LENGTHS
+
+FIELDS: dict[str, type | tuple[type, ...]] = {
+    "suite": str, "scale": str, "task": str, "split": str, "mode": str, "seed_block": str, "seed": int,
+    "start_seed": int, "episode_index": int, "env_seed": int, "success": bool, "length": int,
+    "first_flagged_step": (int, type(None)), "fingerprint": str,
+}  # fmt: skip
+SPLITS = ("in_domain", "ood")
+
+
+class RecordError(ValueError):
+    """An episodes file or an eval run directory that cannot give records."""
+
+
+def first_flagged_steps(telemetry: Path, lengths: list[int], n_action_steps: int) -> list[int | None]:
+    """Per episode, the first replanning step whose branch was ``compose`` (the detector flagged it) within the
+    episode (steps that start after its end, where lerobot-eval steps a finished env until its batch is done, are
+    not counted). Episodes are numbered batch after batch, env after env, as lerobot-eval numbers them."""
+    first: dict[tuple[int, int], int] = {}
+    envs: dict[int, set[int]] = {}
+    with telemetry.open() as f:
+        for line in f:
+            t = json.loads(line)
+            batch, env, step = t["episode_batch"], t["env"], t["step"]
+            envs.setdefault(batch, set()).add(env)
+            if t["branch"] == "compose" and (batch, env) not in first:
+                first[(batch, env)] = step
+    flagged: list[int | None] = []
+    for batch in sorted(envs):
+        for env in sorted(envs[batch]):
+            i = len(flagged)
+            step = first.get((batch, env))
+            inside = step is not None and i < len(lengths) and step * n_action_steps < lengths[i]
+            flagged.append(step if inside else None)
+    return flagged[: len(lengths)]
+
+
+def run_records(run: Path, **meta: Any) -> list[dict[str, Any]]:
+    """The records of one finished eval run in ``run``; ``meta`` gives suite, scale, task, split, mode, seed_block
+    and seed."""
+    paths = {name: run / name for name in ("eval_info.json", EPISODE_LENGTHS, "rl2_checkpoint.json")}
+    missing = [str(p) for p in paths.values() if not p.is_file()]
+    if missing:
+        raise RecordError(f"{run} is not a finished eval run of the pipeline: {missing} missing (run its eval stage "
+                          "again: rl2-pipeline --stages='[eval,report]')")  # fmt: skip
+    per_episode = json.loads(paths["eval_info.json"].read_text())["per_episode"]
+    lengths = json.loads(paths[EPISODE_LENGTHS].read_text())
+    made = json.loads(paths["rl2_checkpoint.json"].read_text())
+    if len(lengths) != len(per_episode):
+        raise RecordError(f"{run}: {len(per_episode)} episodes in eval_info.json but {len(lengths)} lengths")
+    flagged: list[int | None] = [None] * len(per_episode)
+    telemetry = run / "telemetry" / "telemetry.jsonl"
+    if meta["mode"] == "compose_adaptive":
+        if not telemetry.is_file():
+            raise RecordError(f"{run}: a compose_adaptive run without {telemetry} (rerun it with the pipeline)")
+        n_action_steps = json.loads((Path(made["path"]) / "config.json").read_text())["n_action_steps"]
+        flagged = first_flagged_steps(telemetry, lengths, n_action_steps)
+    return [{**meta, "start_seed": made["start_seed"], "episode_index": i, "env_seed": ep["seed"],
+             "success": bool(ep["success"]), "length": int(lengths[i]), "first_flagged_step": flagged[i],
+             "fingerprint": made["fingerprint"]}
+            for i, ep in enumerate(per_episode)]  # fmt: skip
+
+
+def write_episodes(records: list[dict[str, Any]], path: Path) -> Path:
+    """Write ``records`` as JSON lines, keys in :data:`FIELDS` order (atomically: a crash leaves the old file)."""
+    for r in records:
+        _check(r, f"record {r.get('task')}/{r.get('mode')}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(json.dumps({k: r[k] for k in FIELDS}) + "\n" for r in records))
+    tmp.replace(path)
+    return path
+
+
+def load_episodes(path: Path) -> list[dict[str, Any]]:
+    """The records of an episodes file, each checked (fields, types, split, one record per episode)."""
+    if not path.is_file():
+        raise RecordError(f"{path}: no such episodes file (the pipeline's report stage writes <output_dir>/"
+                          "episodes.jsonl)")  # fmt: skip
+    records, seen = [], set()
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise RecordError(f"{path}:{n}: not JSON ({e.msg})") from None
+        _check(r, f"{path}:{n}")
+        key = (r["suite"], r["scale"], r["task"], r["mode"], r["seed"], r["episode_index"])
+        if key in seen:
+            raise RecordError(f"{path}:{n}: episode {key} is recorded twice")
+        seen.add(key)
+        records.append(r)
+    if not records:
+        raise RecordError(f"{path}: holds no episodes")
+    return records
+
+
+def _check(r: Any, where: str) -> None:
+    if not isinstance(r, dict):
+        raise RecordError(f"{where}: a record is a JSON object, got {type(r).__name__}")
+    missing = [k for k in FIELDS if k not in r]
+    if missing:
+        raise RecordError(f"{where}: missing fields {missing}")
+    for k, kind in FIELDS.items():
+        # bool is an int in Python: an int field must not hold true/false, nor success 0/1
+        bad = isinstance(r[k], bool) != (kind is bool) if r[k] is not None else False
+        if bad or not isinstance(r[k], kind):
+            raise RecordError(f"{where}: field {k}={r[k]!r} should be {getattr(kind, '__name__', kind)}")
+    if r["split"] not in SPLITS:
+        raise RecordError(f"{where}: split {r['split']!r} is not one of {list(SPLITS)}")

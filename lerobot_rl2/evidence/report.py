@@ -1,0 +1,149 @@
+"""``rl2-report``: the results of a run, computed from its episode records alone (``episodes.jsonl``).
+
+Success rates with 95 % Wilson intervals per (task, mode) and per split (the split's episodes pooled), paired
+comparisons of ``compose_adaptive`` against every other mode per split (episode by episode: the same task, eval
+seed and episode index are the same initial state; exact McNemar test), and how often the detector flagged
+``compose_adaptive``'s episodes at the first replanning step. Writes ``results.md``, ``results.json`` and
+``results.png``. ``run.json`` beside the episodes file, when present, adds what the run chose before its test eval
+(α, verifier, the command) to the page; it changes no number.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ..configuration_rl2 import MODES
+from .records import SPLITS, load_episodes
+from .stats import exact_mcnemar, wilson_interval
+
+REFERENCE = "compose_adaptive"  # the mode every other is compared with, episode by episode
+RUN_INFO = "run.json"
+
+
+def _rate(outcomes: list[bool]) -> dict[str, Any]:
+    k, n = sum(outcomes), len(outcomes)
+    lo, hi = wilson_interval(k, n)
+    return {"n": n, "successes": k, "rate": 100 * k / n, "ci": [100 * lo, 100 * hi]}
+
+
+def _paired(a: dict[tuple, bool], b: dict[tuple, bool]) -> dict[str, Any] | None:
+    """``a`` vs ``b`` over the episodes both ran (keyed by task, seed, episode index)."""
+    keys = sorted(set(a) & set(b))
+    if not keys:
+        return None
+    only_a = sum(a[k] and not b[k] for k in keys)
+    only_b = sum(b[k] and not a[k] for k in keys)
+    return {"pairs": len(keys), "only_reference": only_a, "only_other": only_b,
+            "difference": 100 * (only_a - only_b) / len(keys), "p": exact_mcnemar(only_a, only_b)}  # fmt: skip
+
+
+def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every number of the report, from ``records`` (see :mod:`lerobot_rl2.evidence.records`)."""
+    suites = sorted({r["suite"] for r in records})
+    scales = sorted({r["scale"] for r in records})
+    if len(suites) != 1 or len(scales) != 1:
+        raise ValueError(f"the episodes mix suites {suites} / scales {scales}: report each run on its own")
+    modes = sorted({r["mode"] for r in records}, key=lambda m: (MODES.index(m) if m in MODES else len(MODES), m))
+    tasks = {s: list(dict.fromkeys(r["task"] for r in records if r["split"] == s)) for s in SPLITS}
+    outcome: dict[str, dict[tuple, bool]] = {m: {} for m in modes}
+    for r in records:
+        outcome[r["mode"]][(r["task"], r["seed"], r["episode_index"])] = r["success"]
+    cells = {t: {m: _rate(v) for m in modes if (v := [o for k, o in outcome[m].items() if k[0] == t])}
+             for ts in tasks.values() for t in ts}  # fmt: skip
+    averages, paired, flagged = {}, {}, {}
+    for split, ts in tasks.items():
+        if not ts:
+            continue
+        averages[split] = {m: _rate(v) for m in modes if (v := [o for k, o in outcome[m].items() if k[0] in ts])}
+        if REFERENCE in modes:
+            ref = {k: o for k, o in outcome[REFERENCE].items() if k[0] in ts}
+            paired[split] = {m: p for m in modes if m != REFERENCE and (p := _paired(ref, outcome[m]))}
+            adaptive = [r for r in records if r["mode"] == REFERENCE and r["task"] in ts]
+            if adaptive:
+                steps = [r["first_flagged_step"] for r in adaptive]
+                flagged[split] = {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
+                                  "ever": sum(s is not None for s in steps)}  # fmt: skip
+    return {"suite": suites[0], "scale": scales[0], "modes": modes, "tasks": tasks,
+            "seed_blocks": sorted({r["seed_block"] for r in records}), "seeds": sorted({r["seed"] for r in records}),
+            "cells": cells, "averages": averages, "paired": paired, "flagged": flagged,
+            "run": run or {}}  # fmt: skip
+
+
+def _cell(c: dict[str, Any] | None) -> str:
+    return "n/a" if c is None else f"{c['rate']:.1f} [{c['ci'][0]:.1f}, {c['ci'][1]:.1f}]"
+
+
+def _p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def report_markdown(rep: dict[str, Any]) -> str:
+    """The report as a page: the table, the paired comparisons, the detector's flags, the run's choices."""
+    modes, run = rep["modes"], rep["run"]
+    n = sorted({c["n"] for per in rep["cells"].values() for c in per.values()})
+    lines = [f"# RL² on {run.get('suite_title', rep['suite'])} — success rate (%), `--scale={rep['scale']}`", "",
+             f"Success rate with its 95 % Wilson interval; {'/'.join(map(str, n))} episodes per cell (eval seeds "
+             f"{rep['seeds']} of the {' and '.join(rep['seed_blocks'])} seed block). The averages pool the split's "
+             "episodes.", "",
+             "| task | split | " + " | ".join(f"`{m}`" for m in modes) + " |",
+             "|---|---|" + "---|" * len(modes)]  # fmt: skip
+    for split, tasks in rep["tasks"].items():
+        for t in tasks:
+            lines.append(f"| {t} | {split} | " + " | ".join(_cell(rep["cells"][t].get(m)) for m in modes) + " |")
+    for split, avg in rep["averages"].items():
+        lines.append(f"| **average** | {split} | " + " | ".join(f"**{_cell(avg.get(m))}**" for m in modes) + " |")
+    if rep["paired"]:
+        lines += ["", f"Paired, episode by episode (same task, seed and initial state): `{REFERENCE}` against each "
+                  "mode; exact McNemar test on the episodes only one of the two solved.", "",
+                  "| split | other mode | pairs | only `compose_adaptive` | only other | difference (points) | p |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for split, per in rep["paired"].items():
+            for m, c in per.items():
+                lines.append(f"| {split} | `{m}` | {c['pairs']} | {c['only_reference']} | {c['only_other']} | "
+                             f"{c['difference']:+.1f} | {_p(c['p'])} |")  # fmt: skip
+    if rep["flagged"]:
+        parts = [f"{split}: {f['at_first_step']} of {f['episodes']} at the first replanning step, {f['ever']} ever"
+                 for split, f in rep["flagged"].items()]  # fmt: skip
+        lines += ["", f"Episodes of `{REFERENCE}` the detector flagged (steering on): " + "; ".join(parts) + "."]
+    for mode, why in run.get("not_evaluated", {}).items():
+        lines += ["", f"`{mode}` was not evaluated ({why})."]
+    lines += _choices_lines(run)
+    return "\n".join(lines) + "\n"
+
+
+def _choices_lines(run: dict[str, Any]) -> list[str]:
+    lines = []
+    if run.get("verifier"):
+        lines += ["", f"Candidates ranked by the {run['verifier']} verifier."]
+    alpha = run.get("alpha") or {}
+    if alpha.get("alpha") is not None and "success" in alpha:
+        lines += ["", f"Detector α = {alpha['alpha']} for the in-domain instructions (their own bands), "
+                  f"{alpha['unseen_alpha']} for unseen ones (the combined band), chosen before the test eval on "
+                  f"validation seeds (from `--seed={alpha['seed']}`): of each split's top α by the detector's "
+                  "balanced accuracy, the best `compose_adaptive` success (%); a tie goes to the larger α where "
+                  "`compose_always` beat `vanilla` there, to the smaller where it lost."]  # fmt: skip
+        for split, m in alpha["success"].items():
+            tried = ", ".join(f"{a}: {m[f'alpha{a}']:.1f}" for a in alpha["ranked"][split])
+            lines.append(f"- {split.replace('_', ' ')}: {tried}; `vanilla` {m['vanilla']:.1f}, `compose_always` "
+                         f"{m['compose_always']:.1f}.")  # fmt: skip
+    if run.get("command"):
+        lines += ["", f"Command: `{run['command']}`; report: `rl2-report --episodes=<output_dir>/episodes.jsonl`."]
+    return lines
+
+
+def write_report(episodes: Path, output_dir: Path | None = None) -> Path:
+    """Compute the report of ``episodes`` (with ``run.json`` beside it, if any) and write ``results.md``,
+    ``results.json`` and ``results.png`` to ``output_dir`` (default: the episodes file's folder)."""
+    from ..plotting import plot_report
+
+    episodes = Path(episodes)
+    out = Path(output_dir) if output_dir else episodes.parent
+    out.mkdir(parents=True, exist_ok=True)
+    info = episodes.parent / RUN_INFO
+    rep = build_report(load_episodes(episodes), json.loads(info.read_text()) if info.is_file() else None)
+    (out / "results.json").write_text(json.dumps(rep, indent=2) + "\n")
+    (out / "results.md").write_text(report_markdown(rep))
+    plot_report(rep, out / "results.png")
+    return out / "results.md"

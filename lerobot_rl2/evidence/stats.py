@@ -1,0 +1,31 @@
+"""The statistics of the report: Wilson intervals for success rates, the exact McNemar test for paired episodes."""
+
+from __future__ import annotations
+
+import math
+
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate ``successes / n`` (95 % by default), as fractions in [0, 1]."""
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval({successes}, {n}): need n >= 1 and 0 <= successes <= n")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def exact_mcnemar(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of paired binary outcomes: ``only_a`` pairs where only A succeeded and
+    ``only_b`` where only B did (the discordant pairs; a sign test on them). 1.0 when there are none."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"exact_mcnemar({only_a}, {only_b}): counts must be >= 0")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    k = min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)

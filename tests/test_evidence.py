@@ -1,0 +1,245 @@
+"""The evidence protocol: seed blocks, episode records, their statistics and ``rl2-report`` (known answers, the
+errors bad records get, and the committed results reproduced from their committed episodes)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_rl2.evidence.records import (
+    FIELDS,
+    RecordError,
+    first_flagged_steps,
+    load_episodes,
+    run_records,
+    write_episodes,
+)
+from lerobot_rl2.evidence.report import build_report, report_markdown, write_report
+from lerobot_rl2.evidence.seeds import SeedBlockError, SeedBlocks, seed_blocks
+from lerobot_rl2.evidence.stats import exact_mcnemar, wilson_interval
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "docs" / "results"
+BIN = Path(sys.executable).parent
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+@pytest.mark.parametrize(("k", "n", "lo", "hi"), [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634),
+                                                    (10, 10, 0.7225, 1.0), (45, 100, 0.3561, 0.5476)])  # fmt: skip
+def test_wilson_interval_known_answers(k, n, lo, hi):
+    assert wilson_interval(k, n) == pytest.approx((lo, hi), abs=5e-5)
+
+
+def test_exact_mcnemar_known_answers_and_scipy():
+    from scipy.stats import binomtest
+
+    assert exact_mcnemar(9, 1) == pytest.approx(22 / 1024)  # 2 * (C(10,0) + C(10,1)) / 2^10
+    assert exact_mcnemar(9, 0) == pytest.approx(2 / 512)
+    assert exact_mcnemar(0, 0) == 1.0 and exact_mcnemar(3, 3) == 1.0
+    for a in range(0, 30, 3):
+        for b in range(0, 30, 4):
+            if a + b:
+                assert exact_mcnemar(a, b) == pytest.approx(binomtest(a, a + b, 0.5).pvalue, rel=1e-9), (a, b)
+
+
+def test_statistics_refuse_impossible_counts():
+    with pytest.raises(ValueError, match="need n >= 1"):
+        wilson_interval(3, 2)
+    with pytest.raises(ValueError, match="counts must be >= 0"):
+        exact_mcnemar(-1, 2)
+
+
+# ------------------------------------------------------------------------------------------------ seed blocks
+def test_the_suites_blocks_hold_every_stage_of_the_pipeline():
+    from lerobot_rl2.pipeline import SCALES
+    from lerobot_rl2.rollouts import env_seed
+
+    for suite in ("piperx", "metaworld"):
+        b = seed_blocks(suite)
+        for s in SCALES.values():
+            assert b.block_of(env_seed(max(s.rollout_seeds) + 3, s.rollout_episodes), 1) == "train"
+            assert b.block_of(b.validation_start(), s.alpha_sweep_episodes) == "validation"
+            for k in range(10):  # eval seeds: in the test block, no two sharing an initial state
+                assert b.block_of(b.test_start(k), s.eval_episodes) == "test"
+                assert b.test_start(k) + s.eval_episodes <= b.test_start(k + 1)
+
+
+def test_a_run_outside_its_block_is_refused_with_the_block_named():
+    b = SeedBlocks(train=(0, 100), validation=(100, 200), test=(200, 1000), test_stride=10)
+    b.require("validation", 150, 50, "sweep")
+    with pytest.raises(SeedBlockError, match=r"sweep: env seeds 200..209 lie in the test block.*validation block"):
+        b.require("validation", b.test_start(0), 10, "sweep")
+    with pytest.raises(SeedBlockError, match="lie in no single block"):
+        b.require("validation", 190, 20, "sweep")  # straddles validation and test
+    with pytest.raises(ValueError, match="overlap or are out of order"):
+        SeedBlocks(train=(0, 150), validation=(100, 200), test=(200, 300), test_stride=1)
+    with pytest.raises(ValueError, match="env seeds are 32-bit"):
+        SeedBlocks(train=(0, 1), validation=(1, 2), test=(2, 2**32), test_stride=1)
+
+
+def test_the_pipeline_refuses_a_selection_run_on_test_seeds(tmp_path):
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    p = Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path)))
+    start = p.blocks.test_start(0)
+    argv = p._eval_argv(tmp_path / "ckpt", "compose_adaptive", "cube_in_toolbox", 5, start, tmp_path / "a")
+    with pytest.raises(SeedBlockError, match="stage alpha: .* lie in the test block"):
+        p._evaluate("alpha", [(argv, tmp_path / "a", start, "f")], tmp_path / "ckpt", block="validation")
+    assert not (tmp_path / "logs" / "alpha.log").exists()  # refused before anything ran
+
+
+# ------------------------------------------------------------------------------------------------ records
+def _telemetry(path: Path, steps: list[tuple[int, int, int, str]]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps({"episode_batch": b, "env": e, "step": s, "branch": br}) + "\n"
+                            for b, e, s, br in steps))  # fmt: skip
+    return path
+
+
+def test_first_flagged_step_counts_only_steps_inside_the_episode(tmp_path):
+    # two batches of two envs, 10 actions per replanning step; episode lengths 30, 12, 50, 50
+    steps = [(0, 0, 0, "rephrase"), (0, 1, 0, "rephrase"), (0, 0, 1, "compose"), (0, 1, 1, "rephrase"),
+             (0, 0, 2, "compose"), (0, 1, 2, "compose"),  # env 1 ended at step 12: its step 2 starts at 20
+             (1, 0, 0, "compose"), (1, 1, 0, "rephrase"), (1, 0, 1, "rephrase"), (1, 1, 1, "rephrase")]  # fmt: skip
+    t = _telemetry(tmp_path / "telemetry.jsonl", steps)
+    assert first_flagged_steps(t, [30, 12, 50, 50], 10) == [1, None, 0, None]
+    assert first_flagged_steps(t, [30, 12, 50], 10) == [1, None, 0]  # --eval.n_episodes cuts the last batch
+
+
+def _eval_run(run: Path, successes: list[bool], lengths: list[int], start: int, ckpt: Path) -> Path:
+    run.mkdir(parents=True)
+    per_episode = [{"episode_ix": i, "success": s, "seed": start + i, "sum_reward": 0.0, "max_reward": 0.0}
+                   for i, s in enumerate(successes)]  # fmt: skip
+    (run / "eval_info.json").write_text(json.dumps({"per_episode": per_episode}))
+    (run / "episode_lengths.json").write_text(json.dumps(lengths))
+    (run / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": "abc", "start_seed": start}))
+    return run
+
+
+def test_run_records_from_an_eval_run(tmp_path):
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "config.json").write_text(json.dumps({"n_action_steps": 10}))
+    run = _eval_run(tmp_path / "run", [True, False], [25, 80], 1000, ckpt)
+    _telemetry(run / "telemetry" / "telemetry.jsonl", [(0, 0, 0, "compose"), (0, 1, 0, "rephrase"),
+                                                        (0, 0, 1, "compose"), (0, 1, 1, "compose")])  # fmt: skip
+    meta = {"suite": "piperx", "scale": "small", "task": "t", "split": "ood", "mode": "compose_adaptive",
+            "seed_block": "test", "seed": 0}  # fmt: skip
+    records = run_records(run, **meta)
+    assert [(r["episode_index"], r["env_seed"], r["success"], r["length"], r["first_flagged_step"]) for r in records] \
+        == [(0, 1000, True, 25, 0), (1, 1001, False, 80, 1)]  # fmt: skip
+    assert all(r["fingerprint"] == "abc" and r["start_seed"] == 1000 for r in records)
+    path = write_episodes(records, tmp_path / "episodes.jsonl")
+    assert load_episodes(path) == records  # a round trip
+    (run / "episode_lengths.json").unlink()
+    with pytest.raises(RecordError, match=r"not a finished eval run .*episode_lengths.json"):
+        run_records(run, **meta)
+
+
+def _record(**kw) -> dict:
+    r = {"suite": "piperx", "scale": "small", "task": "a", "split": "in_domain", "mode": "vanilla",
+         "seed_block": "test", "seed": 0, "start_seed": 10, "episode_index": 0, "env_seed": 10, "success": True,
+         "length": 5, "first_flagged_step": None, "fingerprint": "f"}  # fmt: skip
+    return {**r, **kw}
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ("{not json", "not JSON"),
+    (json.dumps({k: v for k, v in _record().items() if k != "length"}), r"missing fields \['length'\]"),
+    (json.dumps(_record(success=1)), "field success=1 should be bool"),
+    (json.dumps(_record(length=True)), "field length=True should be int"),
+    (json.dumps(_record(split="test")), "split 'test' is not one of"),
+    (json.dumps(_record()) + "\n" + json.dumps(_record()), "is recorded twice"),
+])  # fmt: skip
+def test_a_bad_episodes_file_is_refused_with_its_line(tmp_path, line, message):
+    path = tmp_path / "episodes.jsonl"
+    path.write_text(line + "\n")
+    with pytest.raises(RecordError, match=message):
+        load_episodes(path)
+
+
+# ------------------------------------------------------------------------------------------------ report
+def _records(outcomes: dict[tuple[str, str], list[bool]], flagged: list[int | None] = ()) -> list[dict]:
+    out = []
+    for (task, mode), successes in outcomes.items():
+        for i, s in enumerate(successes):
+            step = flagged[i] if mode == "compose_adaptive" and flagged else None
+            split = "ood" if task.endswith("_ood") else "in_domain"
+            out.append(_record(task=task, split=split, mode=mode, episode_index=i, success=s, first_flagged_step=step))
+    return out
+
+
+def test_report_known_answers():
+    t, f = True, False
+    recs = _records({("a_ood", "vanilla"): [f, f, f, f, t, t, f, f, f, f],
+                     ("a_ood", "compose_adaptive"): [t, t, t, t, t, f, t, t, t, f],
+                     ("b", "vanilla"): [t, t, f, f], ("b", "compose_adaptive"): [t, t, f, t]},
+                    flagged=[0, 0, 1, None, 0, None, 2, 0, 0, None])  # fmt: skip
+    rep = build_report(recs)
+    assert rep["modes"] == ["vanilla", "compose_adaptive"] and rep["tasks"] == {"in_domain": ["b"], "ood": ["a_ood"]}
+    c = rep["cells"]["a_ood"]["compose_adaptive"]
+    assert (c["n"], c["successes"], c["rate"]) == (10, 8, 80.0)
+    assert c["ci"] == pytest.approx([100 * x for x in wilson_interval(8, 10)])
+    # OOD pairs: adaptive alone solved episodes 0,1,2,3,6,7,8 (7), vanilla alone episode 5 (1)
+    p = rep["paired"]["ood"]["vanilla"]
+    assert (p["pairs"], p["only_reference"], p["only_other"]) == (10, 7, 1)
+    assert p["difference"] == pytest.approx(60.0) and p["p"] == pytest.approx(exact_mcnemar(7, 1))
+    assert rep["averages"]["in_domain"]["compose_adaptive"]["successes"] == 3
+    # flags (episode i of each task: flagged[i]): OOD 0,1,4,7,8 at the first step; in-domain episodes 0-3
+    assert rep["flagged"]["ood"] == {"episodes": 10, "at_first_step": 5, "ever": 7}
+    assert rep["flagged"]["in_domain"] == {"episodes": 4, "at_first_step": 2, "ever": 3}
+    page = report_markdown(rep)
+    assert "| a_ood | ood | 20.0 [5.7, 51.0] | 80.0 [49.0, 94.3] |" in page
+    assert "| ood | `vanilla` | 10 | 7 | 1 | +60.0 | 0.070 |" in page
+    with pytest.raises(ValueError, match="mix suites"):
+        build_report([*recs, _record(suite="metaworld", episode_index=99)])
+
+
+def test_write_report_is_deterministic_and_rl2_report_refuses_a_missing_file(tmp_path):
+    recs = _records({("a", "vanilla"): [True, False], ("a", "compose_adaptive"): [True, True]}, flagged=[0, None])
+    write_episodes(recs, tmp_path / "episodes.jsonl")
+    (tmp_path / "run.json").write_text(json.dumps({"command": "rl2-pipeline --scale=small", "verifier": "critic"}))
+    write_report(tmp_path / "episodes.jsonl")
+    first = {n: (tmp_path / n).read_bytes() for n in ("results.md", "results.json", "results.png")}
+    write_report(tmp_path / "episodes.jsonl")
+    assert first == {n: (tmp_path / n).read_bytes() for n in first}
+    assert b"Command: `rl2-pipeline --scale=small`" in first["results.md"] and b"critic verifier" in first["results.md"]
+    r = subprocess.run([str(BIN / "rl2-report"), f"--episodes={tmp_path / 'none.jsonl'}"], capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 1 and "rl2-report: " in r.stderr and "no such episodes file" in r.stderr
+
+
+# ------------------------------------------------------------------------------------------------ committed results
+PUBLISHED = sorted(p.parent for p in RESULTS.glob("*/episodes.jsonl"))
+
+
+def test_results_are_published():
+    assert [p.name for p in PUBLISHED] >= ["piperx-small"]
+
+
+@pytest.mark.parametrize("run", PUBLISHED, ids=[p.name for p in PUBLISHED])
+def test_rl2_report_reproduces_the_committed_results(run, tmp_path):
+    import shutil
+
+    for name in ("episodes.jsonl", "run.json"):
+        if (run / name).is_file():
+            shutil.copy(run / name, tmp_path / name)
+    r = subprocess.run([str(BIN / "rl2-report"), f"--episodes={tmp_path / 'episodes.jsonl'}"], capture_output=True,
+                       text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "results.md").read_text() == (run / "results.md").read_text()
+    assert json.loads((tmp_path / "results.json").read_text()) == json.loads((run / "results.json").read_text())
+    assert all(set(rec) == set(FIELDS) and rec["seed_block"] == "test" for rec in load_episodes(run / "episodes.jsonl"))
+
+
+def test_the_readme_table_is_the_committed_report():
+    readme = (REPO / "README.md").read_text()
+    begin, end = "<!-- results: docs/results/piperx-small/results.md -->\n", "<!-- /results -->"
+    assert begin in readme and end in readme
+    block = readme.split(begin, 1)[1].split(end, 1)[0]
+    page = (RESULTS / "piperx-small" / "results.md").read_text()
+    assert block == page.split("\n", 2)[2]  # the page less its title line and the blank line after it
