@@ -87,7 +87,7 @@ def test_the_pipeline_refuses_a_selection_run_on_test_seeds(tmp_path):
     p = Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path)))
     start = p.blocks.test_start(0)
     argv = p._eval_argv(tmp_path / "ckpt", "compose_adaptive", "cube_in_toolbox", 5, start, tmp_path / "a")
-    with pytest.raises(SeedBlockError, match="stage alpha: .* lie in the test block"):
+    with pytest.raises(SeedBlockError, match=r"stage alpha: .* lie in the test block"):
         p._evaluate("alpha", [(argv, tmp_path / "a", start, "f")], tmp_path / "ckpt", block="validation")
     assert not (tmp_path / "logs" / "alpha.log").exists()  # refused before anything ran
 
