@@ -76,7 +76,8 @@ STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": [
                  "detector": ["rollouts", *(f"rollouts_{name}" for name in DETECTOR_VARIANT_TASKS),
                               *DETECTOR_VARIANT_TASKS.values(), DETECTOR_OTHER_TASKS, "detector"],
                  "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],
-                 "report": ["episodes.jsonl", "results.md", "results.json", "results.png"]}  # fmt: skip
+                 "report": ["episodes.jsonl", "stages.json", "results.md", "results.json",
+                            "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = REPO_ROOT / "configs"
@@ -177,7 +178,8 @@ SCALES = {
                    verifier_candidate_frames=4000,
                    rollout_episodes=20, rollout_seeds=[0, 1], detector_epochs=100, detector_grid_seeds=[0],
                    detector_lambda_regs=[1e-3, 1e-2],
-                   eval_episodes=20, eval_seeds=[0, 1, 2], episode_length=80, num_prompts=4, samples_per_prompt=3,
+                   # eval seeds 0-2 are spent: choices were made after their results were seen (docs/results/)
+                   eval_episodes=20, eval_seeds=[3, 4, 5], episode_length=80, num_prompts=4, samples_per_prompt=3,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"],
                    ood=["cube_in_toolbox_ood_prompt", "carrot_on_plate_ood_prompt"], detector_rephrase_episodes=10,
                    detector_wording_episodes=10, alpha_sweep_episodes=10, alpha_sweep_wording_episodes=5),
@@ -234,7 +236,8 @@ SUITES = {
                                      "detector_other_episodes": 0},
                            # sized so that a run ends within a few hours on 2 CPU cores: most of it is rendering
                            "small": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1], "demos_per_task": 30,
-                                     "rollout_episodes": 10, "eval_episodes": 10, "eval_seeds": [0]},
+                                     # eval seeds 0-1 are spent (docs/results/README.md)
+                                     "rollout_episodes": 10, "eval_episodes": 10, "eval_seeds": [2]},
                            "paper": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1]}}),
 }  # fmt: skip
 
@@ -766,7 +769,7 @@ class Pipeline:
         sweep = json.loads(done.read_text()) if done.is_file() else {}
         keys = ("alpha", "unseen_alpha", "ranked", "success", "steering_beats_base", "seed")
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
-                "command": self.cfg.command(), "verifier": self.cfg.verifier,
+                "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,
                 "alpha": {k: sweep[k] for k in keys if k in sweep},
                 "seed_blocks": {name: list(getattr(self.blocks, name)) for name in ("train", "validation", "test")},
                 "eval_seeds": list(self.s.eval_seeds), "episodes_per_seed": self.s.eval_episodes,
@@ -904,7 +907,8 @@ class Pipeline:
                 "success": success, "steering_beats_base": beats, "seed": start}  # fmt: skip
 
     def stage_report(self) -> None:
-        """The episode records of every eval run (``episodes.jsonl``), then ``rl2-report`` on them."""
+        """The episode records of every eval run (``episodes.jsonl``) and the stage times (``stages.json``), then
+        ``rl2-report`` on the records."""
         from .evidence.records import run_records, write_episodes
         from .evidence.report import write_report
 
@@ -920,7 +924,25 @@ class Pipeline:
         if not (self.out / "run.json").is_file():
             self.write_run_info()
         write_episodes(records, self.out / "episodes.jsonl")
+        seconds = {st: json.loads(self.done_file(st).read_text())["seconds"] for st in STAGES
+                   if self.done_file(st).is_file()}  # fmt: skip
+        (self.out / "stages.json").write_text(json.dumps({"seconds": seconds, "jobs": self.jobs}, indent=2) + "\n")
         print(write_report(self.out / "episodes.jsonl").read_text())
+
+
+def code_version() -> dict[str, Any]:
+    """The git commit of this package's checkout and whether it had uncommitted changes (``{}`` when the package is
+    not a git checkout, e.g. an installed wheel: then its version)."""
+    from importlib.metadata import version
+
+    def git(*args: str) -> str:
+        r = subprocess.run(["git", "-C", str(REPO_ROOT), *args], capture_output=True, text=True, timeout=30)
+        return r.stdout.strip() if r.returncode == 0 else ""
+
+    commit = git("rev-parse", "HEAD") if (REPO_ROOT / ".git").exists() else ""
+    if not commit:
+        return {"version": version("lerobot_policy_rl2")}
+    return {"commit": commit, "uncommitted_changes": bool(git("status", "--porcelain", "--untracked-files=no"))}
 
 
 def _fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | None, str]:

@@ -116,11 +116,12 @@ def test_pipeline_on_metaworld_smoke(tmp_path):
     assert "--env.type=metaworld" in (out / "logs" / "detector.log").read_text()
     assert "rl2-make-demos --env=metaworld" in (out / "logs" / "demos.log").read_text()
     res = json.loads((out / "results.json").read_text())
-    assert res["suite"] == SUITES["metaworld"].title and res["in_domain"] == s.in_domain and res["ood"] == s.ood
+    assert res["run"]["suite_title"] == SUITES["metaworld"].title
+    assert res["tasks"] == {"in_domain": s.in_domain, "ood": s.ood}
     for task in s.in_domain + s.ood:
         info = json.loads((out / "eval" / "compose_always" / task / "seed0" / "eval_info.json").read_text())
         assert info["overall"]["n_episodes"] == s.eval_episodes
-        assert 0.0 <= res["per_task"][task]["compose_always"]["mean"] <= 100.0
+        assert res["cells"][task]["compose_always"]["n"] == s.eval_episodes
     table = (out / "results.md").read_text()
     assert table.startswith("# RL² on Meta-World") and "--suite=metaworld" in table
     assert (out / "results.png").stat().st_size > 10_000

@@ -58,20 +58,31 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert verifier.type == "contrastive" and verifier.contrastive_trained
     assert 0.0 <= json.loads((out / "verifier.done.json").read_text())["top1_all"] <= 1.0
     res = json.loads((out / "results.json").read_text())
-    assert res["verifier"] == "contrastive" and "ranked by the contrastive verifier" in (out / "results.md").read_text()
-    assert res["modes"] == MODES and res["in_domain"] == s.in_domain and res["ood"] == s.ood
+    assert res["run"]["verifier"] == "contrastive"
+    assert "ranked by the contrastive verifier" in (out / "results.md").read_text()
+    assert res["modes"] == MODES and res["tasks"] == {"in_domain": s.in_domain, "ood": s.ood}
     for task in s.in_domain + s.ood:
         for mode in MODES:
-            cell = res["per_task"][task][mode]
-            assert len(cell["seeds"]) == len(s.eval_seeds) and 0.0 <= cell["mean"] <= 100.0 and cell["std"] >= 0.0
+            cell = res["cells"][task][mode]
+            assert cell["n"] == s.eval_episodes * len(s.eval_seeds) and 0.0 <= cell["rate"] <= 100.0
     assert set(res["averages"]) == {"in_domain", "ood"} and set(res["averages"]["ood"]) == set(MODES)
+    assert set(res["paired"]["ood"]) == set(MODES) - {"compose_adaptive"}
     table = (out / "results.md").read_text()
-    assert "| task | split | " + " | ".join(MODES) + " |" in table and table in r.stdout  # printed too
+    assert "| task | split | " + " | ".join(f"`{m}`" for m in MODES) + " |" in table and table in r.stdout  # printed
     assert all(f"| {t} |" in table for t in s.in_domain + s.ood) and table.count("**average**") == 2
     assert (out / "results.png").stat().st_size > 10_000
     assert "lerobot-train --policy.type=rl2" in (out / "logs" / "steering.log").read_text()  # the user's commands
-    # eval seed k resets from its own block of initial states, recorded with the run
-    assert res["start_seeds"] == [eval_start_seed(k) for k in s.eval_seeds]
+    # every episode recorded: eval seed k resets from its own part of the test block, recorded with the run
+    from lerobot_rl2.evidence.records import load_episodes
+
+    records = load_episodes(out / "episodes.jsonl")
+    assert len(records) == len(MODES) * len(s.in_domain + s.ood) * len(s.eval_seeds) * s.eval_episodes
+    for rec in records:
+        assert rec["seed_block"] == "test" and rec["start_seed"] == eval_start_seed(rec["seed"])
+        assert rec["env_seed"] == rec["start_seed"] + rec["episode_index"] and 1 <= rec["length"] <= s.episode_length
+        assert rec["mode"] == "compose_adaptive" or rec["first_flagged_step"] is None
+    assert any(not rec["success"] and rec["length"] == s.episode_length for rec in records)  # ran to the limit
+    assert (out / "eval" / "compose_adaptive" / s.ood[0] / "seed0" / "telemetry" / "telemetry.jsonl").is_file()
     paper = SCALES["paper"]
     assert all(eval_start_seed(k) + paper.eval_episodes <= eval_start_seed(k + 1) for k in range(10))
     assert env_seed(max(paper.rollout_seeds) + 1, paper.rollout_episodes) < eval_start_seed(0)  # not a rollout's
@@ -99,7 +110,7 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
         assert swept[mode] >= set(s.in_domain) and any("_sweep_wording" in t for t in swept[mode])
     assert not set().union(*swept.values()) & set(s.ood)
     assert f"--policy.path={out / 'alpha' / 'pretrained_model'} " in (out / "logs" / "eval.log").read_text()
-    assert res["alpha_sweep"]["alpha"] == sweep["alpha"] and f"Detector α = {sweep['alpha']}" in table
+    assert res["run"]["alpha"]["alpha"] == sweep["alpha"] and f"Detector α = {sweep['alpha']}" in table
 
 
 def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its_command(smoke, tmp_path):
@@ -188,8 +199,9 @@ def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reporte
     assert all(json.loads(f.read_text())["overall"]["n_episodes"] == 1  # left from the smoke run, not re-run
                for f in (out / "eval" / "compose_adaptive").rglob("eval_info.json"))  # fmt: skip
     res = json.loads((out / "results.json").read_text())
-    assert res["episodes_per_seed"] == 2 and list(res["not_evaluated"]) == ["compose_adaptive"]
-    assert res["per_task"]["cube_in_toolbox"]["compose_adaptive"]["mean"] is None  # not the stale 1-episode runs
+    assert res["run"]["episodes_per_seed"] == 2 and list(res["run"]["not_evaluated"]) == ["compose_adaptive"]
+    assert res["modes"] == ["vanilla"]  # not the stale 1-episode compose_adaptive runs
+    assert all(c["vanilla"]["n"] == 2 for c in res["cells"].values())
     table = (out / "results.md").read_text()
     assert "too few successes (test)" in table and "--eval_episodes=2" in table and table in r.stdout
 

@@ -130,6 +130,10 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
                          f"{m['compose_always']:.1f}.")  # fmt: skip
     if run.get("command"):
         lines += ["", f"Command: `{run['command']}`; report: `rl2-report --episodes=<output_dir>/episodes.jsonl`."]
+    code = run.get("code") or {}
+    if code.get("commit"):
+        dirty = " with uncommitted changes" if code.get("uncommitted_changes") else ""
+        lines += ["", f"Code: commit `{code['commit'][:12]}`{dirty}."]
     return lines
 
 
