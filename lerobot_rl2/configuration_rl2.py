@@ -95,8 +95,10 @@ class SteeringConfig:
     inv_temperature: float = 0.1  # paper: 0.1 for pi0, 0.02 for pi0.5
     lr: float = 3e-4
     grad_clip_norm: float = 1.0  # per network (critic, prior, actor, ...): see NetworkClippedAdamConfig
-    # Clip sampled / scored actions to [-c, c] in the base's normalized space (QAM clips to 1 for
-    # bound-normalized actions); None for mean/std-normalized bases.
+    # Clip sampled / scored actions to [-c, c] in the base's normalized space, as QAM clips to [-1, 1] (its
+    # datasets' actions are bounded by 1). Set 1.0 for a base whose actions are bound-normalized to [-1, 1]
+    # (LeRobot's pi0.5: QUANTILES; MIN_MAX); leave None for mean/std-normalized ones (pi0, SmolVLA, the
+    # pipeline's base), whose actions exceed 1 and would be cut
     action_clip: float | None = None
     cql_alpha: float = 5.0  # algo=cql: weight of the conservative penalty (V-GPS)
     cql_init_temperature: float = 1.0  # algo=cql: initial SAC entropy temperature (auto-tuned)
@@ -127,6 +129,9 @@ class DetectorConfig:
     # the combined band's α, for instructions without a band of their own (band=per_task); None: alpha. The paper
     # picks α per task for the tasks it calibrated on and pooled for OOD ones; rl2-pipeline's alpha stage sweeps both
     unseen_alpha: float | None = None
+    # α per task instruction with a band of its own, overriding alpha there (the paper picks α per task;
+    # rl2-pipeline's alpha stage writes them); instructions not listed run alpha
+    task_alphas: dict[str, float] = field(default_factory=dict)
     band: str = "per_task"  # per_task (falls back to the combined band for unknown instructions) | combined
     band_tasks: list[str] = field(default_factory=list)
     band_alphas: list[float] = field(default_factory=list)
@@ -138,32 +143,39 @@ class DetectorConfig:
         _choice("detector.band", self.band, ("per_task", "combined"))
         if self.step_agg is not None:
             LatentConfig(step_agg=self.step_agg)  # validates the spec
-        for name in ("alpha", "unseen_alpha"):
-            a = getattr(self, name)
-            if a is not None and not 0.0 < a < 1.0:
-                raise RL2ConfigError(f"--policy.detector.{name} must be in (0, 1), got {a}.")
+        named = [("alpha", self.alpha), ("unseen_alpha", self.unseen_alpha),
+                 *((f"task_alphas[{t!r}]", a) for t, a in self.task_alphas.items())]  # fmt: skip
+        for name, a in named:
+            if a is not None and not (isinstance(a, int | float) and 0.0 < a < 1.0):
+                raise RL2ConfigError(f"--policy.detector.{name} must be in (0, 1), got {a!r}.")
         has = [bool(self.band_tasks), bool(self.band_alphas), self.band_length > 0]
         if any(has) and not all(has):
             raise RL2ConfigError(
                 "detector.band_tasks / band_alphas / band_length are written together by rl2-train-detector; "
                 f"got {len(self.band_tasks)} tasks, {len(self.band_alphas)} alphas, length {self.band_length}."
             )
-        for name in ("alpha", "unseen_alpha"):
-            a = getattr(self, name)
+        for name, a in named:
             if self.band_alphas and a is not None and not any(abs(a - b) < 1e-9 for b in self.band_alphas):
                 raise RL2ConfigError(
                     f"--policy.detector.{name}={a} has no calibrated band in this checkpoint; "
                     f"choose one of {self.band_alphas} (or re-run rl2-train-detector with --alphas including it)."
                 )
+        unknown = [t for t in self.task_alphas if self.band_tasks and t not in self.band_tasks]
+        if unknown:
+            raise RL2ConfigError(f"--policy.detector.task_alphas names {unknown}, which have no band of their own in "
+                                 f"this checkpoint (its tasks: {self.band_tasks})")  # fmt: skip
 
     @property
     def has_bands(self) -> bool:
         return self.band_length > 0
 
-    def alpha_index(self, unseen: bool = False) -> int:
+    def alpha_index(self, unseen: bool = False, task: str | None = None) -> int:
         """Row of the running α in the stored bands (the chosen α, or the first stored one); ``unseen``: the α of
-        an instruction that runs the combined band for want of its own (``unseen_alpha``, else ``alpha``)."""
+        an instruction that runs the combined band for want of its own (``unseen_alpha``, else ``alpha``);
+        ``task``: the α of that instruction's own band (``task_alphas``, else ``alpha``)."""
         alpha = self.unseen_alpha if unseen and self.unseen_alpha is not None else self.alpha
+        if not unseen and task is not None:
+            alpha = self.task_alphas.get(task, alpha)
         if alpha is None:
             return 0
         return min(range(len(self.band_alphas)), key=lambda i: abs(self.band_alphas[i] - alpha))

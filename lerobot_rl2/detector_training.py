@@ -60,6 +60,9 @@ class DetectorTrainingResult:
     metrics: dict[str, list[DetectionMetrics]]  # "per_task" / "combined" -> one entry per alpha
     top_alphas: list[float]
     top_alphas_unseen: list[float]  # the same ranking with the combined band (the one unseen instructions run)
+    # the ranking per task with a band of its own, on that task's validation rollouts alone (the paper's per-task
+    # α); a task whose validation rollouts lack either outcome has no entry and runs top_alphas
+    top_alphas_per_task: dict[str, list[float]]
     val: list[Rollout]
     val_scores: list[np.ndarray]
     val_auc: float
@@ -76,7 +79,8 @@ class DetectorTrainingResult:
         return {
             "lr": self.lr, "lambda_reg": self.lambda_reg, "step_agg": self.step_agg, "val_roc_auc": self.val_auc,
             "chosen_alpha": self.alpha, "top_alphas": self.top_alphas, "chosen_unseen_alpha": self.unseen_alpha,
-            "top_alphas_unseen": self.top_alphas_unseen, "grid": self.grid,
+            "top_alphas_unseen": self.top_alphas_unseen, "top_alphas_per_task": self.top_alphas_per_task,
+            "grid": self.grid,
             "metrics": {k: [asdict(m) for m in v] for k, v in self.metrics.items()},
             "bands": {t: {str(a): b.upper.tolist() for a, b in per.items()} for t, per in self.bands.items()},
             "n_val": len(self.val), "n_val_failed": sum(not r.success for r in self.val),
@@ -212,6 +216,21 @@ def evaluate_alphas(bands: dict, val: list[Rollout], curves: list[np.ndarray], a
     return out
 
 
+def rank_alphas_per_task(bands: dict, val: list[Rollout], curves: list[np.ndarray], alphas: list[float],
+                         detect_by: float, k: int, steering_beats_base: bool) -> dict[str, list[float]]:  # fmt: skip
+    """The top-``k`` α of each task with a band of its own, by balanced accuracy of that band on the task's own
+    validation rollouts; tasks whose rollouts lack a failure or a success are left out."""
+    ranked = {}
+    for task in sorted(t for t in bands if t != COMBINED_BAND):
+        own = [(r, c) for r, c in zip(val, curves, strict=True) if r.task == task]
+        failed = [not r.success for r, _ in own]
+        if all(failed) or not any(failed):
+            continue
+        metrics = [evaluate_band(bands[task][a], [c for _, c in own], failed, detect_by) for a in alphas]
+        ranked[task] = select_alphas(metrics, k=k, steering_beats_base=steering_beats_base)
+    return ranked
+
+
 def train_and_calibrate(
     rollouts: list[Rollout], cfg: DetectorConfig, grid: DetectorGrid | None = None, epochs: int = 300,
     alphas: list[float] | tuple[float, ...] = DEFAULT_ALPHAS, top_k: int = 3, steering_beats_base: bool = True,
@@ -241,7 +260,9 @@ def train_and_calibrate(
     metrics = evaluate_alphas(bands, val, curves, alphas, detect_by)
     top = select_alphas(metrics[band_mode], k=top_k, steering_beats_base=steering_beats_base)
     top_unseen = select_alphas(metrics["combined"], k=top_k, steering_beats_base=steering_beats_base)
+    per_task = rank_alphas_per_task(bands, val, curves, alphas, detect_by, top_k, steering_beats_base)
     return DetectorTrainingResult(
         model=model, lr=row["lr"], lambda_reg=row["lambda_reg"], step_agg=row["step_agg"], grid=rows, bands=bands,
-        metrics=metrics, top_alphas=top, top_alphas_unseen=top_unseen, val=val, val_scores=curves, val_auc=auc,
+        metrics=metrics, top_alphas=top, top_alphas_unseen=top_unseen, top_alphas_per_task=per_task, val=val,
+        val_scores=curves, val_auc=auc,
     )  # fmt: skip

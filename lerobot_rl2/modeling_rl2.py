@@ -360,7 +360,7 @@ class RL2Policy(PreTrainedPolicy):
                            replan_steps: int | None = None, unseen_alpha: float | None = None) -> None:  # fmt: skip
         """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
         task with the same alphas; shorter bands are edge-padded) and the α that runs (``unseen_alpha``: for
-        instructions without a band of their own, see :class:`DetectorConfig`)."""
+        instructions without a band of their own, see :class:`DetectorConfig`); per-task α are cleared."""
         if COMBINED_BAND not in bands:
             raise ValueError(f'detector bands need a combined band under the key "{COMBINED_BAND}" for unseen tasks')
         alphas = sorted({float(a) for b in bands.values() for a in b})
@@ -374,7 +374,8 @@ class RL2Policy(PreTrainedPolicy):
         dc = replace(self.config.detector, band_tasks=list(bands), band_alphas=alphas, band_length=length,
                      band_replan_steps=replan_steps or self.config.n_action_steps,
                      alpha=alphas[0] if alpha is None else float(alpha),
-                     unseen_alpha=None if unseen_alpha is None else float(unseen_alpha))  # validates them  # fmt: skip
+                     unseen_alpha=None if unseen_alpha is None else float(unseen_alpha),
+                     task_alphas={})  # validates them; per-task α belong to the old bands  # fmt: skip
         self.config.detector = dc
         self.detector_bands = values.to(self.detector_bands.device)
 
@@ -387,12 +388,12 @@ class RL2Policy(PreTrainedPolicy):
         per_task``; the combined one for instructions it was not calibrated on) at the running α, with the
         step mapped through env time when this policy replans at another rate than calibration did."""
         dc = self.config.detector
-        own, combined = dc.alpha_index(), dc.alpha_index(unseen=dc.band == "per_task")
+        combined = dc.alpha_index(unseen=dc.band == "per_task")
         rows, cols = [], []
         for t in tasks:
             if dc.band == "per_task" and t in dc.band_tasks:
                 rows.append(dc.band_tasks.index(t))
-                cols.append(own)
+                cols.append(dc.alpha_index(task=t))
                 continue
             if dc.band == "per_task" and t not in self._warned_tasks:
                 self._warned_tasks.add(t)
@@ -434,9 +435,18 @@ class RL2Policy(PreTrainedPolicy):
             return SteeringBatch(
                 obs=batch[LATENT].float(), actions=self._normalized_head_actions(batch),
                 chunk_reward=batch[CHUNK_REWARD].float().reshape(-1), next_obs=batch[NEXT_LATENT].float(),
-                next_mask=batch[NEXT_MASK].float().reshape(-1),
+                next_mask=batch[NEXT_MASK].float().reshape(-1), valid=self._chunk_valid(batch),
             )  # fmt: skip
         return self._steering_batch_on_the_fly(batch)
+
+    def _chunk_valid(self, batch: dict[str, Any]) -> Tensor | None:
+        """1 where the head's H actions all lie inside the episode: LeRobot pads an action chunk that runs past the
+        episode's end with its last action and flags it in ``action_is_pad``; QAM leaves such chunks out of its
+        critic and BC losses (``valid[..., -1]``). None when the batch has no pad flags."""
+        pad = batch.get(f"{ACTION}_is_pad")
+        if pad is None:
+            return None
+        return (~pad[:, self.config.steering.horizon - 1].bool()).float().to(self.steering.critic.out.weight.device)
 
     @torch.no_grad()
     def _steering_batch_on_the_fly(self, batch: dict[str, Any]) -> SteeringBatch:
@@ -474,7 +484,7 @@ class RL2Policy(PreTrainedPolicy):
         dev = self.steering.critic.out.weight.device
         return SteeringBatch(
             obs=obs.to(dev), actions=self._normalized_head_actions(now).to(dev), chunk_reward=reward.to(dev),
-            next_obs=next_obs.to(dev), next_mask=mask.to(dev),
+            next_obs=next_obs.to(dev), next_mask=mask.to(dev), valid=self._chunk_valid(batch),
         )  # fmt: skip
 
     @torch.no_grad()

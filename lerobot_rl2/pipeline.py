@@ -11,22 +11,24 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    ``lerobot-train`` (resumed from its last checkpoint when interrupted);
 3. ``latents``  — the base's action-expert latents and chunked-TD targets (``rl2-extract-latents``);
 4. ``steering`` — the steering head (``lerobot-train --policy.type=rl2``);
-5. ``detector`` — rollouts of the base alone (the rl2 policy in ``vanilla`` mode, ``rl2-collect-rollouts``): the
-   detector predicts *the base's* failure, and its band is calibrated on the base's successes (rollouts in
-   ``rephrase`` mode succeeded 7 times in 80 at ``--scale=small``, too few for a band), under the in-domain
-   instructions, their test-time rephrases and unseen wordings of them (``configs/detector_wordings_piperx.yaml``:
-   failures the wording predicts from step 0; Meta-World: ``configs/detector_wordings_metaworld.yaml``, told to
-   LeRobot's env by ``rl2-collect-rollouts --reworded_tasks``), and, where OOD means held-out tasks (Meta-World), on
-   other tasks of the suite that are never trained nor evaluated on (failures the scene predicts:
-   :attr:`Scale.detector_other_tasks`); then the SAFE detector and its conformal bands (``rl2-train-detector``),
-   giving the final rl2 checkpoint;
-6. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the checkpoint's own candidates
-   at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier --candidate_frames``), and
-   installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by the steering head's critic);
-7. ``alpha``    — the paper's α heuristic, second half: the detector's top-3 α by balanced accuracy each run
-   ``compose_adaptive`` on the in-domain tasks and on unseen wordings held out from the detector too
-   (``configs/alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD prompts; seeds of their own); the best one
-   is written into the final checkpoint (``alpha/pretrained_model``);
+5. ``verifier`` — the CoVer-style contrastive verifier trained on the demos and on the steering checkpoint's own
+   candidates at every demo frame, ranked by distance to the demo chunk (``rl2-train-verifier
+   --candidate_frames``), and installed in that checkpoint (``--verifier=critic`` skips it and ranks candidates by
+   the steering head's critic);
+6. ``detector`` — rollouts of that checkpoint in the mode ``compose_adaptive`` runs where the detector does not flag
+   (``--adaptive_fallback``: ``vanilla``, the base alone, or ``rephrase``, Algorithm 1's else-branch with the
+   verifier; ``rl2-collect-rollouts``): the detector predicts the failures of what would run unflagged, and its
+   band is calibrated on its successes, under the in-domain instructions, their test-time rephrases and unseen
+   wordings of them (``configs/detector_wordings_piperx.yaml``: failures the wording predicts from step 0;
+   Meta-World: ``configs/detector_wordings_metaworld.yaml``, told to LeRobot's env by ``rl2-collect-rollouts
+   --reworded_tasks``), and, where OOD means held-out tasks (Meta-World), on other tasks of the suite that are never
+   trained nor evaluated on (failures the scene predicts: :attr:`Scale.detector_other_tasks`); then the SAFE
+   detector and its conformal bands (``rl2-train-detector``), giving the rl2 checkpoint with every head;
+7. ``alpha``    — the paper's α heuristic, second half (:meth:`Pipeline.alpha_groups`): per in-domain task, its own
+   band's top-3 α by balanced accuracy each run ``compose_adaptive`` on that task; the combined band's on unseen
+   wordings held out from the detector too (``configs/alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD
+   prompts); from the validation seed block; the best ones are written into the final checkpoint
+   (``alpha/pretrained_model``);
 8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (``--jobs`` at a time, in worker processes that
    import LeRobot once: :mod:`lerobot_rl2.eval_jobs`; seed k resets from its own part of the test seed block,
    :func:`eval_start_seed`), after the run's choices are written to ``run.json``;
@@ -57,6 +59,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from .configuration_rl2 import ADAPTIVE_FALLBACKS
 from .eval_jobs import default_jobs, run_lerobot_evals
 from .evidence.seeds import SeedBlocks, seed_blocks
 
@@ -69,7 +72,7 @@ DETECTOR_VARIANT_TASKS = {
 }
 DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on tasks never trained nor evaluated on
 DETECTOR_WEIGHTS = ("detector.", "detector_bands")  # the rl2 state dict's detector entries
-STAGES = ("demos", "base", "latents", "steering", "detector", "verifier", "alpha", "eval", "report")
+STAGES = ("demos", "base", "latents", "steering", "verifier", "detector", "alpha", "eval", "report")
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
@@ -88,6 +91,7 @@ DEFAULT_ALPHA_WORDINGS = CONFIGS / "alpha_sweep_wordings_piperx.yaml"  # unseen 
 DEMOS_REPO = "local/rl2_pipeline_demos"
 ALPHA_SWEEP_REFERENCE_MODES = ("vanilla", "compose_always")  # the base alone, the steering alone: the tie-break
 ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
+COMBINED_GROUP = "combined"  # the alpha stage's instructions without a band of their own: they share one α
 
 
 def eval_start_seed(seed: int, suite: str = "piperx") -> int:
@@ -260,6 +264,10 @@ class PipelineConfig:
     # which verifier scores the candidates: contrastive (CoVer-style, trained on the demos: the paper's) or critic
     # (the steering head's Q; trained on expert data only it cannot tell good actions from bad ones)
     verifier: str = "contrastive"
+    # what compose_adaptive runs where the detector does not flag (--policy.sampling.adaptive_fallback): "rephrase"
+    # (Algorithm 1's else-branch: P x S plain candidates, the verifier picks) or "vanilla" (the base's own sample).
+    # The detector's rollouts are collected in that mode, so it predicts the failures of what runs unflagged
+    adaptive_fallback: str = "vanilla"
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
     # lerobot-eval runs (eval, alpha stages) and rollout collections (detector stage) made at a time, in processes
@@ -290,6 +298,9 @@ class PipelineConfig:
             setattr(self, f"{name}_path", "" if value == "none" else value or str(default or ""))
         if self.verifier not in VERIFIERS:
             raise ValueError(f"--verifier={self.verifier!r}: choose one of {list(VERIFIERS)}")
+        if self.adaptive_fallback not in ADAPTIVE_FALLBACKS:
+            raise ValueError(f"--adaptive_fallback={self.adaptive_fallback!r}: choose one of "
+                             f"{list(ADAPTIVE_FALLBACKS)}")  # fmt: skip
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
         if bad:
             raise ValueError(f"unknown --stages / --redo {bad}; stages are {list(STAGES)}")
@@ -311,6 +322,8 @@ class PipelineConfig:
         extra = "" if self.suite == "piperx" else f" --suite={self.suite}"
         extra += "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
         extra += "" if self.verifier == "contrastive" else f" --verifier={self.verifier}"
+        default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
+        extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"
 
 
@@ -345,23 +358,25 @@ class Pipeline:
         return json.loads(done.read_text()).get("detector_problem") if done.is_file() else None
 
     @property
-    def detector_ckpt(self) -> Path:
-        """The detector stage's rl2 checkpoint, or the steering head's alone when no detector could be trained
-        (``compose_adaptive`` then is not evaluated, and the report says why)."""
-        return self.steering_ckpt if self.detector_problem else self.out / "detector" / "pretrained_model"
+    def verified_ckpt(self) -> Path:
+        """The steering head's checkpoint with the contrastive verifier installed (``--verifier=contrastive``;
+        ``critic``: the steering head's own): what every mode's candidates are ranked by, the detector's rollouts
+        included."""
+        return self.out / "verifier" / "pretrained_model" if self.cfg.verifier == "contrastive" else self.steering_ckpt
 
     @property
-    def verified_ckpt(self) -> Path:
-        """The detector stage's checkpoint with the contrastive verifier installed (``--verifier=contrastive``)."""
-        return self.out / "verifier" / "pretrained_model" if self.cfg.verifier == "contrastive" else self.detector_ckpt
+    def detector_ckpt(self) -> Path:
+        """The detector stage's rl2 checkpoint, or :attr:`verified_ckpt` alone when no detector could be trained
+        (``compose_adaptive`` then is not evaluated, and the report says why)."""
+        return self.verified_ckpt if self.detector_problem else self.out / "detector" / "pretrained_model"
 
     @property
     def final_ckpt(self) -> Path:
-        """The rl2 checkpoint every mode is evaluated with: :attr:`verified_ckpt`, set to the alpha stage's α when
+        """The rl2 checkpoint every mode is evaluated with: :attr:`detector_ckpt`, set to the alpha stage's α when
         that stage swept some."""
         done = self.done_file("alpha")
         swept = done.is_file() and json.loads(done.read_text()).get("alpha") is not None and not self.detector_problem
-        return self.out / "alpha" / "pretrained_model" if swept else self.verified_ckpt
+        return self.out / "alpha" / "pretrained_model" if swept else self.detector_ckpt
 
     def done_file(self, stage: str) -> Path:
         return self.out / f"{stage}.done.json"
@@ -475,7 +490,11 @@ class Pipeline:
     def _stale(self, stage: str) -> bool:
         """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
         (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
-        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is."""
+        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or a
+        detector stage whose rollouts ran another ``--adaptive_fallback``."""
+        if stage == "detector":  # its rollouts ran the other fallback's mode
+            info = json.loads(self.done_file(stage).read_text())
+            return info.get("adaptive_fallback", "vanilla") != self.cfg.adaptive_fallback
         if stage == "alpha":
             info = json.loads(self.done_file(stage).read_text())
             return info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
@@ -660,6 +679,7 @@ class Pipeline:
     def stage_detector(self) -> dict[str, Any] | None:
         s = self.s
         collect, roots = self.detector_collections()
+        fallback = {"adaptive_fallback": self.cfg.adaptive_fallback}
         self.sh_many("detector", collect)  # ``--jobs`` at a time
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
@@ -670,12 +690,14 @@ class Pipeline:
             logger.warning("no failure detector: %s", e)
             with (self.out / "logs" / "detector.log").open("a") as f:
                 f.write(f"\nno failure detector: {e}\n")
-            return {"detector_problem": str(e)}
+            return {"detector_problem": str(e), **fallback}
         self.sh("detector", "rl2-train-detector", f"--rollouts=[{','.join(map(str, roots))}]",
-                f"--policy.path={self.steering_ckpt}", f"--output_dir={self.out / 'detector'}",
+                f"--policy.path={self.verified_ckpt}", f"--output_dir={self.out / 'detector'}",
+                f"--policy.sampling.adaptive_fallback={self.cfg.adaptive_fallback}",
                 f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
                 f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
                 f"--detect_by={s.detector_detect_by}", f"--device={self.cfg.device}")  # fmt: skip
+        return fallback
 
     def unseen_wordings(self, path: str, tasks: list[str], task_file: str | None = None) -> dict[str, list[str]]:
         """A table of unseen wordings (``--detector_wordings_path`` / ``--alpha_wordings_path``), refused if one of
@@ -712,12 +734,13 @@ class Pipeline:
 
     def _rollouts_argv(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
                        root: Path, reworded: Path | None = None, env_task: str | None = None) -> list[str]:  # fmt: skip
-        """The command collecting the base's own rollouts (``vanilla``) on ``tasks``, with latents, for the
-        detector (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``, all of them the
-        env task ``env_task``)."""
+        """The command collecting the rollouts the detector learns from on ``tasks``, with latents: the policy in the
+        mode ``compose_adaptive`` runs unflagged (``--adaptive_fallback``: the base alone, or ``rephrase``)
+        (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``, all of them the env task
+        ``env_task``)."""
         env = self.env_args(env_task or tasks[0], rollouts=True, task_file=task_file)
         return ["rl2-collect-rollouts", *([f"--reworded_tasks={reworded}"] if reworded else []),
-                f"--policy.path={self.steering_ckpt}", "--policy.mode=vanilla",
+                f"--policy.path={self.verified_ckpt}", f"--policy.mode={self.cfg.adaptive_fallback}",
                 *self._sampling_args(), *env, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
                 f"--seeds=[{','.join(map(str, seeds))}]", f"--batch_size={self.s.env_batch}", f"--root={root}",
                 f"--device={self.cfg.device}"]  # fmt: skip
@@ -730,7 +753,7 @@ class Pipeline:
             return {"verifier": self.cfg.verifier}
         # the verifier judges the whole executed chunk (the bases here execute all chunk_size actions)
         self.sh("verifier", "rl2-train-verifier", f"--dataset_root={self.demos}", f"--dataset_repo_id={DEMOS_REPO}",
-                f"--policy.path={self.detector_ckpt}", *self._sampling_args(),
+                f"--policy.path={self.steering_ckpt}", *self._sampling_args(),
                 f"--rephrases_path={self.cfg.rephrases_path}", f"--steps={self.s.verifier_steps}",
                 f"--candidate_frames={self.s.verifier_candidate_frames}",
                 f"--verifier.chunk={self.s.chunk_size}", f"--verifier.camera={self.verifier_camera()}",
@@ -767,9 +790,10 @@ class Pipeline:
         modes left out and why) and its command; ``rl2-report`` shows it beside the numbers."""
         done = self.done_file("alpha")
         sweep = json.loads(done.read_text()) if done.is_file() else {}
-        keys = ("alpha", "unseen_alpha", "ranked", "success", "steering_beats_base", "seed")
+        keys = ("alpha", "task_alphas", "unseen_alpha", "chosen", "ranked", "success", "steering_beats_base", "seed")
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
                 "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,
+                "adaptive_fallback": self.cfg.adaptive_fallback,
                 "alpha": {k: sweep[k] for k in keys if k in sweep},
                 "seed_blocks": {name: list(getattr(self.blocks, name)) for name in ("train", "validation", "test")},
                 "eval_seeds": list(self.s.eval_seeds), "episodes_per_seed": self.s.eval_episodes,
@@ -842,19 +866,35 @@ class Pipeline:
         path.write_text(yaml.safe_dump(table, sort_keys=False, allow_unicode=True))
         return path
 
+    def alpha_groups(self, runs: list[tuple[str, str, str | None, int]], det: dict[str, Any],
+                     band_tasks: list[str]) -> tuple[dict[str, str], dict[str, list[float]]]:  # fmt: skip
+        """Which α each of the alpha stage's tasks chooses, and from which candidates: an in-domain task with a
+        band of its own chooses that band's α on its own runs (the group is the task; candidates: its top-k by
+        balanced accuracy on its own validation rollouts, the pooled ranking where those lack an outcome); every
+        other instruction runs the combined band, and they choose its α together (group :data:`COMBINED_GROUP`:
+        the unseen wordings, and in-domain tasks without a band of their own). → (task → group, group → α)."""
+        top = [float(a) for a in det["top_alphas"]]
+        per_task = det.get("top_alphas_per_task", {})
+        group, ranked = {}, {}
+        for split, task, _, _ in runs:
+            instruction = self.instruction(task) if split == "in_domain" else None
+            if instruction in band_tasks:
+                group[task] = task
+                ranked[task] = [float(a) for a in per_task.get(instruction, top)]
+            else:
+                group[task] = COMBINED_GROUP
+                ranked[COMBINED_GROUP] = [float(a) for a in det.get("top_alphas_unseen", top)]
+        return group, ranked
+
     def stage_alpha(self) -> dict[str, Any]:
-        """The paper's α heuristic, second half, once per kind of instruction (the paper: per task for in-domain
-        tasks, pooled for OOD ones): the in-domain tasks run their own bands (``detector.alpha``), the unseen wordings
-        of :meth:`alpha_sweep_tasks` the combined band (``detector.unseen_alpha``). Each of a split's top-k α by
-        validation balanced accuracy (per task; combined) runs ``compose_adaptive`` on that split's tasks from a seed
-        of their own, and so do ``vanilla`` and ``compose_always`` (the base alone, the steering alone). The best
-        mean success wins, a tie broken as :func:`~lerobot_rl2.conformal.select_swept_alpha` says. Both α go into
-        ``alpha/pretrained_model``, the checkpoint the eval stage then uses."""
+        """The paper's α heuristic, second half: per task for the in-domain tasks (their own bands,
+        ``detector.task_alphas``), pooled for instructions without a band (the combined band,
+        ``detector.unseen_alpha``), as :meth:`alpha_groups` says. Each candidate α runs ``compose_adaptive`` on its
+        group's tasks from the validation seed block, and so do ``vanilla`` and ``compose_always`` (the base alone,
+        the steering alone). The best mean success wins, a tie broken as
+        :func:`~lerobot_rl2.conformal.select_swept_alpha` says. The choices go into ``alpha/pretrained_model``, the
+        checkpoint the eval stage then uses."""
         import shutil
-
-        import numpy as np
-
-        from .conformal import select_swept_alpha
 
         report = self.out / "detector" / "detector_report.json"
         if "compose_adaptive" not in self.cfg.modes:  # run again once it is (:meth:`_stale`)
@@ -863,48 +903,52 @@ class Pipeline:
             return {"alpha": None}
         runs = self.alpha_sweep_tasks()
         det = json.loads(report.read_text())
-        top = [float(a) for a in det["top_alphas"]]
-        ranked = {"in_domain": top, "unseen_wording": [float(a) for a in det.get("top_alphas_unseen", top)]}
-        if not runs or len(top) < 2:
-            return {"alpha": None, "alphas": top}
-        src = self.verified_ckpt
-        fingerprint = self.ckpt_fingerprint(src)
+        if not runs or len(det["top_alphas"]) < 2:
+            return {"alpha": None, "alphas": det["top_alphas"]}
+        src = self.detector_ckpt
+        config = json.loads((src / "config.json").read_text())
+        group, ranked = self.alpha_groups(runs, det, config["detector"]["band_tasks"])
+        success = self._alpha_sweep(runs, group, ranked, src)
+        chosen, beats = choose_swept_alphas(ranked, success)
+        task_alphas = {self.instruction(g): a for g, a in chosen.items() if g != COMBINED_GROUP}
+        unseen = chosen.get(COMBINED_GROUP, det.get("chosen_unseen_alpha", det["chosen_alpha"]))
+        final = self.out / "alpha" / "pretrained_model"
+        shutil.rmtree(final, ignore_errors=True)
+        shutil.copytree(src, final)
+        config["detector"]["task_alphas"], config["detector"]["unseen_alpha"] = task_alphas, unseen
+        (final / "config.json").write_text(json.dumps(config, indent=4))
+        logger.info("alpha sweep: %s -> task alphas %s, unseen_alpha %s", success, task_alphas, unseen)
+        return {"alpha": config["detector"]["alpha"], "task_alphas": task_alphas, "unseen_alpha": unseen,
+                "chosen": chosen, "ranked": ranked, "success": success, "steering_beats_base": beats,
+                "seed": self.blocks.validation_start()}  # fmt: skip
+
+    def _alpha_sweep(self, runs: list[tuple[str, str, str | None, int]], group: dict[str, str],
+                     ranked: dict[str, list[float]], src: Path) -> dict[str, dict[str, float]]:  # fmt: skip
+        """Run the alpha stage's validation runs of ``src`` (kept when finished) → group → label (``alpha<α>``,
+        ``vanilla``, ``compose_always``) → mean success (%) over the group's tasks."""
+        import numpy as np
+
+        fingerprint, start = self.ckpt_fingerprint(src), self.blocks.validation_start()
         rephrases = self._alpha_sweep_rephrases()
-        # (label, mode, extra --policy args, split, task, task file, episodes); a label's runs live in alpha/<label>
+        # (label, mode, extra --policy args, task, task file, episodes); a label's runs live in alpha/<label>/<task>
         sweep = []
-        for split, task, task_file, episodes in runs:
-            for a in ranked[split]:
+        for _, task, task_file, episodes in runs:
+            for a in ranked[group[task]]:
                 extra = (f"--policy.detector.alpha={a}", f"--policy.detector.unseen_alpha={a}")
-                sweep.append((f"alpha{a}", "compose_adaptive", extra, split, task, task_file, episodes))
-            sweep += [(mode, mode, (), split, task, task_file, episodes) for mode in ALPHA_SWEEP_REFERENCE_MODES]
-        todo, start = [], self.blocks.validation_start()
-        for label, mode, extra, _, task, task_file, episodes in sweep:
+                sweep.append((f"alpha{a}", "compose_adaptive", extra, task, task_file, episodes))
+            sweep += [(mode, mode, (), task, task_file, episodes) for mode in ALPHA_SWEEP_REFERENCE_MODES]
+        todo = []
+        for label, mode, extra, task, task_file, episodes in sweep:
             out = self.out / "alpha" / label / task
             if _finished(out, fingerprint, start, episodes) is None:
                 argv = self._eval_argv(src, mode, task, episodes, start, out, task_file, rephrases, extra)
                 todo.append((argv, out, start, fingerprint))
         self._evaluate("alpha", todo, src, block="validation")
         rates: dict[str, dict[str, list[float]]] = {}
-        for label, _, _, split, task, _, episodes in sweep:
+        for label, _, _, task, _, episodes in sweep:
             overall = _finished(self.out / "alpha" / label / task, fingerprint, start, episodes)
-            rates.setdefault(split, {}).setdefault(label, []).append(float(overall["pc_success"]))
-        success = {split: {label: float(np.mean(r)) for label, r in per.items()} for split, per in rates.items()}
-        chosen, beats = {}, {}
-        for split, m in success.items():
-            gain = m["compose_always"] - m["vanilla"]
-            beats[split] = None if gain == 0 else bool(gain > 0)
-            chosen[split] = select_swept_alpha(ranked[split], {a: m[f"alpha{a}"] for a in ranked[split]}, beats[split])
-        alpha = chosen.get("in_domain", top[0])
-        unseen = chosen.get("unseen_wording", det.get("chosen_unseen_alpha", alpha))
-        final = self.out / "alpha" / "pretrained_model"
-        shutil.rmtree(final, ignore_errors=True)
-        shutil.copytree(src, final)
-        config = json.loads((final / "config.json").read_text())
-        config["detector"]["alpha"], config["detector"]["unseen_alpha"] = alpha, unseen
-        (final / "config.json").write_text(json.dumps(config, indent=4))
-        logger.info("alpha sweep: %s -> alpha %s, unseen_alpha %s", success, alpha, unseen)
-        return {"alpha": alpha, "unseen_alpha": unseen, "ranked": {k: ranked[k] for k in success},
-                "success": success, "steering_beats_base": beats, "seed": start}  # fmt: skip
+            rates.setdefault(group[task], {}).setdefault(label, []).append(float(overall["pc_success"]))
+        return {g: {label: float(np.mean(r)) for label, r in per.items()} for g, per in rates.items()}
 
     def stage_report(self) -> None:
         """The episode records of every eval run (``episodes.jsonl``) and the stage times (``stages.json``), then
@@ -928,6 +972,20 @@ class Pipeline:
                    if self.done_file(st).is_file()}  # fmt: skip
         (self.out / "stages.json").write_text(json.dumps({"seconds": seconds, "jobs": self.jobs}, indent=2) + "\n")
         print(write_report(self.out / "episodes.jsonl").read_text())
+
+
+def choose_swept_alphas(ranked: dict[str, list[float]], success: dict[str, dict[str, float]]
+                        ) -> tuple[dict[str, float], dict[str, bool | None]]:  # fmt: skip
+    """Each group's α from its sweep (:func:`~lerobot_rl2.conformal.select_swept_alpha`: the best success, a tie
+    broken by whether ``compose_always`` beat ``vanilla`` on the group's runs) → (chosen, steering beat base)."""
+    from .conformal import select_swept_alpha
+
+    chosen, beats = {}, {}
+    for g, m in success.items():
+        gain = m["compose_always"] - m["vanilla"]
+        beats[g] = None if gain == 0 else bool(gain > 0)
+        chosen[g] = select_swept_alpha(ranked[g], {a: m[f"alpha{a}"] for a in ranked[g]}, beats[g])
+    return chosen, beats
 
 
 def code_version() -> dict[str, Any]:

@@ -110,13 +110,25 @@ class VelocityField(nn.Module):
 @dataclass
 class SteeringBatch:
     """One offline-RL minibatch. ``actions``: (B, H·A) normalized; ``chunk_reward``: Σγ^i r (B,);
-    ``next_mask``: 0 where a terminal falls inside the chunk (B,)."""
+    ``next_mask``: 0 where a terminal falls inside the chunk (B,); ``valid``: 1 where all H actions of the chunk lie
+    inside the episode, 0 where it runs past the episode's end (QAM's ``valid[..., -1]``: such chunks are left out
+    of the critic and BC losses); None: every chunk is valid."""
 
     obs: Tensor
     actions: Tensor
     chunk_reward: Tensor
     next_obs: Tensor
     next_mask: Tensor
+    valid: Tensor | None = None
+
+    def weights(self) -> Tensor:
+        """``valid`` as per-sample loss weights (B,), ones when absent."""
+        return torch.ones_like(self.chunk_reward) if self.valid is None else self.valid.to(self.chunk_reward.dtype)
+
+
+def ensemble_std(q: Tensor) -> Tensor:
+    """Std over the ensemble (dim 0) with ddof = 0, as QAM's ``jnp.std``."""
+    return q.std(0, correction=0)
 
 
 def sigma_schedule(s: float, h: float) -> float:
@@ -159,7 +171,7 @@ class SteeringHead(nn.Module):
     def value(self, obs: Tensor, actions: Tensor, pessimistic: bool = True) -> Tensor:
         """Q(e, a) for ranking candidates: mean − ρ·std over the ensemble (or the mean). (B,)"""
         q = self.q_values(obs, actions)
-        return q.mean(0) - self.cfg.pessimism * q.std(0) if pessimistic else q.mean(0)
+        return q.mean(0) - self.cfg.pessimism * ensemble_std(q) if pessimistic else q.mean(0)
 
     @torch.no_grad()
     def sample(self, obs: Tensor, noise: Tensor | None = None, field: VelocityField | None = None) -> Tensor:
@@ -180,19 +192,19 @@ class SteeringHead(nn.Module):
         with torch.no_grad():
             next_a = self.sample(b.next_obs)
             q_next = self.q_values(b.next_obs, next_a, target=True)
-            q_next = q_next.mean(0) - cfg.pessimism * q_next.std(0)
+            q_next = q_next.mean(0) - cfg.pessimism * ensemble_std(q_next)
             target = b.chunk_reward + (cfg.discount**cfg.horizon) * b.next_mask * q_next
         q = self.q_values(b.obs, b.actions)
-        loss = ((q - target.unsqueeze(0)) ** 2).mean()
-        return loss, {"critic_loss": loss.item(), "q_mean": q.mean().item(), "q_std": q.std(0).mean().item(),
+        loss = (((q - target.unsqueeze(0)) ** 2) * b.weights().unsqueeze(0)).mean()
+        return loss, {"critic_loss": loss.item(), "q_mean": q.mean().item(), "q_std": ensemble_std(q).mean().item(),
                       "td_target_mean": target.mean().item()}  # fmt: skip
 
     def flow_loss(self, b: SteeringBatch) -> tuple[Tensor, dict[str, float]]:
-        """BC flow matching of the prior: x_s = (1 − s)·x0 + s·a, regress u = a − x0."""
+        """BC flow matching of the prior: x_s = (1 − s)·x0 + s·a, regress u = a − x0 (valid chunks only)."""
         x0 = torch.randn_like(b.actions)
         s = torch.rand(b.actions.shape[0], 1, device=b.actions.device)
         xs = (1 - s) * x0 + s * b.actions
-        loss = ((self.prior(b.obs, xs, s) - (b.actions - x0)) ** 2).mean()
+        loss = (((self.prior(b.obs, xs, s) - (b.actions - x0)) ** 2).mean(-1) * b.weights()).mean()
         return loss, {"flow_loss": loss.item()}
 
     def rollout(self, obs: Tensor, x0: Tensor) -> tuple[list[Tensor], Tensor]:

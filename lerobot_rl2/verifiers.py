@@ -183,7 +183,10 @@ class RemoteVerifier(Verifier):
 
 class ContrastiveVerifier(Verifier):
     """cos(image + instruction, executed history + candidate) of a trained
-    :class:`~lerobot_rl2.contrastive.ContrastiveVerifierModel` (each candidate scored with its own prompt)."""
+    :class:`~lerobot_rl2.contrastive.ContrastiveVerifierModel`. Every candidate of an observation is scored against
+    one reference text, the observation's current instruction (``prompts[i][0]``), as CoVer's selection embeds one
+    text per observation: scored against its own rephrase, a prompt group whose *text* embeds closer to the
+    actions would win the group mean whatever its actions are."""
 
     name = "contrastive"
 
@@ -199,10 +202,10 @@ class ContrastiveVerifier(Verifier):
         b, p, s = inp.actions.shape[:3]
         dev = next(self.model.parameters()).device
         img = inp.observation[self.camera].to(dev)
-        obs = self.model.embed_observation(img.repeat_interleave(p, 0), [x for ps in inp.prompts for x in ps[:p]])
+        obs = self.model.embed_observation(img, [ps[0] for ps in inp.prompts])  # (B, D): one text per observation
         hist = None if inp.history is None else inp.history.to(dev).repeat_interleave(p * s, 0)
         act = self.model.embed_actions(hist, inp.actions.reshape(b * p * s, *inp.actions.shape[3:]).to(dev))
-        return (obs.reshape(b, p, 1, -1) * act.reshape(b, p, s, -1)).sum(-1)
+        return (obs.reshape(b, 1, 1, -1) * act.reshape(b, p, s, -1)).sum(-1)
 
 
 def make_verifier(cfg: VerifierConfig, steering_head: Any, horizon: int, action_dims: int,

@@ -188,3 +188,57 @@ def test_band_lookup_per_task_combined_fallback_and_env_time(tiny_base_dirs):
     with pytest.raises(Exception, match=r"unseen_alpha=0\.3 has no calibrated band"):
         policy.set_detector_bands({"*": {0.1: ramp}}, alpha=0.1, unseen_alpha=0.3)
     assert torch.isfinite(policy.detector_bands).all()
+    # a task's own α (the alpha stage's per-task pick) overrides alpha on that task's band only
+    policy.config.detector.band = "per_task"
+    policy.set_detector_bands({"*": {0.1: ramp, 0.2: ramp + 10}, "seen task": {0.1: ramp + 100, 0.2: ramp + 200},
+                               "other task": {0.1: ramp + 300, 0.2: ramp + 400}}, alpha=0.2, replan_steps=5,
+                              unseen_alpha=0.1)  # fmt: skip
+    policy.config.detector.task_alphas = {"seen task": 0.1}
+    assert policy.band_limits(1, ["seen task", "other task", "new task"]).tolist() == [102.0, 402.0, 2.0]
+
+
+def test_per_task_alphas_are_checked_against_the_stored_bands():
+    from lerobot_rl2.configuration_rl2 import DetectorConfig, RL2ConfigError
+
+    bands = {"band_tasks": ["*", "a"], "band_alphas": [0.1, 0.2], "band_length": 3}
+    assert DetectorConfig(**bands, task_alphas={"a": 0.2}).alpha_index(task="a") == 1
+    with pytest.raises(RL2ConfigError, match=r"task_alphas names \['b'\], which have no band of their own"):
+        DetectorConfig(**bands, task_alphas={"b": 0.1})
+    with pytest.raises(RL2ConfigError, match=r"task_alphas\['a'\]=0.3 has no calibrated band"):
+        DetectorConfig(**bands, task_alphas={"a": 0.3})
+    with pytest.raises(RL2ConfigError, match=r"task_alphas\['a'\] must be in \(0, 1\), got 1.5"):
+        DetectorConfig(task_alphas={"a": 1.5})
+
+
+def test_per_task_alpha_ranking_uses_each_tasks_own_rollouts_and_band():
+    """Task a: successes score 0, failures 5 from step 2 on; its band flags them at every α. Task b's rollouts
+    (successes only) get no ranking; and adding task c's rollouts leaves task a's ranking as it was."""
+    from types import SimpleNamespace
+
+    from lerobot_rl2.conformal import COMBINED_BAND, calibrate_band, evaluate_band, select_alphas
+    from lerobot_rl2.detector_training import rank_alphas_per_task
+
+    alphas = [0.1, 0.2, 0.3, 0.4]
+    rng = np.random.default_rng(0)
+
+    def rollouts(task: str, n_succ: int, n_fail: int) -> list[tuple]:
+        out = [(SimpleNamespace(task=task, success=True), rng.uniform(0, 1, 8).astype(np.float32))
+               for _ in range(n_succ)]  # fmt: skip
+        out += [(SimpleNamespace(task=task, success=False), np.r_[rng.uniform(0, 1, 2), np.full(6, 5.0)])
+                for _ in range(n_fail)]  # fmt: skip
+        return out
+
+    val = rollouts("a", 6, 3) + rollouts("b", 5, 0)
+    bands = {t: {x: calibrate_band([c for r, c in val if r.task == t and r.success], x) for x in alphas}
+             for t in ("a", "b")}  # fmt: skip
+    bands[COMBINED_BAND] = bands["a"]
+    ranked = rank_alphas_per_task(bands, [r for r, _ in val], [c for _, c in val], alphas, 1.0, 3, True)
+    assert list(ranked) == ["a"] and len(ranked["a"]) == 3
+    own = [c for r, c in val if r.task == "a"]
+    failed = [not r.success for r, _ in val if r.task == "a"]
+    expected = select_alphas([evaluate_band(bands["a"][x], own, failed) for x in alphas], k=3)
+    assert ranked["a"] == expected
+    more = val + rollouts("c", 4, 4)
+    bands["c"] = bands["a"]
+    again = rank_alphas_per_task(bands, [r for r, _ in more], [c for _, c in more], alphas, 1.0, 3, True)
+    assert again["a"] == ranked["a"] and set(again) == {"a", "c"}

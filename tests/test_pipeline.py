@@ -93,24 +93,37 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     # tasks (never the evaluated OOD prompts) and evaluated every mode with the winner
     # (per split: the in-domain tasks for their own bands' α, the unseen wordings for the combined band's) and
     # vanilla / compose_always on the same tasks, for the tie-break
+    from lerobot_rl2.pipeline import COMBINED_GROUP
+    from lerobot_rl2.sim.tasks import get_task
+
     sweep = json.loads((out / "alpha.done.json").read_text())
-    ranked = {"in_domain": det["top_alphas"], "unseen_wording": det["top_alphas_unseen"]}
-    assert sweep["ranked"] == ranked and set(sweep["success"]) == set(ranked)
-    for split, key in (("in_domain", "alpha"), ("unseen_wording", "unseen_alpha")):
-        m = sweep["success"][split]
-        assert set(m) == {f"alpha{a}" for a in ranked[split]} | {"vanilla", "compose_always"}
-        assert m[f"alpha{sweep[key]}"] == max(m[f"alpha{a}"] for a in ranked[split])
     final = RL2Config.from_pretrained(out / "alpha" / "pretrained_model").detector
-    assert (final.alpha, final.unseen_alpha) == (sweep["alpha"], sweep["unseen_alpha"])
-    swept = {label: {p.name for p in (out / "alpha" / label).iterdir()}
-             for label in {f"alpha{a}" for a in ranked["in_domain"] + ranked["unseen_wording"]} | set(m)}  # fmt: skip
-    assert swept[f"alpha{ranked['in_domain'][0]}"] >= set(s.in_domain)
-    assert any("_sweep_wording" in t for t in swept[f"alpha{ranked['unseen_wording'][0]}"])
-    for mode in ("vanilla", "compose_always"):
-        assert swept[mode] >= set(s.in_domain) and any("_sweep_wording" in t for t in swept[mode])
-    assert not set().union(*swept.values()) & set(s.ood)
+    instruction = {t: get_task(t).instruction for t in s.in_domain}
+    own = [t for t in s.in_domain if instruction[t] in final.band_tasks]  # tasks with a band of their own
+    ranked = {t: det["top_alphas_per_task"].get(instruction[t], det["top_alphas"]) for t in own}
+    ranked[COMBINED_GROUP] = det["top_alphas_unseen"]  # the unseen wordings (and in-domain tasks without a band)
+    assert sweep["ranked"] == ranked and set(sweep["success"]) == set(ranked) == set(sweep["chosen"])
+    for g, m in sweep["success"].items():
+        assert set(m) == {f"alpha{a}" for a in ranked[g]} | {"vanilla", "compose_always"}
+        assert m[f"alpha{sweep['chosen'][g]}"] == max(m[f"alpha{a}"] for a in ranked[g])
+    assert final.task_alphas == {instruction[t]: sweep["chosen"][t] for t in own}
+    assert (final.alpha, final.unseen_alpha) == (det["chosen_alpha"], sweep["chosen"][COMBINED_GROUP])
+    group = {t: t if t in own else COMBINED_GROUP for t in s.in_domain}
+    for t in s.in_domain:  # each in-domain task ran its own group's candidates, and the references
+        assert all((out / "alpha" / f"alpha{a}" / t).is_dir() for a in ranked[group[t]])
+        assert all((out / "alpha" / mode / t).is_dir() for mode in ("vanilla", "compose_always"))
+    wordings = [p.name for p in (out / "alpha" / "vanilla").iterdir() if "_sweep_wording" in p.name]
+    assert wordings and all((out / "alpha" / f"alpha{a}" / w).is_dir() for a in ranked[COMBINED_GROUP]
+                            for w in wordings)  # fmt: skip
+    assert not any(p.name in s.ood for p in (out / "alpha").glob("*/*"))  # never the evaluated OOD prompts
     assert f"--policy.path={out / 'alpha' / 'pretrained_model'} " in (out / "logs" / "eval.log").read_text()
-    assert res["run"]["alpha"]["alpha"] == sweep["alpha"] and f"Detector α = {sweep['alpha']}" in table
+    assert res["run"]["alpha"]["chosen"] == sweep["chosen"] and "chosen before the test eval" in table
+    assert f"- {COMBINED_GROUP}: α = {sweep['chosen'][COMBINED_GROUP]} (" in table
+    # the detector learnt from rollouts in the mode compose_adaptive runs unflagged, with the deployed verifier
+    assert "--policy.mode=vanilla" in (out / "logs" / "detector.log").read_text()
+    assert f"--policy.path={out / 'verifier' / 'pretrained_model'} " in (out / "logs" / "detector.log").read_text()
+    detector_ckpt = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
+    assert detector_ckpt.verifier.contrastive_trained and detector_ckpt.sampling.adaptive_fallback == "vanilla"
 
 
 def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its_command(smoke, tmp_path):

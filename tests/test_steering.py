@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.steering import EnsembleMLP, SteeringBatch, SteeringHead
+from lerobot_rl2.steering import EnsembleMLP, SteeringBatch, SteeringHead, ensemble_std
 
 
 def _train(head: SteeringHead, sample_batch, steps: int, lr: float = 1e-3) -> None:
@@ -183,3 +183,38 @@ def test_each_network_gets_its_own_gradient_clip(algo):
         for x, y in zip(before[g["name"]], after, strict=True):
             torch.testing.assert_close(y, x * scale, rtol=1e-4, atol=1e-7)
     assert NetworkClippedAdamConfig().grad_clip_norm == 0  # LeRobot's global clip off: it would couple them again
+
+
+def test_ensemble_std_has_ddof_zero_as_qam():
+    q = torch.tensor([[1.0, 0.0], [3.0, 0.0]])  # two critics, two samples
+    assert ensemble_std(q).tolist() == [1.0, 0.0]  # jnp.std: sqrt(mean((q - mean)^2)); ddof 1 would give 1.414
+    head = SteeringHead(SteeringConfig(hidden_dim=8, num_critics=2, horizon=1, action_dims=2), obs_dim=3)
+    obs, act = torch.randn(5, 3), torch.randn(5, 2)
+    qs = head.q_values(obs, act)
+    torch.testing.assert_close(head.value(obs, act), qs.mean(0) - head.cfg.pessimism * qs.std(0, correction=0))
+
+
+@pytest.mark.parametrize("loss", ["critic_loss", "flow_loss"])
+def test_chunks_past_the_episode_end_are_left_out_of_the_critic_and_bc_losses(loss):
+    """QAM weighs its critic and BC losses by valid[..., -1]: an invalid chunk's data changes nothing, and without
+    flags (or with every chunk valid) every sample counts."""
+    torch.manual_seed(0)
+    head = SteeringHead(SteeringConfig(hidden_dim=16, num_critics=3, horizon=2, action_dims=2), obs_dim=4)
+    valid = torch.tensor([1.0, 0.0, 1.0, 0.0])
+
+    def batch(seed: int, valid: torch.Tensor | None) -> SteeringBatch:
+        g = torch.Generator().manual_seed(seed)
+        b = SteeringBatch(torch.randn(4, 4, generator=g), torch.randn(4, 4, generator=g), torch.randn(4, generator=g),
+                          torch.randn(4, 4, generator=g), torch.ones(4), valid=valid)  # fmt: skip
+        return b
+
+    def value(b: SteeringBatch) -> float:
+        torch.manual_seed(1)  # the losses' own noise (sampled next actions, flow noise and times)
+        return getattr(head, loss)(b)[0].item()
+
+    a, other = batch(0, valid), batch(1, valid)
+    for field in ("obs", "actions", "chunk_reward", "next_obs"):  # the invalid samples' data replaced
+        getattr(other, field)[valid.bool()] = getattr(a, field)[valid.bool()]
+    assert value(a) == pytest.approx(value(other), rel=1e-6)
+    full = value(batch(0, None))
+    assert full == pytest.approx(value(batch(0, torch.ones(4))), rel=1e-6) and full != pytest.approx(value(a))

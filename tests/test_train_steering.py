@@ -100,9 +100,14 @@ def test_on_the_fly_latents_equal_precomputed(latent_dataset, tiny_base_dirs):
     idx = [0, 5, 9, 11, 12, 30, 35]  # includes frames whose chunk crosses the episode end
     fly = policies["base"].steering_batch(torch.utils.data.default_collate([ds_fly[i] for i in idx]))
     pre = policies["dataset"].steering_batch(torch.utils.data.default_collate([ds_pre[i] for i in idx]))
-    for name in ("obs", "next_obs", "actions", "chunk_reward", "next_mask"):
+    for name in ("obs", "next_obs", "actions", "chunk_reward", "next_mask", "valid"):
         torch.testing.assert_close(getattr(fly, name), getattr(pre, name), atol=1e-5, rtol=1e-5, msg=name)
     assert pre.next_mask.min() == 0 and pre.next_mask.max() == 1  # both terminal and bootstrapped frames
+    # QAM's valid[..., -1]: the head's H actions all inside the episode (frame index + H <= the episode's end)
+    horizon = policies["dataset"].config.steering.horizon
+    ends = [int(e) for e in meta.episodes["dataset_to_index"]]
+    expected = [float(i + horizon <= next(e for e in ends if i < e)) for i in idx]
+    assert pre.valid.tolist() == expected and 0.0 in expected and 1.0 in expected
 
 
 @pytest.mark.parametrize("algo", ["qam", "bc", "cql"])

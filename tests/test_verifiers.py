@@ -199,3 +199,38 @@ def test_oracle_verifier_under_lerobot_eval_is_a_clear_error(trained_contrastive
     with pytest.raises(Exception, match="ground"):
         lerobot_eval(trained_contrastive / "pretrained_model", tmp_path / "eval", "--policy.mode=repeated",
                      "--policy.verifier.type=oracle", "--policy.sampling.num_prompts=2", episode_length=4)  # fmt: skip
+
+
+def test_contrastive_verifier_scores_every_candidate_against_the_current_instruction():
+    """CoVer's selection embeds one reference text per observation: the same chunk scores the same in every prompt
+    group, whatever that group's rephrase, and the rephrases do not change any score."""
+    from lerobot_rl2.configuration_rl2 import VerifierConfig
+    from lerobot_rl2.contrastive import ContrastiveVerifierModel
+    from lerobot_rl2.verifiers import ContrastiveVerifier, VerifierInput
+
+    torch.manual_seed(0)
+    cfg = VerifierConfig(type="contrastive", contrastive_dim=16, contrastive_image_size=16, contrastive_history=2,
+                         chunk=4)  # fmt: skip
+    model = ContrastiveVerifierModel(cfg, action_dim=3).eval()
+    verifier = ContrastiveVerifier(model, "observation.images.front")
+    b, p, s = 2, 3, 2
+    actions = torch.randn(b, p, s, 4, 3)
+    actions[:, 2, 1] = actions[:, 0, 0]  # one chunk in two prompt groups
+    obs = {"observation.images.front": torch.rand(b, 3, 16, 16)}
+    history = torch.randn(b, 2, 3)
+
+    def scores(prompts: list[list[str]]) -> torch.Tensor:
+        inp = VerifierInput(observation=obs, prompts=prompts, actions=actions, actions_norm=actions,
+                            latents=torch.zeros(b, p, 1), history=history)  # fmt: skip
+        return verifier.score(inp)
+
+    got = scores([["put the cube in the box", "cube into box", "red thing in the bin"], ["carrot on plate"] * 3])
+    assert got.shape == (b, p, s)
+    torch.testing.assert_close(got[:, 2, 1], got[:, 0, 0])
+    torch.testing.assert_close(scores([["put the cube in the box", "x", "y"], ["carrot on plate", "z", "w"]]), got)
+    # the known answer: cos(image + current instruction, history + chunk)
+    ref = model.embed_observation(obs["observation.images.front"], ["put the cube in the box", "carrot on plate"])
+    act = model.embed_actions(history.repeat_interleave(p * s, 0), actions.reshape(b * p * s, 4, 3))
+    torch.testing.assert_close(got, (ref.reshape(b, 1, 1, -1) * act.reshape(b, p, s, -1)).sum(-1))
+    # and another current instruction does change them
+    assert not torch.allclose(scores([["carrot on plate"] * 3, ["carrot on plate"] * 3])[0], got[0])

@@ -117,17 +117,22 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
     lines = []
     if run.get("verifier"):
         lines += ["", f"Candidates ranked by the {run['verifier']} verifier."]
+    if run.get("adaptive_fallback"):
+        what = "`rephrase`'s candidates" if run["adaptive_fallback"] == "rephrase" else "the base alone"
+        lines += ["", f"Where the detector does not flag, `{REFERENCE}` runs {what} "
+                  f"(`--adaptive_fallback={run['adaptive_fallback']}`), and the detector learnt from rollouts in that "
+                  "mode."]  # fmt: skip
     alpha = run.get("alpha") or {}
-    if alpha.get("alpha") is not None and "success" in alpha:
-        lines += ["", f"Detector α = {alpha['alpha']} for the in-domain instructions (their own bands), "
-                  f"{alpha['unseen_alpha']} for unseen ones (the combined band), chosen before the test eval on "
-                  f"validation seeds (from `--seed={alpha['seed']}`): of each split's top α by the detector's "
-                  "balanced accuracy, the best `compose_adaptive` success (%); a tie goes to the larger α where "
+    if alpha.get("chosen"):
+        lines += ["", f"Detector α, chosen before the test eval on validation seeds (from `--seed={alpha['seed']}`): "
+                  "each in-domain task's own band by its own runs, the combined band (instructions without a band "
+                  "of their own) by the unseen wordings' runs. Of each group's top α by the detector's balanced "
+                  "accuracy the best `compose_adaptive` success (%) wins; a tie goes to the larger α where "
                   "`compose_always` beat `vanilla` there, to the smaller where it lost."]  # fmt: skip
-        for split, m in alpha["success"].items():
-            tried = ", ".join(f"{a}: {m[f'alpha{a}']:.1f}" for a in alpha["ranked"][split])
-            lines.append(f"- {split.replace('_', ' ')}: {tried}; `vanilla` {m['vanilla']:.1f}, `compose_always` "
-                         f"{m['compose_always']:.1f}.")  # fmt: skip
+        for g, m in alpha["success"].items():
+            tried = ", ".join(f"{a}: {m[f'alpha{a}']:.1f}" for a in alpha["ranked"][g])
+            lines.append(f"- {g}: α = {alpha['chosen'][g]} ({tried}; `vanilla` {m['vanilla']:.1f}, "
+                         f"`compose_always` {m['compose_always']:.1f}).")  # fmt: skip
     if run.get("command"):
         lines += ["", f"Command: `{run['command']}`; report: `rl2-report --episodes=<output_dir>/episodes.jsonl`."]
     code = run.get("code") or {}
