@@ -112,9 +112,9 @@ def test_first_flagged_step_counts_only_steps_inside_the_episode(tmp_path):
 
 def _eval_run(run: Path, successes: list[bool], lengths: list[int], start: int, ckpt: Path) -> Path:
     run.mkdir(parents=True)
-    per_episode = [{"episode_ix": i, "success": s, "seed": start + i, "sum_reward": 0.0, "max_reward": 0.0}
-                   for i, s in enumerate(successes)]  # fmt: skip
-    (run / "eval_info.json").write_text(json.dumps({"per_episode": per_episode}))
+    metrics = {"sum_rewards": [0.0] * len(successes), "successes": successes}  # lerobot-eval 0.6's layout
+    (run / "eval_info.json").write_text(json.dumps({"per_task": [{"task_group": "piperx", "task_id": 0,
+                                                                  "metrics": metrics}]}))  # fmt: skip
     (run / "episode_lengths.json").write_text(json.dumps(lengths))
     (run / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": "abc", "start_seed": start}))
     return run

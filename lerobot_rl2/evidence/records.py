@@ -59,22 +59,32 @@ def run_records(run: Path, **meta: Any) -> list[dict[str, Any]]:
     if missing:
         raise RecordError(f"{run} is not a finished eval run of the pipeline: {missing} missing (run its eval stage "
                           "again: rl2-pipeline --stages='[eval,report]')")  # fmt: skip
-    per_episode = json.loads(paths["eval_info.json"].read_text())["per_episode"]
+    successes = episode_successes(json.loads(paths["eval_info.json"].read_text()), run)
     lengths = json.loads(paths[EPISODE_LENGTHS].read_text())
     made = json.loads(paths["rl2_checkpoint.json"].read_text())
-    if len(lengths) != len(per_episode):
-        raise RecordError(f"{run}: {len(per_episode)} episodes in eval_info.json but {len(lengths)} lengths")
-    flagged: list[int | None] = [None] * len(per_episode)
+    if len(lengths) != len(successes):
+        raise RecordError(f"{run}: {len(successes)} episodes in eval_info.json but {len(lengths)} lengths")
+    flagged: list[int | None] = [None] * len(successes)
     telemetry = run / "telemetry" / "telemetry.jsonl"
     if meta["mode"] == "compose_adaptive":
         if not telemetry.is_file():
             raise RecordError(f"{run}: a compose_adaptive run without {telemetry} (rerun it with the pipeline)")
         n_action_steps = json.loads((Path(made["path"]) / "config.json").read_text())["n_action_steps"]
         flagged = first_flagged_steps(telemetry, lengths, n_action_steps)
-    return [{**meta, "start_seed": made["start_seed"], "episode_index": i, "env_seed": ep["seed"],
-             "success": bool(ep["success"]), "length": int(lengths[i]), "first_flagged_step": flagged[i],
-             "fingerprint": made["fingerprint"]}
-            for i, ep in enumerate(per_episode)]  # fmt: skip
+    start = made["start_seed"]  # lerobot-eval resets episode i with --seed + i
+    return [{**meta, "start_seed": start, "episode_index": i, "env_seed": start + i, "success": ok,
+             "length": int(lengths[i]), "first_flagged_step": flagged[i], "fingerprint": made["fingerprint"]}
+            for i, ok in enumerate(successes)]  # fmt: skip
+
+
+def episode_successes(info: dict[str, Any], run: Path) -> list[bool]:
+    """Per episode, in order, the success lerobot-eval 0.6 writes to ``eval_info.json`` (``per_task[k]["metrics"]
+    ["successes"]``; one task per pipeline run)."""
+    tasks = info.get("per_task")
+    if not isinstance(tasks, list) or len(tasks) != 1 or "successes" not in tasks[0].get("metrics", {}):
+        raise RecordError(f"{run}/eval_info.json: expected one task's per_task metrics with 'successes' (lerobot-eval "
+                          "0.6 writes them); is it an eval run of one task?")  # fmt: skip
+    return [bool(x) for x in tasks[0]["metrics"]["successes"]]
 
 
 def write_episodes(records: list[dict[str, Any]], path: Path) -> Path:
