@@ -1,9 +1,10 @@
 """Running many ``lerobot-eval`` commands, several at a time: the pipeline's eval and alpha stages.
 
 On CPU one evaluation keeps about one core busy (most of it is MuJoCo's software rendering of both cameras), so
-``jobs`` worker processes, each with ``cpu_count // jobs`` torch threads, finish a stage in about ``1 / jobs`` of the
-time (two evaluations side by side on 2 cores: 16 and 17 s each, against 17 s for one alone). A run's result does
-not depend on which worker made it or what ran beside it: lerobot-eval seeds torch and the envs from ``--seed``.
+``jobs`` worker processes finish a stage in about ``1 / jobs`` of the time (two evaluations side by side on 2 cores:
+16 and 17 s each, against 17 s for one alone). Every run gets :data:`RUN_THREADS` torch threads, whatever ``jobs``
+and the machine's cores: float reductions depend on the thread count, so a run's result does not depend on ``jobs``,
+on which worker made it or on what ran beside it (lerobot-eval seeds torch and the envs from ``--seed``).
 
 Each worker imports torch and LeRobot once and then runs ``lerobot-eval`` exactly as its console script does (same
 parser, plugin loading, ``eval_main``); its output goes to the stage's log. Workers are spawned, so they import the
@@ -29,9 +30,7 @@ def default_jobs() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
-def threads_per_job(jobs: int) -> int:
-    """Torch threads of each of ``jobs`` side-by-side runs (the cores shared out)."""
-    return max(1, (os.cpu_count() or 1) // max(1, jobs))
+RUN_THREADS = 1  # torch threads of every evaluation and rollout collection, whatever --jobs and the cores
 
 
 EPISODE_LENGTHS = "episode_lengths.json"  # written next to lerobot-eval's eval_info.json
@@ -81,13 +80,20 @@ def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: st
     if not argvs:
         return
     if jobs <= 1:
-        for i, argv in enumerate(tqdm(argvs, desc=desc, unit="run")):
-            run_lerobot_eval(argv)
-            yield i
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(RUN_THREADS)
+        try:
+            for i, argv in enumerate(tqdm(argvs, desc=desc, unit="run")):
+                run_lerobot_eval(argv)
+                yield i
+        finally:
+            torch.set_num_threads(threads)
         return
     workers = min(jobs, len(argvs))
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_init_worker, initargs=(str(log), threads_per_job(workers)))  # fmt: skip
+                               initializer=_init_worker, initargs=(str(log), RUN_THREADS))  # fmt: skip
     try:
         futures = {pool.submit(run_lerobot_eval, argv): i for i, argv in enumerate(argvs)}
         for future in tqdm(as_completed(futures), total=len(futures), desc=f"{desc} ({workers} at a time)",

@@ -60,7 +60,7 @@ from typing import Any
 from tqdm import tqdm
 
 from .configuration_rl2 import ADAPTIVE_FALLBACKS
-from .eval_jobs import default_jobs, run_lerobot_evals
+from .eval_jobs import RUN_THREADS, default_jobs, run_lerobot_evals
 from .evidence.seeds import SeedBlocks, seed_blocks
 
 logger = logging.getLogger(__name__)
@@ -386,16 +386,15 @@ class Pipeline:
         """Run one command (a console script of this venv), appending its output to the stage log."""
         self.sh_many(stage, [list(argv)])
 
-    def sh_many(self, stage: str, argvs: list[list[str]]) -> None:
-        """Run commands (console scripts of this venv) ``--jobs`` at a time, each with its share of the cores; their
-        outputs are appended to the stage log command by command, in the order given."""
+    def sh_many(self, stage: str, argvs: list[list[str]], threads: int | None = None) -> None:
+        """Run commands (console scripts of this venv) ``--jobs`` at a time, each with ``threads`` torch threads
+        (None: torch's default); their outputs are appended to the stage log command by command, in the order
+        given."""
         from concurrent.futures import ThreadPoolExecutor
-
-        from .eval_jobs import threads_per_job
 
         log = self.out / "logs" / f"{stage}.log"
         jobs = min(self.jobs, len(argvs))
-        env = self.env if jobs == 1 else {**self.env, "OMP_NUM_THREADS": str(threads_per_job(jobs))}
+        env = self.env if threads is None else {**self.env, "OMP_NUM_THREADS": str(threads)}
         parts = [log if jobs == 1 else log.with_name(f"{stage}.part{i}.log") for i in range(len(argvs))]
 
         def run(i: int) -> int:
@@ -680,7 +679,7 @@ class Pipeline:
         s = self.s
         collect, roots = self.detector_collections()
         fallback = {"adaptive_fallback": self.cfg.adaptive_fallback}
-        self.sh_many("detector", collect)  # ``--jobs`` at a time
+        self.sh_many("detector", collect, threads=RUN_THREADS)  # ``--jobs`` at a time, like the evaluations
         from .detector_training import check_trainable
         from .rollouts import RolloutError, load_rollouts
 

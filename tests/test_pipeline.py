@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lerobot_rl2.eval_jobs import RUN_THREADS
 from lerobot_rl2.pipeline import MODES, SCALES, STAGES, eval_start_seed
 from lerobot_rl2.rollouts import env_seed, load_reworded_tasks
 
@@ -127,8 +128,8 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
 
 
 def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its_command(smoke, tmp_path):
-    """--jobs=2: the smoke run collected its three rollout sets two at a time, each with one torch thread; collected
-    alone with the default threads, the base's latents come out the same to the bit."""
+    """--jobs=2: the smoke run collected its rollout sets two at a time; collected alone, with the one torch thread
+    every run gets (RUN_THREADS, whatever --jobs), the base's latents come out the same to the bit."""
     import shlex
 
     from lerobot_rl2.eval_jobs import run_lerobot_evals
@@ -138,7 +139,7 @@ def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its
     lines = (out / "logs" / "detector.log").read_text().splitlines()
     made = shlex.split(next(x for x in lines if x.startswith("$ rl2-collect-rollouts") and "rollouts_rephrased" in x))
     argv = [f"--root={tmp_path / 'alone'}" if a.startswith("--root=") else a for a in made[1:]]
-    env = {k: v for k, v in ENV.items() if k != "OMP_NUM_THREADS"}
+    env = {**ENV, "OMP_NUM_THREADS": str(RUN_THREADS)}
     r = subprocess.run([str(BIN / argv[0]), *argv[1:]], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     side, alone = load_rollouts(out / "rollouts_rephrased")[0], load_rollouts(tmp_path / "alone")[0]
