@@ -243,3 +243,26 @@ def test_the_readme_table_is_the_committed_report():
     block = readme.split(begin, 1)[1].split(end, 1)[0]
     page = (RESULTS / "piperx-small" / "results.md").read_text()
     assert block == page.split("\n", 2)[2]  # the page less its title line and the blank line after it
+
+
+def test_compare_fallbacks_applies_its_written_rule(tmp_path):
+    def run(name: str, chosen: dict, success: dict) -> Path:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "alpha.done.json").write_text(json.dumps({"chosen": chosen, "success": success}))
+        return tmp_path / name
+
+    a = run("a", {"t": 0.1, "combined": 0.2}, {"t": {"alpha0.1": 60.0}, "combined": {"alpha0.2": 10.0}})
+    b = run("b", {"t": 0.3, "combined": 0.2}, {"t": {"alpha0.3": 50.0}, "combined": {"alpha0.2": 20.0}})
+    script = REPO / "scripts" / "compare_fallbacks.py"
+
+    def compare(vanilla: Path, rephrase: Path) -> str:
+        r = subprocess.run([sys.executable, str(script), "--runs", f"vanilla={vanilla}", f"rephrase={rephrase}",
+                            "--output", str(tmp_path / "choice.md")], capture_output=True, text=True,
+                           timeout=60)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        return (tmp_path / "choice.md").read_text()
+
+    tie = compare(a, b)  # 35.0 each: a tie goes to vanilla
+    assert "| `vanilla` | 35.0 | 60.0 | 10.0 |" in tie and "Chosen: `vanilla`" in tie
+    c = run("c", {"t": 0.1, "combined": 0.2}, {"t": {"alpha0.1": 60.0}, "combined": {"alpha0.2": 12.0}})
+    assert "Chosen: `rephrase`" in compare(a, c)
