@@ -1,4 +1,4 @@
-"""A faster, same-output ``LeRobotDataset`` delta query (installed when the plugin is imported).
+"""A faster, same-output ``LeRobotDataset`` delta query (installed where :mod:`lerobot_rl2.patches` says).
 
 LeRobot 0.6.1 fetches a key's neighbouring frames (``delta_timestamps``, e.g. a policy's action chunk) with
 ``hf_dataset[key][indices]``. Under the dataset's ``hf_transform_to_torch`` format, ``datasets`` decodes every
@@ -7,19 +7,14 @@ it throws away, and ``lerobot-train`` spends ~85 % of a step of the pipeline's b
 answers the same query on a view of the dataset holding that one column (``select_columns``, same format), cached
 per reader. The tensors are the same (``tests/test_dataset_query.py``); on the pipeline's demos an item with a
 10-step action chunk costs 1.2 ms instead of 8.3 ms (``scripts/bench_dataset_query.py``).
-
-Set ``LEROBOT_RL2_KEEP_DATASET_QUERY=1`` to keep LeRobot's own query.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 from typing import Any
 
 logger = logging.getLogger(__name__)
-
-OPT_OUT_ENV = "LEROBOT_RL2_KEEP_DATASET_QUERY"
 
 
 def column_query(self: Any, query_indices: dict[str, list[int]]) -> dict:
@@ -45,10 +40,8 @@ def column_query(self: Any, query_indices: dict[str, list[int]]) -> dict:
 
 
 def install() -> bool:
-    """Use :func:`column_query` for LeRobot's delta queries; False (LeRobot's own query kept) when opted out or
-    when this LeRobot has no ``DatasetReader._query_hf_dataset``."""
-    if os.environ.get(OPT_OUT_ENV, "") not in ("", "0"):
-        return False
+    """Use :func:`column_query` for LeRobot's delta queries; False (LeRobot's own query kept) when this LeRobot has
+    no ``DatasetReader._query_hf_dataset``."""
     try:
         from lerobot.datasets.dataset_reader import DatasetReader
     except ImportError:

@@ -1,11 +1,12 @@
 """LeRobot's Meta-World suite (``--env.type=metaworld``) for RL²: a mujoco-4 fix and scripted-expert demos.
 
-- :func:`install_compat` (run when this plugin is imported): LeRobot 0.6.1 pins ``metaworld==3.0.0``, which writes
-  11 weld parameters into MuJoCo's ``eq_data`` rows; since MuJoCo 4 they are ``mujoco.mjNEQDATA`` (12) wide and every
-  Meta-World env fails at reset. The fix writes the same 11 values and zeros after them. It is installed lazily, the
-  first time a Meta-World env is created through LeRobot's env config, and LeRobot's ``MetaworldEnv`` is swapped for
-  its subclass in :mod:`lerobot_rl2.metaworld_env`, so that the fix also reaches ``--eval.use_async_envs=true``
-  workers (they unpickle the env factories and so import that module). Nothing else about the env changes.
+- :func:`install_compat` (where :mod:`lerobot_rl2.patches` says: the rl2-* commands, ``LEROBOT_RL2_PATCHES``): LeRobot
+  0.6.1 pins ``metaworld==3.0.0``, which writes 11 weld parameters into MuJoCo's ``eq_data`` rows; since MuJoCo 4 they
+  are ``mujoco.mjNEQDATA`` (12) wide and every Meta-World env fails at reset. The fix writes the same 11 values and
+  zeros after them. It is installed lazily, the first time a Meta-World env is created through LeRobot's env config,
+  and LeRobot's ``MetaworldEnv`` is swapped for its subclass in :mod:`lerobot_rl2.metaworld_env`, so that the fix also
+  reaches ``--eval.use_async_envs=true`` workers (they unpickle the env factories and so import that module). Nothing
+  else about the env changes.
 - :func:`record_demos` (``rl2-make-demos --env=metaworld``): Meta-World's own scripted expert policy for each task,
   run in LeRobot's ``MetaworldEnv`` exactly as ``lerobot-eval`` builds it, recorded into a LeRobotDataset with the
   env's features (``observation.image``, ``observation.state`` = hand xyz + gripper, ``action`` 4-d in [-1, 1]).

@@ -59,6 +59,9 @@ class RL2Policy(PreTrainedPolicy):
     def __init__(self, config: RL2Config, dataset_stats: dict | None = None, dataset_meta: Any = None, **kwargs: Any):
         super().__init__(config)
         config.require_base()
+        from .patches import install
+
+        install("dataset_query")  # lerobot-train --policy.type=rl2 reads its batches through it (same tensors)
         if config.mode == "compose_adaptive" and not config.detector.has_bands:
             raise ValueError(
                 "--policy.mode=compose_adaptive needs a trained detector with a calibrated conformal band, and this "

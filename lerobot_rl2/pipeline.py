@@ -62,6 +62,7 @@ from tqdm import tqdm
 from .configuration_rl2 import ADAPTIVE_FALLBACKS
 from .eval_jobs import default_jobs, run_lerobot_evals
 from .evidence.seeds import SeedBlocks, seed_blocks
+from .patches import env_requesting
 
 logger = logging.getLogger(__name__)
 
@@ -334,7 +335,9 @@ class Pipeline:
         self.out = Path(cfg.output_dir).resolve()
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.bin = Path(sys.executable).parent
-        self.env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        # the LeRobot commands it runs (the base's lerobot-train, lerobot-eval on Meta-World) get the plugin's
+        # LeRobot patches too (lerobot_rl2.patches: the same tensors, faster; Meta-World on MuJoCo 4)
+        self.env = {**env_requesting(), "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
         self.jobs = cfg.jobs or default_jobs()  # runs made at a time (--jobs)
         self.blocks: SeedBlocks = seed_blocks(cfg.suite)
 

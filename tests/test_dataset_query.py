@@ -6,8 +6,10 @@ import pytest
 import torch
 from toy_data import write_toy_dataset
 
-import lerobot_rl2  # noqa: F401  (installs the query)
-from lerobot_rl2.dataset_query import OPT_OUT_ENV, column_query, install
+from lerobot_rl2.dataset_query import column_query
+from lerobot_rl2.patches import install
+
+install("dataset_query")  # what the rl2-* commands and an RL2Policy do
 
 
 def _items(ds, indices):
@@ -43,12 +45,31 @@ def test_column_query_returns_lerobots_tensors(tmp_path, monkeypatch, episodes):
     assert ours[0]["action"].shape == (6, 7) and ours[0]["observation.state"].shape == (3, 7)
 
 
-def test_install_can_be_opted_out(monkeypatch):
-    from lerobot.datasets.dataset_reader import DatasetReader
+def test_importing_the_plugin_changes_nothing_in_lerobot_unless_asked(tmp_path):
+    """An ACT user with the plugin installed trains on LeRobot's own code: importing the plugin (as LeRobot's plugin
+    discovery does) leaves DatasetReader and the Meta-World env LeRobot's; LEROBOT_RL2_PATCHES asks for them, and an
+    unknown name is refused with the names there are."""
+    import os
+    import subprocess
+    import sys
 
-    monkeypatch.setenv(OPT_OUT_ENV, "1")
-    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._lerobot_query_hf_dataset)
-    assert install() is False
-    assert DatasetReader._query_hf_dataset is DatasetReader._lerobot_query_hf_dataset
-    monkeypatch.delenv(OPT_OUT_ENV)
-    assert install() is True and DatasetReader._query_hf_dataset is column_query
+    probe = (
+        "from lerobot.utils.import_utils import register_third_party_plugins; register_third_party_plugins()\n"
+        "from lerobot.configs.policies import PreTrainedConfig; PreTrainedConfig.get_choice_class('rl2')\n"
+        "from lerobot.datasets.dataset_reader import DatasetReader\n"
+        "from lerobot.envs.configs import MetaworldEnv\n"
+        "print(DatasetReader._query_hf_dataset.__module__, getattr(MetaworldEnv.create_envs, '_rl2_compat', False))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "LEROBOT_RL2_PATCHES"}
+
+    def run(code: str = probe, **extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**env, **extra},
+                              cwd=tmp_path, timeout=300)  # fmt: skip
+
+    plain = run()
+    assert plain.returncode == 0, plain.stderr[-2000:]
+    assert plain.stdout.split() == ["lerobot.datasets.dataset_reader", "False"]
+    asked = run(LEROBOT_RL2_PATCHES="dataset_query,metaworld")
+    assert asked.returncode == 0 and asked.stdout.split() == ["lerobot_rl2.dataset_query", "True"], asked.stderr
+    bad = run("import lerobot_rl2", LEROBOT_RL2_PATCHES="dataset_query,fast_everything")
+    assert bad.returncode != 0 and "names ['fast_everything']; give a comma-separated subset of" in bad.stderr

@@ -15,7 +15,10 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from lerobot_rl2.pipeline import SUITES, PipelineConfig  # imports the plugin, as lerobot-eval does
+from lerobot_rl2.patches import install
+from lerobot_rl2.pipeline import SUITES, PipelineConfig
+
+install("metaworld")  # what the rl2-* commands do, and LEROBOT_RL2_PATCHES=metaworld asks of lerobot-eval
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
