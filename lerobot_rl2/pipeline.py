@@ -71,6 +71,7 @@ DETECTOR_VARIANT_TASKS = {
     "rephrased": "detector_rephrased_tasks.yaml",
     "unseen_wordings": "detector_wording_tasks.yaml",
 }
+DETECTOR_REPHRASES = "detector_rephrases.yaml"  # rephrase mode: rephrases of the reworded instructions
 DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on tasks never trained nor evaluated on
 DETECTOR_WEIGHTS = ("detector.", "detector_bands")  # the rl2 state dict's detector entries
 STAGES = ("demos", "base", "latents", "steering", "verifier", "detector", "alpha", "eval", "report")
@@ -78,7 +79,8 @@ STAGES = ("demos", "base", "latents", "steering", "verifier", "detector", "alpha
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
                  "detector": ["rollouts", *(f"rollouts_{name}" for name in DETECTOR_VARIANT_TASKS),
-                              *DETECTOR_VARIANT_TASKS.values(), DETECTOR_OTHER_TASKS, "detector"],
+                              *DETECTOR_VARIANT_TASKS.values(), DETECTOR_REPHRASES, DETECTOR_OTHER_TASKS,
+                              "detector"],
                  "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],
                  "report": ["episodes.jsonl", "stages.json", "results.md", "results.json",
                             "results.png"]}  # fmt: skip
@@ -636,6 +638,10 @@ class Pipeline:
         if s.detector_wording_episodes and self.cfg.detector_wordings_path:
             wordings = self.unseen_wordings(self.cfg.detector_wordings_path, tasks, task_file)
             variants.append((wordings, "unseen_wordings", "wording", s.detector_wording_episodes, 2))
+        # in rephrase mode every reworded instruction needs rephrases of its own: the other wordings of its row
+        reph = None if self.cfg.adaptive_fallback == "vanilla" else self.wording_rephrases(
+            [self.cfg.rephrases_path, *([self.cfg.detector_wordings_path] if self.cfg.detector_wordings_path else [])],
+            self.out / DETECTOR_REPHRASES)  # fmt: skip
         for table, name, suffix, episodes, seed in variants:
             path, seeds = self.out / DETECTOR_VARIANT_TASKS[name], [max(s.rollout_seeds) + seed]
             if self.cfg.suite_spec.env_type == "piperx":
@@ -644,7 +650,7 @@ class Pipeline:
                 specs = rephrased_tasks(tasks, table, task_file, suffix=suffix)
                 roots.append(self.out / f"rollouts_{name}")
                 collect.append(self._rollouts_argv(list(specs), str(save_task_file(specs, path)), episodes, seeds,
-                                                   roots[-1]))  # fmt: skip
+                                                   roots[-1], rephrases=reph))  # fmt: skip
             else:
                 from .rephrases import reworded
                 from .rollouts import save_reworded_tasks
@@ -654,7 +660,8 @@ class Pipeline:
                 for task in tasks:  # one collection per env task (a failed Meta-World episode costs a minute)
                     roots.append(self.out / f"rollouts_{name}" / task)
                     names = [n for n, (t, _) in told.items() if t == task]
-                    collect.append(self._rollouts_argv(names, task_file, episodes, seeds, roots[-1], path, task))
+                    collect.append(self._rollouts_argv(names, task_file, episodes, seeds, roots[-1], path, task,
+                                                       rephrases=reph))  # fmt: skip
         if s.detector_other_episodes:
             for task in self.detector_other_tasks():  # one collection per env task, as above
                 roots.append(self.out / DETECTOR_OTHER_TASKS / task)
@@ -735,15 +742,17 @@ class Pipeline:
         return known
 
     def _rollouts_argv(self, tasks: list[str], task_file: str | None, episodes: int, seeds: list[int],
-                       root: Path, reworded: Path | None = None, env_task: str | None = None) -> list[str]:  # fmt: skip
+                       root: Path, reworded: Path | None = None, env_task: str | None = None,
+                       rephrases: Path | None = None) -> list[str]:  # fmt: skip
         """The command collecting the rollouts the detector learns from on ``tasks``, with latents: the policy in the
         mode ``compose_adaptive`` runs unflagged (``--adaptive_fallback``: the base alone, or ``rephrase``)
         (``reworded``: an ``rl2-collect-rollouts --reworded_tasks`` file naming ``tasks``, all of them the env task
-        ``env_task``)."""
+        ``env_task``; ``rephrases``: another ``--policy.rephrases_path``)."""
         env = self.env_args(env_task or tasks[0], rollouts=True, task_file=task_file)
         return ["rl2-collect-rollouts", *([f"--reworded_tasks={reworded}"] if reworded else []),
                 f"--policy.path={self.verified_ckpt}", f"--policy.mode={self.cfg.adaptive_fallback}",
-                *self._sampling_args(), *env, f"--tasks=[{','.join(tasks)}]", f"--episodes_per_seed={episodes}",
+                *self._sampling_args(rephrases), *env, f"--tasks=[{','.join(tasks)}]",
+                f"--episodes_per_seed={episodes}",
                 f"--seeds=[{','.join(map(str, seeds))}]", f"--batch_size={self.s.env_batch}", f"--root={root}",
                 f"--device={self.cfg.device}"]  # fmt: skip
 
@@ -852,18 +861,19 @@ class Pipeline:
             runs += [("unseen_wording", t, str(path), s.alpha_sweep_wording_episodes) for t in variants]
         return runs
 
-    def _alpha_sweep_rephrases(self) -> Path:
-        """The deployment's rephrases table plus, for each of the alpha stage's unseen wordings, the other ones of its
-        instruction as its rephrases (what an LLM would give for a prompt the table does not know)."""
+    def wording_rephrases(self, tables: list[str], path: Path) -> Path:
+        """The deployment's rephrases table plus, for each wording in ``tables`` (rows: an instruction, then other
+        wordings of it), the row's other wordings as its rephrases (what an LLM would give for a prompt the table
+        does not know), written to ``path``: for runs under reworded instructions in a mode that samples prompts."""
         import yaml
 
         from .rephrases import load_rephrases
 
         table = {ps[0]: ps[1:] for ps in load_rephrases(self.cfg.rephrases_path).values()}
-        if self.cfg.alpha_wordings_path:
-            for ps in load_rephrases(self.cfg.alpha_wordings_path).values():
-                table.update({w: [o for o in ps[1:] if o != w] for w in ps[1:]})
-        path = self.out / "alpha" / "rephrases.yaml"
+        for t in tables:
+            for ps in load_rephrases(t).values():
+                for w in ps[1:]:
+                    table.setdefault(w, [o for o in ps[1:] if o != w])
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump(table, sort_keys=False, allow_unicode=True))
         return path
@@ -931,7 +941,8 @@ class Pipeline:
         import numpy as np
 
         fingerprint, start = self.ckpt_fingerprint(src), self.blocks.validation_start()
-        rephrases = self._alpha_sweep_rephrases()
+        tables = [self.cfg.alpha_wordings_path] if self.cfg.alpha_wordings_path else []
+        rephrases = self.wording_rephrases(tables, self.out / "alpha" / "rephrases.yaml")
         # (label, mode, extra --policy args, task, task file, episodes); a label's runs live in alpha/<label>/<task>
         sweep = []
         for _, task, task_file, episodes in runs:

@@ -389,3 +389,25 @@ def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_dete
         fingerprints(**{"steering.w": torch.zeros(1, 3)}),
     ):
         assert all(other[m] != a[m] for m in a)
+
+
+def test_rephrase_fallback_collects_the_detectors_rollouts_in_rephrase_mode_with_rephrases_for_every_wording(tmp_path):
+    """--adaptive_fallback=rephrase: every collection runs the policy in rephrase mode, and those under reworded
+    instructions get a rephrases table in which each of their instructions has enough rephrases of its own."""
+    import shlex
+
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+    from lerobot_rl2.rephrases import load_rephrases, prompts_for
+    from lerobot_rl2.sim.tasks import load_task_file
+
+    p = Pipeline(PipelineConfig(scale="smoke", adaptive_fallback="rephrase", output_dir=str(tmp_path)))
+    collect, _ = p.detector_collections()
+    assert all("--policy.mode=rephrase" in argv for argv in collect) and len(collect) == 3
+    for argv in collect:  # the instructions, their rephrases, unseen wordings: each has rephrases of its own
+        opts = dict(a.split("=", 1) for a in argv[1:] if "=" in a)
+        table = load_rephrases(opts["--policy.rephrases_path"])
+        for spec in load_task_file(opts["--env.task_file"]).values():
+            assert len(prompts_for(table, spec.instruction, spec.instruction, p.s.num_prompts)) == p.s.num_prompts
+    assert f"--policy.rephrases_path={p.cfg.rephrases_path} " in shlex.join(collect[0])  # the deployment's table
+    vanilla = Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path / "v"))).detector_collections()[0]
+    assert all("--policy.mode=vanilla" in argv for argv in vanilla)
