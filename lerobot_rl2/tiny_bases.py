@@ -18,8 +18,8 @@ Every base is saved with ``save_pretrained`` plus its pre/post-processor pipelin
 of a checkpoint on the Hub. Example::
 
     from lerobot_rl2.tiny_bases import make_tiny_base
-    path = make_tiny_base("pi0", "/tmp/tiny_pi0")   # saved, random weights (seeded)
-    # --policy.base_policy_path=/tmp/tiny_pi0
+    path = make_tiny_base("pi0", "outputs/tiny_pi0")   # saved, random weights (seeded)
+    # --policy.base_policy_path=outputs/tiny_pi0
 """
 
 from __future__ import annotations

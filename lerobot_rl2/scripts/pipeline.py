@@ -3,7 +3,7 @@
 ::
 
     rl2-pipeline                                  # --scale=small: 2 CPU cores
-    rl2-pipeline --scale=smoke --output_dir=/tmp/rl2_smoke
+    rl2-pipeline --scale=smoke --output_dir=outputs/rl2_smoke
     rl2-pipeline --stages='[eval,report]'         # run some stages alone (earlier ones must be done)
 
 Re-running resumes: finished stages are skipped, and inside a stage finished work is (demos, rollouts, eval runs,
