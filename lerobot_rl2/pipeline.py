@@ -19,14 +19,14 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    (``--adaptive_fallback``: ``vanilla``, the base alone, or ``rephrase``, Algorithm 1's else-branch with the
    verifier; ``rl2-collect-rollouts``): the detector predicts the failures of what would run unflagged, and its
    band is calibrated on its successes, under the in-domain instructions, their test-time rephrases and unseen
-   wordings of them (``configs/detector_wordings_piperx.yaml``: failures the wording predicts from step 0;
-   Meta-World: ``configs/detector_wordings_metaworld.yaml``, told to LeRobot's env by ``rl2-collect-rollouts
+   wordings of them (``rl2:detector_wordings_piperx.yaml``: failures the wording predicts from step 0;
+   Meta-World: ``rl2:detector_wordings_metaworld.yaml``, told to LeRobot's env by ``rl2-collect-rollouts
    --reworded_tasks``), and, where OOD means held-out tasks (Meta-World), on other tasks of the suite that are never
    trained nor evaluated on (failures the scene predicts: :attr:`Scale.detector_other_tasks`); then the SAFE
    detector and its conformal bands (``rl2-train-detector``), giving the rl2 checkpoint with every head;
 7. ``alpha``    — the paper's α heuristic, second half (:meth:`Pipeline.alpha_groups`): per in-domain task, its own
    band's top-3 α by balanced accuracy each run ``compose_adaptive`` on that task; the combined band's on unseen
-   wordings held out from the detector too (``configs/alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD
+   wordings held out from the detector too (``rl2:alpha_sweep_wordings_piperx.yaml``; never the evaluated OOD
    prompts); from the validation seed block; the best ones are written into the final checkpoint
    (``alpha/pretrained_model``);
 8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (``--jobs`` at a time, in worker processes that
@@ -59,6 +59,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from .configs import bundled
 from .configuration_rl2 import ADAPTIVE_FALLBACKS
 from .eval_jobs import RUN_THREADS, default_jobs, run_lerobot_evals
 from .evidence.seeds import SeedBlocks, seed_blocks
@@ -85,12 +86,11 @@ STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": [
                  "report": ["episodes.jsonl", "stages.json", "results.md", "results.json",
                             "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
-REPO_ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = REPO_ROOT / "configs"
-DEFAULT_REPHRASES = CONFIGS / "rephrases_piperx.yaml"
-DEFAULT_INSTRUCTIONS = CONFIGS / "instructions_piperx_train.yaml"  # the demos' language augmentation
-DEFAULT_DETECTOR_WORDINGS = CONFIGS / "detector_wordings_piperx.yaml"  # unseen wordings, detector rollouts only
-DEFAULT_ALPHA_WORDINGS = CONFIGS / "alpha_sweep_wordings_piperx.yaml"  # unseen by the detector too: the alpha stage
+REPO_ROOT = Path(__file__).resolve().parents[1]  # a clone's root (its git commit is recorded in run.json)
+DEFAULT_REPHRASES = bundled("rephrases_piperx.yaml")
+DEFAULT_INSTRUCTIONS = bundled("instructions_piperx_train.yaml")  # the demos' language augmentation
+DEFAULT_DETECTOR_WORDINGS = bundled("detector_wordings_piperx.yaml")  # unseen wordings, detector rollouts only
+DEFAULT_ALPHA_WORDINGS = bundled("alpha_sweep_wordings_piperx.yaml")  # unseen by the detector too: the alpha stage
 DEMOS_REPO = "local/rl2_pipeline_demos"
 ALPHA_SWEEP_REFERENCE_MODES = ("vanilla", "compose_always")  # the base alone, the steering alone: the tie-break
 ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
@@ -171,7 +171,7 @@ SCALES = {
                    detector_lambda_regs=[1e-3, 1e-2],
                    eval_episodes=1, eval_seeds=[0], episode_length=20, num_prompts=2, samples_per_prompt=2,
                    in_domain=["cube_in_toolbox", "carrot_on_plate"], ood=["cube_in_toolbox_ood_prompt"],
-                   detector_task_file=str(REPO_ROOT / "configs" / "piperx_detector_smoke_tasks.yaml"),
+                   detector_task_file=str(bundled("piperx_detector_smoke_tasks.yaml")),
                    detector_rephrase_episodes=1, detector_wording_episodes=1, alpha_sweep_episodes=1,
                    alpha_sweep_wording_episodes=1),
     # small: sized for 2 CPU cores from measured costs — base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
@@ -235,9 +235,9 @@ _MW = {"episode_length": 500, "detector_task_file": None, "detector_rephrase_epi
 SUITES = {
     "piperx": Suite("piperx", "the PiperX sim", DEFAULT_REPHRASES, DEFAULT_INSTRUCTIONS,
                     detector_wordings=DEFAULT_DETECTOR_WORDINGS, alpha_wordings=DEFAULT_ALPHA_WORDINGS),
-    "metaworld": Suite("metaworld", "Meta-World (button-press family)", CONFIGS / "rephrases_metaworld.yaml",
-                       CONFIGS / "instructions_metaworld_train.yaml",
-                       detector_wordings=CONFIGS / "detector_wordings_metaworld.yaml", overrides={
+    "metaworld": Suite("metaworld", "Meta-World (button-press family)", bundled("rephrases_metaworld.yaml"),
+                       bundled("instructions_metaworld_train.yaml"),
+                       detector_wordings=bundled("detector_wordings_metaworld.yaml"), overrides={
                            "smoke": {**_MW, "in_domain": _BUTTONS[0], "ood": _BUTTONS[1][:1], "rollout_episodes": 1,
                                      "detector_rephrase_episodes": 0, "detector_wording_episodes": 0,
                                      "detector_other_episodes": 0},

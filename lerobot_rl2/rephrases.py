@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from lerobot_rl2.configs import TableNotFoundError, resolve_table
+
 
 class RephraseError(ValueError):
     """A missing or malformed rephrases file, or a task it does not cover."""
@@ -14,9 +16,10 @@ class RephraseError(ValueError):
 
 def load_rephrases(path: str | Path) -> dict[str, list[str]]:
     """Read and validate ``{instruction: [rephrase, ...]}`` (keys matched case- and space-insensitively)."""
-    p = Path(path)
-    if not p.is_file():
-        raise RephraseError(f"--policy.rephrases_path={str(p)!r} does not exist")
+    try:
+        p = resolve_table(path, "--policy.rephrases_path")
+    except TableNotFoundError as e:
+        raise RephraseError(str(e)) from None
     text = p.read_text()
     try:
         if p.suffix.lower() in (".yaml", ".yml"):

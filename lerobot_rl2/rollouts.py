@@ -196,7 +196,9 @@ def load_reworded_tasks(path: str | Path) -> dict[str, tuple[str, str]]:
     as ``{name: (env task, instruction)}``."""
     import yaml
 
-    data = yaml.safe_load(Path(path).read_text()) or {}
+    from lerobot_rl2.configs import resolve_table
+
+    data = yaml.safe_load(resolve_table(path, "--reworded_tasks").read_text()) or {}
     bad = [k for k, v in data.items() if not (isinstance(v, dict) and {"task", "instruction"} <= set(v))]
     if bad:
         raise RolloutError(f"{path}: entries {bad} need a `task` (the env task) and an `instruction`")

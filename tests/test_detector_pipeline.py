@@ -11,11 +11,12 @@ import pytest
 import torch
 from eval_helpers import run_script
 
+from lerobot_rl2.configs import bundled
 from lerobot_rl2.conformal import COMBINED_BAND
 from lerobot_rl2.detector_training import DetectorGrid, check_labels, train_and_calibrate
 from lerobot_rl2.rollouts import Rollout, RolloutError, load_rollouts
 
-TASK_FILE = str(Path(__file__).resolve().parents[1] / "configs" / "piperx_detector_smoke_tasks.yaml")
+TASK_FILE = str(bundled("piperx_detector_smoke_tasks.yaml"))
 TASKS = ["cube_on_towel_or_not", "carrot_on_plate_or_not"]
 
 

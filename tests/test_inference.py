@@ -11,6 +11,7 @@ import torch
 from conftest import make_batch
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
+from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.inference import composed_velocity, gripper_vote, select
 from lerobot_rl2.latents import aggregate_latents
@@ -248,7 +249,7 @@ def test_lerobot_eval_runs_every_mode_and_writes_telemetry(mode, rl2_checkpoint,
     from eval_helpers import lerobot_eval
 
     tel = tmp_path / "telemetry"
-    reph = REPO / "configs" / "rephrases_piperx.yaml"
+    reph = bundled("rephrases_piperx.yaml")
     info = lerobot_eval(rl2_checkpoint, tmp_path / "eval", f"--policy.mode={mode}", f"--policy.rephrases_path={reph}",
                         "--policy.sampling.num_prompts=3", "--policy.sampling.samples_per_prompt=2",
                         f"--policy.telemetry_dir={tel}", task="cube_in_toolbox", episode_length=12)  # fmt: skip
@@ -262,7 +263,7 @@ def test_lerobot_eval_runs_every_mode_and_writes_telemetry(mode, rl2_checkpoint,
     assert {x["env"] for x in lines} == {0, 1} and (tel / "episode_batch_0.png").is_file()
     if mode in ("rephrase", "rbf", "compose_always", "compose_adaptive"):
         instruction = "put the red cube in the toolbox"
-        rephrases = set(load_rephrases(REPO / "configs" / "rephrases_piperx.yaml")[instruction]) | {instruction}
+        rephrases = set(load_rephrases(bundled("rephrases_piperx.yaml"))[instruction]) | {instruction}
         assert {x["prompt"] for x in lines} <= rephrases
     if mode == "compose_adaptive":
         assert all(x["band"] == 0.5 and x["detector_score"] is not None for x in lines)
@@ -276,6 +277,6 @@ def test_shipped_rephrases_cover_every_bundled_task():
     from lerobot_rl2.rephrases import prompts_for
     from lerobot_rl2.sim.tasks import TASKS
 
-    reph = load_rephrases(REPO / "configs" / "rephrases_piperx.yaml")
+    reph = load_rephrases(bundled("rephrases_piperx.yaml"))
     for t in TASKS.values():
         assert len(set(prompts_for(reph, t.instruction, t.instruction, 8))) == 8

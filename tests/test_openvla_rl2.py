@@ -12,6 +12,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.base_loading import BaseCheckpointError
+from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.gaussian_steering import gaussian_perturbation
 from lerobot_rl2.tiny_bases import make_tiny_openvla, piperx_action_stats
@@ -155,9 +156,8 @@ def test_lerobot_eval_runs_every_mode_on_the_openvla_base(mode, openvla_dir, tmp
     policy = RL2Policy(cfg)
     policy.set_detector_band(np.full(4, 0.5))
     ckpt = save_rl2(policy, tmp_path / "ckpt")
-    from test_inference import REPO
 
-    reph = REPO / "configs" / "rephrases_piperx.yaml"
+    reph = bundled("rephrases_piperx.yaml")
     info = lerobot_eval(ckpt, tmp_path / "eval", f"--policy.mode={mode}", f"--policy.rephrases_path={reph}",
                         "--policy.sampling.num_prompts=2", "--policy.sampling.samples_per_prompt=2",
                         "--policy.sampling.gaussian_samples=8", task="cube_in_toolbox", episode_length=4)  # fmt: skip

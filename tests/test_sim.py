@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from lerobot_rl2.configs import bundled
 from lerobot_rl2.sim.env import PiperXEnv
 from lerobot_rl2.sim.scene import JOINT_LIMITS
 from lerobot_rl2.sim.tasks import TASKS, load_task_file, rephrased_tasks, save_task_file
@@ -121,7 +122,7 @@ def test_tasks_as_data_from_a_file(tmp_path):
 def test_rephrased_tasks_round_trip_through_a_task_file(tmp_path):
     from lerobot_rl2.rephrases import RephraseError, load_rephrases
 
-    table = load_rephrases(Path(__file__).parents[1] / "configs" / "rephrases_piperx.yaml")
+    table = load_rephrases(bundled("rephrases_piperx.yaml"))
     variants = rephrased_tasks(["cube_in_toolbox", "carrot_on_plate"], table)
     cube = [v for k, v in variants.items() if k.startswith("cube_in_toolbox_rephrase")]
     assert [v.instruction for v in cube] == table["put the red cube in the toolbox"][1:]  # every rephrase, not itself

@@ -6,12 +6,12 @@ from __future__ import annotations
 import json
 import threading
 from http.server import ThreadingHTTPServer
-from pathlib import Path
 
 import pytest
 import torch
 from eval_helpers import run_script
 
+from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import SteeringConfig
 from lerobot_rl2.steering import SteeringBatch, SteeringHead
 from lerobot_rl2.verifiers import CriticVerifier, VerifierInput
@@ -100,7 +100,7 @@ def trained_contrastive(tiny_base_dirs, tmp_path_factory):
     work = tmp_path_factory.mktemp("verifier")
     run_script("make_demos", f"--root={work / 'demos'}", "--tasks=[cube_in_toolbox,carrot_on_plate,cube_on_towel]",
                "--episodes_per_task=6", "--image_size=32", "--use_videos=false")  # fmt: skip
-    reph = Path(__file__).resolve().parents[1] / "configs" / "rephrases_piperx.yaml"
+    reph = bundled("rephrases_piperx.yaml")
     run_script("train_verifier", f"--dataset_root={work / 'demos'}", f"--policy.path={tiny_base_dirs['pi0']}",
                "--policy.steering.hidden_dim=16", "--policy.steering.num_critics=2", f"--rephrases_path={reph}",
                f"--policy.rephrases_path={reph}", *CANDIDATES, "--steps=300", "--verifier.contrastive_image_size=32",
@@ -129,7 +129,7 @@ def test_contrastive_verifier_ranks_the_true_chunk_on_held_out_demos(trained_con
 def test_retraining_the_contrastive_verifier_gives_the_same_weights(trained_contrastive, tiny_base_dirs, tmp_path):
     from safetensors.torch import load_file
 
-    reph = Path(__file__).resolve().parents[1] / "configs" / "rephrases_piperx.yaml"
+    reph = bundled("rephrases_piperx.yaml")
     for d in ("again", "twice"):
         run_script("train_verifier", f"--dataset_root={trained_contrastive.parent / 'demos'}",
                    f"--policy.path={tiny_base_dirs['pi0']}", "--policy.steering.hidden_dim=16",

@@ -1,6 +1,6 @@
 """The three seed blocks of a suite: training / rollouts, validation (every choice), test (the final eval only).
 
-The blocks are defined once, in the suite's package-data table (``lerobot_rl2/suites/<suite>.yaml``). A run that
+The blocks are defined once, in the suite's package-data table (``lerobot_rl2/configs/suite_<suite>.yaml``). A run that
 resets its episodes ``i = 0 .. n-1`` with env seed ``start + i`` lies in a block when all of them do; the pipeline
 calls :meth:`SeedBlocks.require` before every run of a selection stage (validation) and of the eval stage (test).
 """
@@ -71,8 +71,8 @@ def seed_blocks(suite: str) -> SeedBlocks:
     """The seed blocks of ``suite`` from its package-data table."""
     import yaml
 
-    table = resources.files("lerobot_rl2.suites").joinpath(f"{suite}.yaml")
+    table = resources.files("lerobot_rl2.configs").joinpath(f"suite_{suite}.yaml")
     if not table.is_file():
-        raise ValueError(f"no seed blocks for suite {suite!r}: lerobot_rl2/suites/{suite}.yaml is missing")
+        raise ValueError(f"no seed blocks for suite {suite!r}: lerobot_rl2/configs/suite_{suite}.yaml is missing")
     raw = yaml.safe_load(table.read_text())["seed_blocks"]
     return SeedBlocks(**{name: tuple(raw[name]) for name in BLOCKS}, test_stride=raw["test_stride"])

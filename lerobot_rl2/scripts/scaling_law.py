@@ -2,7 +2,7 @@
 success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section IV; :mod:`lerobot_rl2.scaling_law`)::
 
     rl2-scaling-law --policy_path=<rl2 checkpoint> --repo_id=<id> --root=<dataset dir> \\
-        --rephrases_path=configs/rephrases_piperx.yaml --tuples=256 --k=64 --output_dir=outputs/scaling_law
+        --rephrases_path=rl2:rephrases_piperx.yaml --tuples=256 --k=64 --output_dir=outputs/scaling_law
 
 Writes ``scaling_law.md`` (table + fits), ``scaling_law.json`` and ``scaling_law.png`` (one panel per tuple set).
 """

@@ -2,8 +2,8 @@
 ``rl2-make-demos``), report its held-out top-1 accuracy, and install it in an rl2 checkpoint.
 
     rl2-train-verifier --dataset_root=data/piperx_demos --policy.path=<rl2 checkpoint or base VLA> \\
-        --rephrases_path=configs/rephrases_piperx.yaml --steps=2000 --output_dir=outputs/rl2_verifier \\
-        --candidate_frames=4000 --policy.rephrases_path=configs/rephrases_piperx.yaml \\
+        --rephrases_path=rl2:rephrases_piperx.yaml --steps=2000 --output_dir=outputs/rl2_verifier \\
+        --candidate_frames=4000 --policy.rephrases_path=rl2:rephrases_piperx.yaml \\
         --policy.sampling.num_prompts=4 --policy.sampling.samples_per_prompt=3 --verifier.chunk=10
 
 This is not a ``lerobot-train`` target: the verifier learns from images, instructions and action sequences (the

@@ -105,7 +105,9 @@ def load_task_file(path: str | Path) -> dict[str, TaskSpec]:
 
     import yaml
 
-    p = Path(path)
+    from lerobot_rl2.configs import resolve_table
+
+    p = resolve_table(path, "--env.task_file")
     data = yaml.safe_load(p.read_text()) if p.suffix in (".yaml", ".yml") else json.loads(p.read_text())
     return {name: task_from_dict({"name": name, **spec}) for name, spec in data.items()}
 
