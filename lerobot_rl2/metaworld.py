@@ -152,7 +152,7 @@ def record_demos(root: Path, repo_id: str, tasks: list[str], episodes_per_task: 
     if unknown:
         raise ValueError(f"unknown Meta-World tasks {unknown}; LeRobot's are {sorted(TASK_DESCRIPTIONS)}")
     alternatives = load_rephrases(instructions_path) if instructions_path else {}
-    ds, done = open_demo_dataset(root, repo_id, fps=FPS, robot_type="sawyer", features=demo_features(image_size),
+    rec, done = open_demo_dataset(root, repo_id, fps=FPS, robot_type="sawyer", features=demo_features(image_size),
                                  use_videos=False)  # fmt: skip
     for ti, task in enumerate(tasks):
         env = MetaworldEnv(task=task, obs_type="pixels_agent_pos")
@@ -171,7 +171,6 @@ def record_demos(root: Path, repo_id: str, tasks: list[str], episodes_per_task: 
 
         options = phrasings(alternatives, env.task_description)
         give_up = "Meta-World's expert keeps failing: lower --action_noise"
-        record_task(ds, done, task, options, episodes_per_task, attempt, give_up, max_attempts_factor)
+        record_task(rec, done, task, options, episodes_per_task, attempt, give_up, max_attempts_factor)
         env.close()
-    ds.finalize()
-    return ds
+    return rec.read()

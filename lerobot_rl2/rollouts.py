@@ -18,9 +18,10 @@ column                             content
 ``rl2.env_task_index``             index into ``env_tasks`` of ``meta/rl2_rollouts.json``
 =================================  ======================================================================
 
-Episodes are written one by one; re-running with the same arguments resumes after the last complete
-episode (the episode list is read back from the data, so the record cannot drift from it). An interrupt or
-an exception closes the dataset cleanly; a SIGKILL can lose the episode file being written.
+Each group of ``batch_size`` episodes (one vectorised env) is one unit of
+:class:`~lerobot_rl2.recording.CrashSafeRecorder`: after any interruption (Ctrl-C, SIGTERM, SIGKILL) re-running
+with the same arguments rolls back the unfinished group and resumes after the last complete one (the episode list
+is read back from the data, so the record cannot drift from it), ending with the episodes of an uninterrupted run.
 :func:`load_rollouts` reads the inference-step sequences back for :mod:`lerobot_rl2.detector_training`.
 """
 
@@ -38,6 +39,7 @@ import torch
 from tqdm import tqdm
 
 from .latent_extraction import LATENT, RL2_PREFIX
+from .recording import CrashSafeRecorder, fault_point
 
 META = "rl2_rollouts.json"
 PER_STEP = f"{RL2_PREFIX}per_step"
@@ -121,7 +123,6 @@ def collect_rollouts(
     ``reworded``: ``{name: (env task, instruction)}``: an ``env_tasks`` entry named there runs that env task with
     that instruction in place of the env's own (for envs, like LeRobot's Meta-World, that fix their instruction)."""
     reworded = reworded or {}
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
 
     from .processor_rl2 import make_rl2_pre_post_processors
@@ -137,7 +138,7 @@ def collect_rollouts(
         "n_action_steps": policy.config.n_action_steps, "per_step_shape": None,
         **({"reworded": {k: list(v) for k, v in reworded.items() if k in env_tasks}} if reworded else {}),
     }  # fmt: skip
-    ds = None
+    rec = CrashSafeRecorder(root, repo_id, fps=getattr(env_cfg, "fps", 10), use_videos=False)
     if meta_file.is_file():
         old = json.loads(meta_file.read_text())
         diff = {k: (old.get(k), v) for k, v in static.items() if k != "per_step_shape" and old.get(k) != v}
@@ -147,12 +148,13 @@ def collect_rollouts(
                 "or the same policy, mode and tasks to resume."
             )
         static["per_step_shape"] = old["per_step_shape"]
-        ds = LeRobotDataset.resume(repo_id, root=root)
-    elif (root / "meta" / "info.json").exists() or (root.exists() and any(root.iterdir())):
+    elif rec.exists or (root.exists() and any(root.iterdir())):
         raise RolloutError(f"{root} exists and is not an rl2 rollout dataset; choose an empty --root.")
-    done = episodes_done(root) if ds is not None else set()
+    done = episodes_done(root) if rec.exists else set()
     plan = [(ti, s, e) for ti in range(len(env_tasks)) for s in seeds for e in range(episodes_per_seed)]
     todo = [k for k in plan if k not in done]
+    if not todo:
+        raise RolloutError(f"nothing to collect: {root} already holds all {len(plan)} episodes")
     bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="rollouts", unit="ep")
     policy.record_latents = True
     try:
@@ -169,26 +171,23 @@ def collect_rollouts(
                 procs = (preprocessor, postprocessor, env_pre, env_post)
                 episodes = _run_group(policy, vec, [env_seed(s, e) for _, s, e in group], procs, cfg.type)
                 vec.close()
-                for (_, s, e), ep in zip(group, episodes, strict=True):
-                    if ds is None:
-                        static["per_step_shape"] = list(ep["per_step_shape"])
-                        feats = {k: len(ep["frames"][0][k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
-                        ds = LeRobotDataset.create(repo_id=repo_id, fps=getattr(env_cfg, "fps", 10), root=root,
-                                                   features=_features(*feats.values()), use_videos=False)  # fmt: skip
+                first = episodes[0]
+                feats = {k: len(first["frames"][0][k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
+                with rec.unit(features=_features(*feats.values())) as ds:  # one group: one unit of the recording
+                    if not meta_file.is_file():
+                        static["per_step_shape"] = list(first["per_step_shape"])
                         meta_file.write_text(json.dumps(static, indent=2))
-                    for fr in ep["frames"]:
-                        ds.add_frame({**fr, EPISODE_SUCCESS: np.array([ep["success"]]), SEED: np.array([s]),
-                                      EPISODE: np.array([e]), ENV_TASK: np.array([ti])})  # fmt: skip
-                    ds.save_episode()
-                    bar.update(1)
+                    for (_, s, e), ep in zip(group, episodes, strict=True):
+                        for fr in ep["frames"]:
+                            ds.add_frame({**fr, EPISODE_SUCCESS: np.array([ep["success"]]), SEED: np.array([s]),
+                                          EPISODE: np.array([e]), ENV_TASK: np.array([ti])})  # fmt: skip
+                            fault_point("frame")
+                        ds.save_episode()
+                bar.update(len(group))
     finally:
         policy.record_latents = False
         bar.close()
-        if ds is not None:
-            ds.finalize()
-    if ds is None:
-        raise RolloutError(f"nothing to collect: {root} already holds all {len(plan)} episodes")
-    return ds
+    return rec.read()
 
 
 def load_reworded_tasks(path: str | Path) -> dict[str, tuple[str, str]]:

@@ -72,7 +72,7 @@ def run(cfg: MakeDemosConfig):
 
     alternatives = load_rephrases(cfg.instructions_path) if cfg.instructions_path else {}
     feats = _features(cfg.image_size, cfg.use_videos)
-    ds, done = open_demo_dataset(Path(cfg.root), cfg.repo_id, fps=10, robot_type="piperx", features=feats,
+    rec, done = open_demo_dataset(Path(cfg.root), cfg.repo_id, fps=10, robot_type="piperx", features=feats,
                                  use_videos=cfg.use_videos)  # fmt: skip
     expert = ScriptedExpert(
         ExpertConfig(waypoint_noise=cfg.waypoint_noise, action_noise=cfg.action_noise), seed=cfg.seed
@@ -94,10 +94,9 @@ def run(cfg: MakeDemosConfig):
 
         options = phrasings(alternatives, env.task_description)
         give_up = "the expert keeps failing: check the task definition"
-        record_task(ds, done, task, options, cfg.episodes_per_task, attempt, give_up, cfg.max_attempts_factor)
+        record_task(rec, done, task, options, cfg.episodes_per_task, attempt, give_up, cfg.max_attempts_factor)
         env.close()
-    ds.finalize()
-    return ds
+    return rec.read()
 
 
 def main() -> None:

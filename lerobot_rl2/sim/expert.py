@@ -36,7 +36,12 @@ class ScriptedExpert:
 
     def __init__(self, cfg: ExpertConfig | None = None, seed: int = 0):
         self.cfg = cfg or ExpertConfig()
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+
+    def reseed(self, episode_seed: int) -> None:
+        """Draw the next episode's noise from ``(seed, episode_seed)`` alone, whatever ran before it."""
+        self.rng = np.random.default_rng((self.seed, episode_seed))
 
     def reset(self, env: PiperXEnv) -> None:
         self.env = env
@@ -138,9 +143,11 @@ class ScriptedExpert:
 
 
 def run_episode(env: PiperXEnv, expert: ScriptedExpert, seed: int, on_step=None) -> bool:
-    """Reset with ``seed``, let the expert act until success or the time limit; returns success.
+    """Reset with ``seed``, let the expert act until success or the time limit; returns success. The episode
+    depends on ``seed`` (and the expert's own) only, so a resumed recording repeats an uninterrupted one.
     ``on_step(obs, action, info)`` sees every step (for recording demos)."""
     obs, info = env.reset(seed=seed)
+    expert.reseed(seed)
     expert.reset(env)
     for _ in range(env.max_steps):
         action = expert.act(env)
