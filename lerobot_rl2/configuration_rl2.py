@@ -28,7 +28,7 @@ MODES = (
     "concat",  # half base, half steering-head samples
     "rbf",  # rephrase + repulsive diversity guidance in early flow steps
     "compose_always",  # composed VLA + steering velocities at every step
-    "compose_adaptive",  # the detector decides, per replanning step, between rephrase and compose
+    "compose_adaptive",  # the detector decides, per replanning step, between the fallback (vanilla) and compose
 )
 STEERING_ALGOS = ("qam", "bc", "cql")
 DETECTOR_TYPES = ("lstm", "mlp")

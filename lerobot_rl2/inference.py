@@ -13,9 +13,10 @@ One replanning step (:meth:`RL2Planner.plan`), for B observations:
    prompt 0;
 3. candidates: plain (``vanilla``, ``repeated``, ``rephrase``), repulsive (``rbf``), composed with w = 0
    (``rl``), half/half (``concat``), composed (``compose_always``), or — ``compose_adaptive`` — composed only
-   for the observations whose detector score reaches the conformal band at this step; the others get
-   ``rephrase``'s candidates, or with ``--policy.sampling.adaptive_fallback=vanilla`` the probe of the
-   current instruction itself (the base acting alone: no candidates, no verifier);
+   for the observations whose detector score reaches the conformal band at this step; the others get the
+   probe of the current instruction itself (the default ``--policy.sampling.adaptive_fallback=vanilla``: the
+   base acting alone, no candidates, no verifier) or, with ``adaptive_fallback=rephrase``, ``rephrase``'s
+   candidates;
 4. the verifier scores all candidates; selection picks the best prompt by mean score then its best sample
    (``hierarchical``, CoVer-style) or the flat argmax; the gripper is set by majority vote inside the chosen
    prompt group; the winning prompt becomes the instruction of the next step.

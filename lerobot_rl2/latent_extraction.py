@@ -88,46 +88,68 @@ class RewardConvention:
     terminal_steps: int = 3
 
 
+def _episode_runs(episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) frame of each episode's run of frames; an episode split over two runs is an error."""
+    episode_index = np.asarray(episode_index)
+    if len(episode_index) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    starts = np.r_[0, np.flatnonzero(np.diff(episode_index) != 0) + 1]
+    ids = episode_index[starts]
+    if len(np.unique(ids)) != len(ids):
+        ep = next(e for e in ids if np.count_nonzero(ids == e) > 1)
+        raise ValueError(f"episode {ep} is not contiguous in the dataset; cannot build chunked targets")
+    return starts, np.r_[starts[1:], len(episode_index)] - 1
+
+
 def convention_rewards(episode_index: np.ndarray, conv: RewardConvention) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame (reward, done) for frames in global order, from episode membership only."""
     n = len(episode_index)
     reward = np.full(n, conv.step_reward, dtype=np.float32)
     done = np.zeros(n, dtype=bool)
-    for ep in np.unique(episode_index):
-        idx = np.flatnonzero(episode_index == ep)
-        last = idx[-conv.terminal_steps :] if conv.terminal_steps > 0 else idx[:0]
-        reward[last] = conv.final_reward
-        done[last] = True
+    if conv.terminal_steps > 0:
+        for first, last in zip(*_episode_runs(episode_index), strict=True):
+            tail = slice(max(first, last + 1 - conv.terminal_steps), last + 1)
+            reward[tail], done[tail] = conv.final_reward, True
     return reward, done
+
+
+def episode_ends(episode_index: np.ndarray) -> np.ndarray:
+    """Per frame (global order, episodes contiguous), the index of its episode's last frame."""
+    ends = np.empty(len(episode_index), dtype=np.int64)
+    for first, last in zip(*_episode_runs(episode_index), strict=True):
+        ends[first : last + 1] = last
+    return ends
+
+
+def chunked_td(reward: np.ndarray, done: np.ndarray, ep_end: np.ndarray, index: np.ndarray, horizon: int,
+               discount: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The chunked-TD quantities of the frames ``index``, the one implementation (offline extraction and
+    ``--policy.latent_source=base`` both call it). ``reward`` / ``done``: per frame of the dataset (global order);
+    ``ep_end``: per frame, the index of its episode's last frame.
+
+    Returns ``Σ_{i<H} γ^i r_{t+i}`` up to and including the first terminal and never past the episode's end, the
+    bootstrap mask (0 once a terminal is reached inside the chunk) and the index of the frame H later, clamped to
+    the episode."""
+    index = np.asarray(index, dtype=np.int64)
+    end = np.asarray(ep_end, dtype=np.int64)[index]
+    total = np.zeros(len(index), dtype=np.float64)
+    mask = np.ones(len(index), dtype=np.float32)
+    running = np.ones(len(index), dtype=bool)
+    for i in range(horizon):
+        j = np.minimum(index + i, end)
+        inside = running & (index + i <= end)
+        total += np.where(inside, (discount**i) * np.asarray(reward, dtype=np.float64)[j], 0.0)
+        terminal = inside & np.asarray(done, dtype=bool)[j]
+        mask[terminal] = 0.0
+        running = inside & ~terminal
+    return total.astype(np.float32), mask, np.minimum(index + horizon, end)
 
 
 def offline_rl_targets(
     latents: np.ndarray, reward: np.ndarray, done: np.ndarray, episode_index: np.ndarray, horizon: int, discount: float
 ) -> dict[str, np.ndarray]:
-    """Chunked-TD quantities per frame t (global order; episodes contiguous):
-    next latent at t+H (clamped in-episode), Σ_{i<H} γ^i r_{t+i} up to and including the first terminal,
-    and the bootstrap mask (0 once a terminal is reached inside the chunk)."""
-    n = len(reward)
-    next_latent = np.empty_like(latents)
-    chunk_reward = np.zeros((n, 1), dtype=np.float32)
-    next_mask = np.ones((n, 1), dtype=np.float32)
-    for ep in np.unique(episode_index):
-        idx = np.flatnonzero(episode_index == ep)
-        if not np.all(np.diff(idx) == 1):
-            raise ValueError(f"episode {ep} is not contiguous in the dataset; cannot build chunked targets")
-        start, end = idx[0], idx[-1]
-        for t in idx:
-            total, alive = 0.0, True
-            for i in range(horizon):
-                j = t + i
-                if j > end:
-                    break
-                total += (discount**i) * float(reward[j])
-                if done[j]:
-                    alive = False
-                    break
-            chunk_reward[t, 0] = total
-            next_mask[t, 0] = 1.0 if alive else 0.0
-            next_latent[t] = latents[min(t + horizon, end)]
-        del start
-    return {NEXT_LATENT: next_latent, CHUNK_REWARD: chunk_reward, NEXT_MASK: next_mask}
+    """Chunked-TD columns for every frame (global order; episodes contiguous), by :func:`chunked_td`:
+    the latent at t+H (clamped in-episode), the chunk's discounted reward and the bootstrap mask."""
+    ends = episode_ends(episode_index)
+    chunk_reward, next_mask, next_index = chunked_td(reward, done, ends, np.arange(len(reward)), horizon, discount)
+    return {NEXT_LATENT: latents[next_index], CHUNK_REWARD: chunk_reward[:, None], NEXT_MASK: next_mask[:, None]}

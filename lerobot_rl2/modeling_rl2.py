@@ -38,6 +38,9 @@ from .latent_extraction import (
     RL2_PREFIX,
     LatentExtractor,
     RewardConvention,
+    chunked_td,
+    convention_rewards,
+    episode_ends,
 )
 from .openvla import OpenVLABase, OpenVLAExtractor
 from .rephrases import load_rephrases, prompts_for
@@ -452,6 +455,21 @@ class RL2Policy(PreTrainedPolicy):
         return (~pad[:, self.config.steering.horizon - 1].bool()).float().to(self.steering.critic.out.weight.device)
 
     @torch.no_grad()
+    def _td_table(self, meta: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per frame of the training dataset: reward and done by the V-GPS/RL² convention, and its episode's last
+        frame (from the dataset's episode index; built once)."""
+        if getattr(self, "_td_cache", None) is None:
+            if "next.reward" in meta.features:
+                raise ValueError("--policy.latent_source=base computes rewards by the RL² convention, and this dataset "
+                                 "has its own next.reward: extract its latents with rl2-extract-latents (which uses "
+                                 "them) and train on that dataset")  # fmt: skip
+            episode_index = np.empty(int(max(meta.episodes["dataset_to_index"])), dtype=np.int64)
+            for e, (a, b) in enumerate(zip(meta.episodes["dataset_from_index"], meta.episodes["dataset_to_index"],
+                                           strict=True)):  # fmt: skip
+                episode_index[int(a) : int(b)] = e
+            self._td_cache = (*convention_rewards(episode_index, RewardConvention()), episode_ends(episode_index))
+        return self._td_cache
+
     def _steering_batch_on_the_fly(self, batch: dict[str, Any]) -> SteeringBatch:
         """Same quantities as rl2-extract-latents writes, from frames t and t+H (observation delta indices)."""
         sc = self.config.steering
@@ -467,23 +485,11 @@ class RL2Policy(PreTrainedPolicy):
         nxt = {k: batch[k][:, 1] for k in obs_keys}
         nxt["task"] = batch["task"]
         index = batch["index"].long().reshape(-1)
-        ep = batch["episode_index"].long().reshape(-1)
-        ep_end = torch.as_tensor([int(meta.episodes["dataset_to_index"][int(e)]) - 1 for e in ep])
-        next_index = torch.minimum(index + sc.horizon, ep_end)
+        reward, done, ends = self._td_table(meta)
+        chunk_reward, next_mask, next_index = chunked_td(reward, done, ends, index.numpy(), sc.horizon, sc.discount)
         obs, _ = self._extractor({k: v for k, v in now.items() if k in obs_keys or k == "task"}, index.tolist())
         next_obs, _ = self._extractor(nxt, next_index.tolist())
-        conv = RewardConvention()
-        reward = torch.zeros_like(index, dtype=torch.float32)
-        mask = torch.ones_like(reward)
-        alive = torch.ones_like(reward, dtype=torch.bool)
-        for i in range(sc.horizon):
-            t = index + i
-            valid = alive & (t <= ep_end)
-            terminal = t > ep_end - conv.terminal_steps
-            r = torch.where(terminal, torch.tensor(conv.final_reward), torch.tensor(conv.step_reward))
-            reward += valid.float() * (sc.discount**i) * r
-            mask = torch.where(valid & terminal, torch.zeros_like(mask), mask)
-            alive = alive & ~terminal
+        reward, mask = torch.from_numpy(chunk_reward), torch.from_numpy(next_mask)
         dev = self.steering.critic.out.weight.device
         return SteeringBatch(
             obs=obs.to(dev), actions=self._normalized_head_actions(now).to(dev), chunk_reward=reward.to(dev),

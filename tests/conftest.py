@@ -25,6 +25,11 @@ SLOW_FILES_FIRST = ("test_metaworld.py", "test_pipeline.py")
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order is kept
+    if os.environ.get("RL2_SLOW") != "1":  # the slow end-to-end runs only on request (CI stays under 30 min)
+        skip = pytest.mark.skip(reason="slow end-to-end run: RL2_SLOW=1 bash scripts/run_tests.sh runs it")
+        for item in items:
+            if "slow" in item.keywords:
+                item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

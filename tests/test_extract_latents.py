@@ -20,7 +20,9 @@ from lerobot_rl2.latent_extraction import (
     NEXT_MASK,
     LatentExtractor,
     RewardConvention,
+    chunked_td,
     convention_rewards,
+    episode_ends,
     offline_rl_targets,
 )
 
@@ -131,6 +133,34 @@ def test_reward_convention_and_chunked_targets():
     # frame 6 (episode 1): -1, -1, then terminal
     assert t[CHUNK_REWARD][6, 0] == pytest.approx(-(1 + g)) and t[NEXT_MASK][6, 0] == 0
     np.testing.assert_array_equal(t[NEXT_LATENT][:, 0], [4, 5, 5, 5, 5, 5, 10, 10, 10, 10, 10])
+
+
+def _chunked_td_by_hand(reward, done, episode_index, index, horizon, discount):
+    """Frame by frame, as the method states it: sum until the first terminal or the episode's end."""
+    end = max(j for j in range(len(episode_index)) if episode_index[j] == episode_index[index])
+    total, alive = 0.0, True
+    for i in range(horizon):
+        if index + i > end:
+            break
+        total += discount**i * reward[index + i]
+        if done[index + i]:
+            alive = False
+            break
+    return total, float(alive), min(index + horizon, end)
+
+
+def test_chunked_td_matches_the_frame_by_frame_definition():
+    rng = np.random.default_rng(0)
+    episode_index = np.repeat(np.arange(7), rng.integers(1, 9, 7))
+    reward, done = rng.normal(size=len(episode_index)), rng.random(len(episode_index)) < 0.2
+    ends = episode_ends(episode_index)
+    for horizon in (1, 3, 5):
+        got = chunked_td(reward, done, ends, np.arange(len(reward)), horizon, 0.9)
+        for t in range(len(reward)):
+            want = _chunked_td_by_hand(reward, done, episode_index, t, horizon, 0.9)
+            assert (got[0][t], got[1][t], got[2][t]) == (pytest.approx(want[0], rel=1e-6), want[1], want[2])
+    with pytest.raises(ValueError, match="episode 0 is not contiguous"):
+        episode_ends(np.array([0, 0, 1, 0]))
 
 
 def test_no_terminal_means_bootstrap():

@@ -109,6 +109,7 @@ def test_unknown_metaworld_task_or_videos_is_a_clear_error(tmp_path):
         PipelineConfig(suite="libero")
 
 
+@pytest.mark.slow  # ~18 min on 2 CPU cores (500-step episodes rendered at 480²): RL2_SLOW=1 runs it
 def test_pipeline_on_metaworld_smoke(tmp_path):
     out = tmp_path / "run"
     s = PipelineConfig(suite="metaworld", scale="smoke").sizes

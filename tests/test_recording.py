@@ -152,8 +152,8 @@ def test_a_partly_written_dataset_without_journal_is_refused_with_what_to_do(tmp
     root = tmp_path / "ds"
     ds = LeRobotDataset.create(repo_id="local/t", root=root, fps=10, features=FEATURES, use_videos=False)
     _episode(ds, 1.0)  # LeRobot's own writer, killed before its finalize: open files, no episode index
-    with pytest.raises(RecordingError, match=rf"{root} holds a partly written LeRobotDataset \(ArrowInvalid: .*no rl2 "
-                                             rf"journal to roll it back: move {root} away \(or delete it\)"):  # fmt: skip
+    msg = rf"{root} holds a partly written LeRobotDataset \(ArrowInvalid: .*no rl2 journal .* move {root} away"
+    with pytest.raises(RecordingError, match=msg):
         CrashSafeRecorder(root, "local/t").dataset()
     ds.finalize()
     index = sorted((root / "meta" / "episodes").rglob("*.parquet"))

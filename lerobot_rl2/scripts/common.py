@@ -55,3 +55,21 @@ def run_cli(config_class: type, run: Any) -> Any:
     entry.__annotations__ = {"cfg": config_class}  # parser.wrap reads the config class from the annotation
     register_third_party_plugins()
     return parser.wrap()(entry)()
+
+
+def open_dataset(repo_id: str, root: str | Path | None, root_flag: str) -> Any:
+    """``LeRobotDataset(repo_id, root=root)``, with a local ``root`` checked first: one that does not exist, is not a
+    dataset or was left half written is reported as such (LeRobot would go to the Hub and report being offline)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.recording import check_resumable
+
+    if root is not None:
+        path = Path(root).expanduser()
+        if not path.exists():
+            raise FileNotFoundError(f"{root_flag}={root} does not exist: give the folder of a local LeRobotDataset "
+                                    "(the one that holds meta/info.json)")  # fmt: skip
+        if not (path / "meta" / "info.json").is_file():
+            raise FileNotFoundError(f"{root_flag}={root} is not a LeRobotDataset: it has no meta/info.json")
+        check_resumable(path)
+    return LeRobotDataset(repo_id, root=root)

@@ -207,9 +207,9 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
 
 def run(cfg: ExtractLatentsConfig) -> Path:
     from accelerate import PartialState
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_rl2.base_loading import load_base_config, load_base_policy, load_base_processors
+    from lerobot_rl2.scripts.common import open_dataset
 
     for name in ("repo_id", "base_policy_path", "output_dir"):
         if not getattr(cfg, name):
@@ -221,7 +221,7 @@ def run(cfg: ExtractLatentsConfig) -> Path:
     if out.exists() and any(out.iterdir()):
         raise SystemExit(f"{out} exists and was not written by rl2-extract-latents; choose another --output_dir")
     state = PartialState()
-    dataset = LeRobotDataset(cfg.repo_id, root=cfg.root)
+    dataset = open_dataset(cfg.repo_id, cfg.root, "--root")
     base_cfg, _ = load_base_config(cfg.base_policy_path, cfg.base_policy_revision)
     check_compatibility(dataset.meta.features, base_cfg)
     device = cfg.device or str(state.device)

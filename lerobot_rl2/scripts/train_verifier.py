@@ -87,7 +87,6 @@ def run(cfg: TrainVerifierConfig) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import torch
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_rl2 import make_rl2_pre_post_processors
     from lerobot_rl2.contrastive import (
@@ -99,10 +98,10 @@ def run(cfg: TrainVerifierConfig) -> dict:
         train_verifier,
     )
     from lerobot_rl2.rephrases import load_rephrases
-    from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
+    from lerobot_rl2.scripts.common import load_rl2_policy, open_dataset, rl2_config_from_path
 
     vc = cfg.verifier
-    ds = LeRobotDataset(cfg.dataset_repo_id, root=cfg.dataset_root)
+    ds = open_dataset(cfg.dataset_repo_id, cfg.dataset_root, "--dataset_root")
     if vc.camera not in ds.meta.features:
         cams = [k for k, f in ds.meta.features.items() if f["dtype"] in ("image", "video")]
         raise ValueError(f"the dataset has no {vc.camera!r} (it has {cams}); set --verifier.camera")
