@@ -238,3 +238,29 @@ def load_base_processors(base_dir: Path):
 
 def read_json(path: Path) -> dict:
     return json.loads(Path(path).read_text())
+
+
+FINGERPRINT_BLOCKS = 64  # 4 KiB blocks read per weights file, evenly spaced
+
+
+def weights_fingerprint(base_dir: Path) -> str:
+    """A short fingerprint of the base's weights: each ``*.safetensors`` file's header (tensor names, shapes,
+    dtypes, offsets), size and 64 evenly spaced 4 KiB blocks of its data. It reads ~256 KiB per file, so it costs
+    nothing at a 7B size, and two checkpoints of one architecture (a fine-tune) differ in it."""
+    import hashlib
+    import struct
+
+    h = hashlib.sha256()
+    files = sorted(Path(base_dir).glob("*.safetensors"))
+    if not files:
+        raise BaseCheckpointError(f"Base VLA checkpoint {str(base_dir)!r} has no *.safetensors weights")
+    for f in files:
+        size = f.stat().st_size
+        h.update(f.name.encode() + size.to_bytes(8, "little"))
+        with f.open("rb") as fh:
+            (header_len,) = struct.unpack("<Q", fh.read(8))
+            h.update(fh.read(min(header_len, size)))
+            for k in range(FINGERPRINT_BLOCKS):
+                fh.seek(k * max(size - 4096, 0) // max(FINGERPRINT_BLOCKS - 1, 1))
+                h.update(fh.read(4096))
+    return h.hexdigest()[:16]

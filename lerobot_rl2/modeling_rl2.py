@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, DONE, REWARD
 from torch import Tensor, nn
 
 from .base_loading import OPENVLA, base_kind, load_base_policy, load_base_processors, resolve_base_dir
@@ -456,18 +456,19 @@ class RL2Policy(PreTrainedPolicy):
 
     @torch.no_grad()
     def _td_table(self, meta: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per frame of the training dataset: reward and done by the V-GPS/RL² convention, and its episode's last
-        frame (from the dataset's episode index; built once)."""
+        """Per frame of the training dataset (built once): reward and done — the dataset's own ``next.reward`` /
+        ``next.done`` where it has them, else the V-GPS/RL² convention, as rl2-extract-latents decides — and its
+        episode's last frame."""
         if getattr(self, "_td_cache", None) is None:
-            if "next.reward" in meta.features:
-                raise ValueError("--policy.latent_source=base computes rewards by the RL² convention, and this dataset "
-                                 "has its own next.reward: extract its latents with rl2-extract-latents (which uses "
-                                 "them) and train on that dataset")  # fmt: skip
             episode_index = np.empty(int(max(meta.episodes["dataset_to_index"])), dtype=np.int64)
             for e, (a, b) in enumerate(zip(meta.episodes["dataset_from_index"], meta.episodes["dataset_to_index"],
                                            strict=True)):  # fmt: skip
                 episode_index[int(a) : int(b)] = e
-            self._td_cache = (*convention_rewards(episode_index, RewardConvention()), episode_ends(episode_index))
+            if REWARD in meta.features:
+                reward, done = _reward_columns(Path(meta.root), len(episode_index))
+            else:
+                reward, done = convention_rewards(episode_index, RewardConvention())
+            self._td_cache = (reward, done, episode_ends(episode_index))
         return self._td_cache
 
     def _steering_batch_on_the_fly(self, batch: dict[str, Any]) -> SteeringBatch:
@@ -549,3 +550,21 @@ class RL2Policy(PreTrainedPolicy):
         action = self._action_queue.popleft()
         self._history.append(action)
         return action
+
+
+def _reward_columns(root: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``next.reward`` / ``next.done`` of every frame of the dataset at ``root``, by frame index."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "data").rglob("*.parquet"))
+    names = set(pq.read_schema(files[0]).names) if files else set()
+    if DONE not in names:
+        raise ValueError(f"{root} has {REWARD} but no {DONE}: chunked-TD targets need both (or neither: then the "
+                         "RL² reward convention is used)")  # fmt: skip
+    reward, done = np.zeros(n, dtype=np.float32), np.zeros(n, dtype=bool)
+    for f in files:
+        t = pq.read_table(f, columns=["index", REWARD, DONE]).to_pydict()
+        idx = np.asarray(t["index"], dtype=np.int64)
+        reward[idx] = np.asarray(t[REWARD], dtype=np.float32).reshape(len(idx), -1)[:, 0]
+        done[idx] = np.asarray(t[DONE], dtype=bool).reshape(len(idx), -1)[:, 0]
+    return reward, done

@@ -6,7 +6,10 @@ only where this project asks for it:
 
 - ``dataset_query`` (:mod:`lerobot_rl2.dataset_query`): LeRobotDataset delta queries read a one-column view (the
   same tensors, ~6x faster items);
-- ``metaworld`` (:func:`lerobot_rl2.metaworld.install_compat`): ``--env.type=metaworld`` runs on MuJoCo 4.
+- ``metaworld`` (:func:`lerobot_rl2.metaworld.install_compat`): ``--env.type=metaworld`` runs on MuJoCo 4;
+- ``quiet_codecs``: on a machine where torchcodec cannot load FFmpeg, LeRobot's warning (which carries every
+  loader traceback, ~60 lines, at the start of each command) becomes one line saying what it affects and what to
+  install.
 
 They are installed by this project's console scripts (``rl2-*``: importing :mod:`lerobot_rl2.scripts`), by an
 :class:`~lerobot_rl2.modeling_rl2.RL2Policy` (the dataset query, for ``lerobot-train --policy.type=rl2``), and in
@@ -17,6 +20,7 @@ run ``lerobot-eval --env.type=metaworld`` on MuJoCo 4.
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable
 
@@ -36,7 +40,34 @@ def _metaworld() -> bool:
     return True
 
 
-PATCHES: dict[str, Callable[[], bool]] = {"dataset_query": _dataset_query, "metaworld": _metaworld}
+CODEC_WARNING = "'torchcodec' is installed but cannot be loaded"
+CODEC_LINE = ("torchcodec cannot load FFmpeg's libraries on this machine: LeRobot decodes videos with pyav instead "
+              "(slower; datasets of images are not affected). Install FFmpeg 4-7 (e.g. `apt install ffmpeg`) to use "
+              "torchcodec.")  # fmt: skip
+
+
+class _OneLineCodecWarning(logging.Filter):
+    """LeRobot's torchcodec warning as :data:`CODEC_LINE`, once per process."""
+
+    said = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if CODEC_WARNING not in record.getMessage():
+            return True
+        record.msg, record.args = CODEC_LINE, ()
+        first, self.said = not self.said, True
+        return first
+
+
+def _quiet_codecs() -> bool:
+    log = logging.getLogger("lerobot.utils.import_utils")
+    if not any(isinstance(f, _OneLineCodecWarning) for f in log.filters):
+        log.addFilter(_OneLineCodecWarning())
+    return True
+
+
+PATCHES: dict[str, Callable[[], bool]] = {"dataset_query": _dataset_query, "metaworld": _metaworld,
+                                          "quiet_codecs": _quiet_codecs}  # fmt: skip
 
 
 def install(*names: str) -> list[str]:

@@ -31,18 +31,36 @@ def test_a_folder_that_is_not_a_dataset_or_half_written_is_named(tmp_path):
         open_dataset("local/x", tmp_path / "half", "--root")
 
 
-def _meta(lengths: list[int], **features) -> types.SimpleNamespace:
+def _meta(lengths: list[int], root=None, **features) -> types.SimpleNamespace:
     to = np.cumsum(lengths)
-    return types.SimpleNamespace(features=features, episodes={"dataset_from_index": list(to - lengths),
-                                                              "dataset_to_index": list(to)})  # fmt: skip
+    return types.SimpleNamespace(root=root, features=features, episodes={"dataset_from_index": list(to - lengths),
+                                                                         "dataset_to_index": list(to)})  # fmt: skip
 
 
-def test_on_the_fly_targets_refuse_a_dataset_with_its_own_rewards():
-    with pytest.raises(ValueError, match=r"this dataset has its own next.reward: extract its latents with "
-                                         r"rl2-extract-latents"):  # fmt: skip
-        RL2Policy._td_table(types.SimpleNamespace(), _meta([3, 4], **{"next.reward": {}}))
+def _write_rewards(root, reward, done=None) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    cols = {"index": list(range(len(reward)))[::-1], "next.reward": list(reward)[::-1]}  # stored out of order
+    if done is not None:
+        cols["next.done"] = list(done)[::-1]
+    pq.write_table(pa.table(cols), root / "data" / "chunk-000" / "file-000.parquet")
+
+
+def test_on_the_fly_targets_use_the_datasets_rewards_or_the_convention(tmp_path):
     reward, done, ends = RL2Policy._td_table(types.SimpleNamespace(), _meta([3, 4]))
     want_reward, want_done = convention_rewards(np.array([0, 0, 0, 1, 1, 1, 1]), RewardConvention())
     np.testing.assert_array_equal(reward, want_reward)
     np.testing.assert_array_equal(done, want_done)
     np.testing.assert_array_equal(ends, [2, 2, 2, 6, 6, 6, 6])
+    own = [0.5, 1.0, 2.0, 0.0, 0.0, 3.0, 1.0]
+    _write_rewards(tmp_path / "own", own, [0, 0, 1, 0, 0, 0, 1])
+    reward, done, _ = RL2Policy._td_table(
+        types.SimpleNamespace(), _meta([3, 4], tmp_path / "own", **{"next.reward": {}})
+    )
+    np.testing.assert_array_equal(reward, own)
+    np.testing.assert_array_equal(done, [0, 0, 1, 0, 0, 0, 1])
+    _write_rewards(tmp_path / "half", own)
+    with pytest.raises(ValueError, match=r"half has next.reward but no next.done: chunked-TD targets need both"):
+        RL2Policy._td_table(types.SimpleNamespace(), _meta([3, 4], tmp_path / "half", **{"next.reward": {}}))

@@ -73,3 +73,23 @@ def test_importing_the_plugin_changes_nothing_in_lerobot_unless_asked(tmp_path):
     assert asked.returncode == 0 and asked.stdout.split() == ["lerobot_rl2.dataset_query", "True"], asked.stderr
     bad = run("import lerobot_rl2", LEROBOT_RL2_PATCHES="dataset_query,fast_everything")
     assert bad.returncode != 0 and "names ['fast_everything']; give a comma-separated subset of" in bad.stderr
+
+
+def test_quiet_codecs_makes_lerobots_torchcodec_warning_one_line_once(caplog):
+    import logging
+
+    from lerobot_rl2.patches import CODEC_LINE, _OneLineCodecWarning, install
+
+    log = logging.getLogger("lerobot.utils.import_utils")
+    install("quiet_codecs")
+    install("quiet_codecs")  # idempotent: one filter
+    (quiet,) = [f for f in log.filters if isinstance(f, _OneLineCodecWarning)]
+    quiet.said = False
+    warning = ("Could not load libtorchcodec.\nTraceback (most recent call last): ...\n[end of libtorchcodec loading "
+               "traceback].\n'torchcodec' is installed but cannot be loaded (see the error above). Falling back to "
+               "'pyav' as a default decoder.")  # fmt: skip
+    with caplog.at_level(logging.WARNING, logger=log.name):
+        log.warning(warning)
+        log.warning(warning)
+        log.warning("another warning")
+    assert [r.getMessage() for r in caplog.records if r.name == log.name] == [CODEC_LINE, "another warning"]
