@@ -114,9 +114,9 @@ class SteeringConfig:
 class DetectorConfig:
     """The SAFE failure detector on the same latents, with functional conformal bands.
 
-    ``rl2-train-detector`` fills the ``band_*`` fields: one band per task instruction (and ``"*"``, the
-    combined band for unseen / OOD instructions) per α, on inference steps of a policy replanning every
-    ``band_replan_steps`` env steps; the values live in the checkpoint's ``detector_bands`` buffer.
+    The bands and the chosen α are learned state: ``rl2-train-detector`` writes them to the checkpoint's
+    ``rl2_state.json`` (:mod:`lerobot_rl2.calibration`). ``alpha`` / ``unseen_alpha`` here override the stored
+    choices at run time (each must be one of the calibrated α).
     """
 
     type: str = "lstm"
@@ -125,60 +125,20 @@ class DetectorConfig:
     lambda_reg: float = 1.0  # SAFE's default; rl2-train-detector sweeps it
     lr: float = 1e-3
     step_agg: str | None = None  # denoising-step aggregation of the detector's latent (None: --policy.latent's)
-    alpha: float | None = None  # which calibrated band runs (rl2-train-detector picks one; any of band_alphas)
-    # the combined band's α, for instructions without a band of their own (band=per_task); None: alpha. The paper
-    # picks α per task for the tasks it calibrated on and pooled for OOD ones; rl2-pipeline's alpha stage sweeps both
+    # α of the instructions with a band of their own, for all of them (None: the checkpoint's, per instruction)
+    alpha: float | None = None
+    # α of the combined band, for instructions without a band of their own (None: the checkpoint's)
     unseen_alpha: float | None = None
-    # α per task instruction with a band of its own, overriding alpha there (the paper picks α per task;
-    # rl2-pipeline's alpha stage writes them); instructions not listed run alpha
-    task_alphas: dict[str, float] = field(default_factory=dict)
     band: str = "per_task"  # per_task (falls back to the combined band for unknown instructions) | combined
-    band_tasks: list[str] = field(default_factory=list)
-    band_alphas: list[float] = field(default_factory=list)
-    band_length: int = 0  # inference steps of the stored bands (0: none calibrated yet)
-    band_replan_steps: int = 0  # env steps per inference step during calibration
 
     def __post_init__(self) -> None:
         _choice("detector.type", self.type, DETECTOR_TYPES)
         _choice("detector.band", self.band, ("per_task", "combined"))
         if self.step_agg is not None:
             LatentConfig(step_agg=self.step_agg)  # validates the spec
-        named = [("alpha", self.alpha), ("unseen_alpha", self.unseen_alpha),
-                 *((f"task_alphas[{t!r}]", a) for t, a in self.task_alphas.items())]  # fmt: skip
-        for name, a in named:
-            if a is not None and not (isinstance(a, int | float) and 0.0 < a < 1.0):
+        for name, a in (("alpha", self.alpha), ("unseen_alpha", self.unseen_alpha)):
+            if a is not None and (isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a < 1.0):
                 raise RL2ConfigError(f"--policy.detector.{name} must be in (0, 1), got {a!r}.")
-        has = [bool(self.band_tasks), bool(self.band_alphas), self.band_length > 0]
-        if any(has) and not all(has):
-            raise RL2ConfigError(
-                "detector.band_tasks / band_alphas / band_length are written together by rl2-train-detector; "
-                f"got {len(self.band_tasks)} tasks, {len(self.band_alphas)} alphas, length {self.band_length}."
-            )
-        for name, a in named:
-            if self.band_alphas and a is not None and not any(abs(a - b) < 1e-9 for b in self.band_alphas):
-                raise RL2ConfigError(
-                    f"--policy.detector.{name}={a} has no calibrated band in this checkpoint; "
-                    f"choose one of {self.band_alphas} (or re-run rl2-train-detector with --alphas including it)."
-                )
-        unknown = [t for t in self.task_alphas if self.band_tasks and t not in self.band_tasks]
-        if unknown:
-            raise RL2ConfigError(f"--policy.detector.task_alphas names {unknown}, which have no band of their own in "
-                                 f"this checkpoint (its tasks: {self.band_tasks})")  # fmt: skip
-
-    @property
-    def has_bands(self) -> bool:
-        return self.band_length > 0
-
-    def alpha_index(self, unseen: bool = False, task: str | None = None) -> int:
-        """Row of the running α in the stored bands (the chosen α, or the first stored one); ``unseen``: the α of
-        an instruction that runs the combined band for want of its own (``unseen_alpha``, else ``alpha``);
-        ``task``: the α of that instruction's own band (``task_alphas``, else ``alpha``)."""
-        alpha = self.unseen_alpha if unseen and self.unseen_alpha is not None else self.alpha
-        if not unseen and task is not None:
-            alpha = self.task_alphas.get(task, alpha)
-        if alpha is None:
-            return 0
-        return min(range(len(self.band_alphas)), key=lambda i: abs(self.band_alphas[i] - alpha))
 
 
 @dataclass
@@ -192,7 +152,6 @@ class VerifierConfig:
     fallback: str | None = None  # e.g. "critic": used (and logged) when the remote server fails
     remote_action_format: str = "first"  # first: each candidate's first action (RoboMonkey); chunk: all of it
     # contrastive (CoVer-style, trained by rl2-train-verifier): sizes of the model stored in the checkpoint
-    contrastive_trained: bool = False  # set by rl2-train-verifier once the weights are in the checkpoint
     contrastive_dim: int = 128
     contrastive_image_size: int = 64
     contrastive_history: int = 6  # executed actions before the candidate (RL2-VLA passes <= 6)

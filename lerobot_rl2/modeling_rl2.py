@@ -22,7 +22,15 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, REWARD
 from torch import Tensor, nn
 
-from .base_loading import OPENVLA, base_kind, load_base_policy, load_base_processors, resolve_base_dir
+from .base_loading import (
+    OPENVLA,
+    base_kind,
+    load_base_policy,
+    load_base_processors,
+    resolve_base_dir,
+    weights_fingerprint,
+)
+from .calibration import CONVERT_HINT, LEGACY_BANDS, STATE_FILE, CalibrationError, RL2State, make_calibration
 from .configuration_rl2 import RL2Config
 from .conformal import COMBINED_BAND
 from .contrastive import ContrastiveVerifierModel
@@ -59,17 +67,25 @@ class RL2Policy(PreTrainedPolicy):
     # Set by rl2-collect-rollouts: every replanning step (vanilla too) keeps its latents in ``last_latents``.
     record_latents: bool = False
 
-    def __init__(self, config: RL2Config, dataset_stats: dict | None = None, dataset_meta: Any = None, **kwargs: Any):
+    def __init__(self, config: RL2Config, dataset_stats: dict | None = None, dataset_meta: Any = None,
+                 rl2_state: RL2State | None = None, **kwargs: Any):  # fmt: skip
         super().__init__(config)
         config.require_base()
         from .patches import install
 
         install("dataset_query")  # lerobot-train --policy.type=rl2 reads its batches through it (same tensors)
-        if config.mode == "compose_adaptive" and not config.detector.has_bands:
+        # learned state besides the weights (rl2_state.json): detector calibration, contrastive verifier
+        object.__setattr__(self, "rl2_state", rl2_state or RL2State())
+        calibration = self.rl2_state.detector
+        if config.mode == "compose_adaptive" and calibration is None:
             raise ValueError(
                 "--policy.mode=compose_adaptive needs a trained detector with a calibrated conformal band, and this "
                 "checkpoint has none. Train and calibrate one (rl2-train-detector), or pick another mode."
             )
+        if calibration is not None:
+            for name in ("alpha", "unseen_alpha"):
+                if getattr(config.detector, name) is not None:
+                    calibration.check_alpha(getattr(config.detector, name), f"--policy.detector.{name}")
         self._rephrases = load_rephrases(config.rephrases_path) if config.rephrases_path else None
         if config.mode in PROMPT_MODES and config.sampling.num_prompts > 1 and self._rephrases is None:
             raise ValueError(
@@ -89,15 +105,10 @@ class RL2Policy(PreTrainedPolicy):
             extractor, action_dim = self._load_lerobot_base()
         self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
         self.detector = make_detector(config.detector, extractor.feature_dim(config.detector_latent))
-        dc = config.detector
-        # (tasks, alphas, inference steps); "*" is the combined band (rl2-train-detector fills them)
-        self.register_buffer(
-            "detector_bands", torch.full((len(dc.band_tasks), len(dc.band_alphas), dc.band_length), float("inf"))
-        )
         self._warned_tasks: set[str] = set()
         vc = config.verifier
         if vc.type == "contrastive":
-            if not vc.contrastive_trained:
+            if not self.rl2_state.contrastive_verifier:
                 raise ValueError(
                     "--policy.verifier.type=contrastive needs a trained contrastive verifier in the checkpoint and "
                     "this one has none: train it on demos with rl2-train-verifier --policy.path=<this checkpoint>."
@@ -111,7 +122,7 @@ class RL2Policy(PreTrainedPolicy):
             planner = RL2Planner(config, extractor.sampler, self.steering, verifier, self.detector)
         object.__setattr__(self, "_planner", planner)
         if dataset_meta is not None and config.latent_source == "dataset":
-            self._check_latent_columns(dataset_meta)
+            self._check_latent_columns(dataset_meta, base_dir)
         self.reset()
 
     def _load_lerobot_base(self) -> tuple[LatentExtractor, int]:
@@ -225,8 +236,9 @@ class RL2Policy(PreTrainedPolicy):
                 f"chunks of {base_cfg.chunk_size} x {action_dim}; lower --policy.steering.horizon / action_dims."
             )
 
-    def _check_latent_columns(self, dataset_meta: Any) -> None:
-        """Training from rl2.* columns: they must exist and match this latent / horizon configuration."""
+    def _check_latent_columns(self, dataset_meta: Any, base_dir: Path) -> None:
+        """Training from rl2.* columns: they must exist, come from this base's weights and match this latent /
+        horizon configuration."""
         import json
 
         missing = [k for k in (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK) if k not in dataset_meta.features]
@@ -253,6 +265,35 @@ class RL2Policy(PreTrainedPolicy):
                 f"The dataset's rl2 latents were extracted with {got}, but this policy is configured for {want}. "
                 "Re-run rl2-extract-latents with matching --latent.* / --horizon / --discount."
             )
+        made_from = meta.get("identity", {}).get("base_fingerprint")
+        here = weights_fingerprint(base_dir)
+        if made_from is None:
+            raise ValueError(
+                f"The dataset's rl2 latents ({meta_file.parent.parent}) carry no record of the base weights they came "
+                "from (written by an older rl2-extract-latents): extract them again with `rl2-extract-latents "
+                f"--base_policy_path={self.config.base_policy_path}`."
+            )
+        if made_from != here:
+            raise ValueError(
+                f"The dataset's rl2 latents ({meta_file.parent.parent}) were extracted from the base "
+                f"{meta.get('base_policy_path')!r} (weights fingerprint {made_from}), and this policy's base "
+                f"{self.config.base_policy_path!r} has fingerprint {here}: a head trained on them would steer another "
+                f"VLA. Extract latents with `rl2-extract-latents --base_policy_path={self.config.base_policy_path}`, "
+                "or set --policy.base_policy_path to the base they came from."
+            )
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: RL2Config | None = None,
+                        **kwargs: Any) -> RL2Policy:  # fmt: skip
+        """LeRobot's loading, plus the checkpoint's learned state (``rl2_state.json``, validated: a bad file fails
+        here with its path and the field)."""
+        where = _checkpoint_file_dir(pretrained_name_or_path, STATE_FILE, kwargs)
+        rl2_state = RL2State() if where is None else RL2State.load(where)
+        return super().from_pretrained(pretrained_name_or_path, config=config, rl2_state=rl2_state, **kwargs)
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        super()._save_pretrained(save_directory, state_dict)
+        self.rl2_state.save(Path(save_directory))
 
     @classmethod
     def _load_as_safetensor(cls, model: RL2Policy, model_file: str, map_location: str, strict: bool) -> RL2Policy:
@@ -263,6 +304,9 @@ class RL2Policy(PreTrainedPolicy):
         state = model.state_dict()
         bad = []
         with safe_open(model_file, framework="pt") as f:
+            if LEGACY_BANDS in f.keys():  # noqa: SIM118
+                raise CalibrationError(f"{model_file} holds detector bands in its weights, the layout before "
+                                       f"rl2_state.json: {CONVERT_HINT}")  # fmt: skip
             for key in f.keys():  # noqa: SIM118 - safe_open handles are not iterable
                 if key in state and tuple(f.get_slice(key).get_shape()) != tuple(state[key].shape):
                     bad.append(f"{key}: saved {tuple(f.get_slice(key).get_shape())}, here {tuple(state[key].shape)}")
@@ -359,57 +403,51 @@ class RL2Policy(PreTrainedPolicy):
     def set_detector(self, detector: nn.Module, step_agg: str | None = None) -> None:
         """Install a trained failure detector (its latent uses ``step_agg`` over denoising steps)."""
         self.config.detector.step_agg = step_agg
-        self.detector = detector.to(self.detector_bands.device)
+        self.detector = detector.to(self.steering.critic.out.weight.device)
         self._planner.detector = self.detector
 
     def set_detector_bands(self, bands: dict[str, dict[float, Any]], alpha: float | None = None,
                            replan_steps: int | None = None, unseen_alpha: float | None = None) -> None:  # fmt: skip
         """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
         task with the same alphas; shorter bands are edge-padded) and the α that runs (``unseen_alpha``: for
-        instructions without a band of their own, see :class:`DetectorConfig`); per-task α are cleared."""
-        if COMBINED_BAND not in bands:
-            raise ValueError(f'detector bands need a combined band under the key "{COMBINED_BAND}" for unseen tasks')
-        alphas = sorted({float(a) for b in bands.values() for a in b})
-        if any(sorted(float(a) for a in b) != alphas for b in bands.values()):
-            raise ValueError("every task's bands must cover the same alphas")
-        rows = [[np.asarray(bands[t][a], dtype=np.float32).reshape(-1) for a in sorted(bands[t])] for t in bands]
-        length = max(len(v) for row in rows for v in row)
-        values = torch.tensor(np.array([[np.pad(v, (0, length - len(v)), mode="edge") for v in row] for row in rows]))
-        from dataclasses import replace
-
-        dc = replace(self.config.detector, band_tasks=list(bands), band_alphas=alphas, band_length=length,
-                     band_replan_steps=replan_steps or self.config.n_action_steps,
-                     alpha=alphas[0] if alpha is None else float(alpha),
-                     unseen_alpha=None if unseen_alpha is None else float(unseen_alpha),
-                     task_alphas={})  # validates them; per-task α belong to the old bands  # fmt: skip
-        self.config.detector = dc
-        self.detector_bands = values.to(self.detector_bands.device)
+        instructions without a band of their own; see :mod:`lerobot_rl2.calibration`). Run-time α overrides in the
+        config are cleared: they named the old bands' α."""
+        calibration = make_calibration(bands, replan_steps or self.config.n_action_steps, alpha, unseen_alpha)
+        self.rl2_state.detector = calibration
+        self.config.detector.alpha = self.config.detector.unseen_alpha = None
 
     def set_detector_band(self, band: Any, alpha: float = 0.1) -> None:
         """One band for every task (the combined band only)."""
         self.set_detector_bands({COMBINED_BAND: {alpha: band}}, alpha=alpha)
 
+    def install_contrastive_verifier(self, model: nn.Module, cfg: Any) -> None:
+        """Make ``model`` (a trained :class:`ContrastiveVerifierModel`, ``cfg`` its VerifierConfig) this policy's
+        verifier: its weights go into the checkpoint and ``rl2_state.json`` records it."""
+        from dataclasses import replace
+
+        self.config.verifier = replace(cfg, type="contrastive")
+        self.contrastive = model.to(self.steering.critic.out.weight.device)
+        self.rl2_state.contrastive_verifier = True
+        self._planner.verifier = make_verifier(self.config.verifier, self.steering, self.config.steering.horizon,
+                                               self.config.steering.action_dims, self.contrastive)  # fmt: skip
+
     def band_limits(self, step: int, tasks: list[str]) -> Tensor:
         """Band value per observation at inference step ``step``: the task's band (``--policy.detector.band=
         per_task``; the combined one for instructions it was not calibrated on) at the running α, with the
         step mapped through env time when this policy replans at another rate than calibration did."""
-        dc = self.config.detector
-        combined = dc.alpha_index(unseen=dc.band == "per_task")
-        rows, cols = [], []
+        dc, cal = self.config.detector, self.rl2_state.detector
+        per_task = dc.band == "per_task"
+        rows = []
         for t in tasks:
-            if dc.band == "per_task" and t in dc.band_tasks:
-                rows.append(dc.band_tasks.index(t))
-                cols.append(dc.alpha_index(task=t))
-                continue
-            if dc.band == "per_task" and t not in self._warned_tasks:
+            if per_task and t not in cal.bands and t not in self._warned_tasks:
                 self._warned_tasks.add(t)
                 logging.getLogger(__name__).warning("no calibrated band for task %r: using the combined band", t)
-            rows.append(dc.band_tasks.index(COMBINED_BAND))
-            cols.append(combined)
-        pos = step * self.config.n_action_steps / (dc.band_replan_steps or self.config.n_action_steps)
-        band = self.detector_bands[rows, cols]  # (B, L)
-        lo = min(int(pos), dc.band_length - 1)
-        hi = min(lo + 1, dc.band_length - 1)
+            rows.append(cal.band(t, per_task=per_task, alpha=dc.alpha, unseen_alpha=dc.unseen_alpha))
+        band = torch.from_numpy(np.stack(rows))  # (B, L)
+        length = band.shape[1]
+        pos = step * self.config.n_action_steps / cal.replan_steps
+        lo = min(int(pos), length - 1)
+        hi = min(lo + 1, length - 1)
         frac = min(pos - int(pos), 1.0) if hi > lo else 0.0
         return band[:, lo] * (1 - frac) + band[:, hi] * frac if frac else band[:, lo]
 
@@ -568,3 +606,19 @@ def _reward_columns(root: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
         reward[idx] = np.asarray(t[REWARD], dtype=np.float32).reshape(len(idx), -1)[:, 0]
         done[idx] = np.asarray(t[DONE], dtype=bool).reshape(len(idx), -1)[:, 0]
     return reward, done
+
+
+def _checkpoint_file_dir(path: str | Path, filename: str, hub_kwargs: dict[str, Any]) -> Path | None:
+    """The local folder holding ``filename`` of a checkpoint (a folder, or a Hub id whose file is downloaded);
+    None for a Hub checkpoint without it (the file is optional: an untrained checkpoint)."""
+    if Path(path).is_dir():
+        return Path(path)
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError
+
+    keys = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
+    try:
+        return Path(hf_hub_download(repo_id=str(path), filename=filename,
+                                    **{k: hub_kwargs[k] for k in keys if k in hub_kwargs})).parent  # fmt: skip
+    except EntryNotFoundError:
+        return None

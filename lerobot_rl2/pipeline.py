@@ -59,6 +59,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from .calibration import STATE_FILE, RL2State
 from .configs import bundled
 from .configuration_rl2 import ADAPTIVE_FALLBACKS
 from .eval_jobs import RUN_THREADS, default_jobs, run_lerobot_evals
@@ -74,7 +75,7 @@ DETECTOR_VARIANT_TASKS = {
 }
 DETECTOR_REPHRASES = "detector_rephrases.yaml"  # rephrase mode: rephrases of the reworded instructions
 DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on tasks never trained nor evaluated on
-DETECTOR_WEIGHTS = ("detector.", "detector_bands")  # the rl2 state dict's detector entries
+DETECTOR_WEIGHTS = ("detector.",)  # the rl2 state dict's detector entries
 STAGES = ("demos", "base", "latents", "steering", "verifier", "detector", "alpha", "eval", "report")
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
@@ -310,6 +311,9 @@ class PipelineConfig:
         left_out = [s for s in self.redo if s not in self.stages]
         if left_out:
             raise ValueError(f"--redo={left_out} names stages that --stages={self.stages} leaves out; add them there")
+        from .inputs import check_writable
+
+        check_writable(self.output_dir, "--output_dir")
 
     @property
     def suite_spec(self) -> Suite:
@@ -900,7 +904,7 @@ class Pipeline:
 
     def stage_alpha(self) -> dict[str, Any]:
         """The paper's α heuristic, second half: per task for the in-domain tasks (their own bands,
-        ``detector.task_alphas``), pooled for instructions without a band (the combined band,
+        ``rl2_state.json``'s ``detector.task_alphas``), pooled for instructions without a band (the combined band,
         ``detector.unseen_alpha``), as :meth:`alpha_groups` says. Each candidate α runs ``compose_adaptive`` on its
         group's tasks from the validation seed block, and so do ``vanilla`` and ``compose_always`` (the base alone,
         the steering alone). The best mean success wins, a tie broken as
@@ -918,8 +922,8 @@ class Pipeline:
         if not runs or len(det["top_alphas"]) < 2:
             return {"alpha": None, "alphas": det["top_alphas"]}
         src = self.detector_ckpt
-        config = json.loads((src / "config.json").read_text())
-        group, ranked = self.alpha_groups(runs, det, config["detector"]["band_tasks"])
+        state = RL2State.load(src)
+        group, ranked = self.alpha_groups(runs, det, state.detector.instructions)
         success = self._alpha_sweep(runs, group, ranked, src)
         chosen, beats = choose_swept_alphas(ranked, success)
         task_alphas = {self.instruction(g): a for g, a in chosen.items() if g != COMBINED_GROUP}
@@ -927,10 +931,11 @@ class Pipeline:
         final = self.out / "alpha" / "pretrained_model"
         shutil.rmtree(final, ignore_errors=True)
         shutil.copytree(src, final)
-        config["detector"]["task_alphas"], config["detector"]["unseen_alpha"] = task_alphas, unseen
-        (final / "config.json").write_text(json.dumps(config, indent=4))
+        state.detector.task_alphas, state.detector.unseen_alpha = task_alphas, unseen
+        state.detector.__post_init__()  # validates the choices against the stored bands
+        state.save(final)
         logger.info("alpha sweep: %s -> task alphas %s, unseen_alpha %s", success, task_alphas, unseen)
-        return {"alpha": config["detector"]["alpha"], "task_alphas": task_alphas, "unseen_alpha": unseen,
+        return {"alpha": state.detector.alpha, "task_alphas": task_alphas, "unseen_alpha": unseen,
                 "chosen": chosen, "ranked": ranked, "success": success, "steering_beats_base": beats,
                 "seed": self.blocks.validation_start()}  # fmt: skip
 
@@ -1024,12 +1029,15 @@ def _fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | None, str]:
 
     config = json.loads((ckpt / "config.json").read_text())
     config.pop("pretrained_path", None)
+    state_file = ckpt / STATE_FILE
+    state = json.loads(state_file.read_text()) if state_file.is_file() else {}
     tensors = _safetensors_parts(ckpt / "model.safetensors")
     out = {}
     for mode in modes:
         detects = mode is None or mode == "compose_adaptive"
         c = {k: v for k, v in config.items() if detects or k != "detector"}
-        h = hashlib.sha256(json.dumps(c, sort_keys=True).encode())
+        learned = {k: v for k, v in state.items() if detects or k != "detector"}  # rl2_state.json: bands, α
+        h = hashlib.sha256(json.dumps([c, learned], sort_keys=True).encode())
         for name in sorted(tensors):
             if detects or not name.startswith(DETECTOR_WEIGHTS):
                 h.update(name.encode())

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
+from lerobot_rl2.calibration import RL2State, make_calibration
 from lerobot_rl2.tiny_bases import default_features, make_tiny_base, pi0_proportioned_spec
 
 TASK = "put the red cube in the toolbox"
@@ -56,10 +57,9 @@ def main() -> None:
         cfg.steering.horizon = 4
         if fallback:
             cfg.sampling.adaptive_fallback = fallback
-            cfg.detector.band_tasks, cfg.detector.band_alphas, cfg.detector.band_length = ["*"], [0.1], 100
-        policies[name] = RL2Policy(cfg).eval()
-        if fallback:
-            policies[name].set_detector_band(np.full(100, np.inf))  # never fires: the fallback + gating
+        # compose_adaptive with a band that never fires: the fallback + gating
+        never = RL2State(detector=make_calibration({"*": {0.1: np.full(100, np.inf)}}, 1)) if fallback else None
+        policies[name] = RL2Policy(cfg, rl2_state=never).eval()
     pre, _ = make_rl2_pre_post_processors(policies["rephrase"].config)
     g = torch.Generator().manual_seed(0)
     raw = {f"observation.images.{c}": torch.rand(1, 3, 224, 224, generator=g) for c in cams}

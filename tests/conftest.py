@@ -48,3 +48,13 @@ def make_batch(batch_size: int = B, task: str = "pick up the red cube and put it
         "observation.state": torch.randn(batch_size, 7, generator=g),
         "task": [task] * batch_size,
     }
+
+
+def placeholder_state(length: int = 5):
+    """An rl2_state with a combined band that never flags (+inf), for building a compose_adaptive policy whose bands a
+    test then sets itself."""
+    import numpy as np
+
+    from lerobot_rl2.calibration import RL2State, make_calibration
+
+    return RL2State(detector=make_calibration({"*": {0.1: np.full(length, np.inf)}}, replan_steps=length))

@@ -11,6 +11,7 @@ import pytest
 import torch
 from eval_helpers import run_script
 
+from lerobot_rl2.calibration import CalibrationError
 from lerobot_rl2.configs import bundled
 from lerobot_rl2.conformal import COMBINED_BAND
 from lerobot_rl2.detector_training import DetectorGrid, check_labels, train_and_calibrate
@@ -116,14 +117,14 @@ def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_pat
 
     ckpt = out / "pretrained_model"
     policy = RL2Policy.from_pretrained(ckpt)
-    dc = policy.config.detector
-    assert dc.alpha == report["chosen_alpha"] and dc.hidden_dim == 32 and dc.band_replan_steps == 5
-    assert dc.unseen_alpha == report["chosen_unseen_alpha"]
-    assert COMBINED_BAND in dc.band_tasks and dc.band_alphas == [0.05, 0.1, 0.2, 0.3]
-    i = dc.band_alphas.index(dc.alpha)
+    cal = policy.rl2_state.detector  # rl2_state.json, next to the weights; the config holds hyperparameters only
+    assert cal.alpha == report["chosen_alpha"] and policy.config.detector.hidden_dim == 32 and cal.replan_steps == 5
+    assert cal.unseen_alpha == report["chosen_unseen_alpha"] and policy.config.detector.alpha is None
+    assert COMBINED_BAND in cal.bands and cal.alphas == [0.05, 0.1, 0.2, 0.3]
+    assert "band" not in json.dumps(json.loads((ckpt / "config.json").read_text())["detector"]).replace('"band":', "")
     for task, per_alpha in report["bands"].items():  # the checkpoint holds exactly the calibrated bands
-        stored = policy.detector_bands[dc.band_tasks.index(task), i, : len(per_alpha[str(dc.alpha)])]
-        np.testing.assert_allclose(stored.numpy(), per_alpha[str(dc.alpha)], rtol=1e-6)
+        stored = cal.bands[task][cal.alpha][: len(per_alpha[str(cal.alpha)])]
+        np.testing.assert_allclose(stored, per_alpha[str(cal.alpha)], rtol=1e-6)
     # and it runs adaptive steering under lerobot-eval on the same tasks
     info = lerobot_eval(ckpt, tmp_path / "eval", "--policy.mode=compose_adaptive", "--policy.sampling.num_prompts=1",
                         "--policy.sampling.samples_per_prompt=2", f"--env.task_file={TASK_FILE}",
@@ -170,45 +171,85 @@ def test_band_lookup_per_task_combined_fallback_and_env_time(tiny_base_dirs):
     cfg = RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False, n_action_steps=10)
     policy = RL2Policy(cfg)
     ramp = np.arange(6, dtype=np.float32)
-    policy.set_detector_bands({"*": {0.1: ramp, 0.2: ramp + 10}, "seen task": {0.1: ramp + 100, 0.2: ramp + 200}},
-                              alpha=0.2, replan_steps=5)  # fmt: skip
+    two = {"*": {0.1: ramp + 10, 0.2: ramp}, "seen task": {0.1: ramp + 200, 0.2: ramp + 100}}  # lower at larger α
+    policy.set_detector_bands(two, alpha=0.2, replan_steps=5)
     # replanning every 10 env steps = every 2 calibration steps; unknown tasks use the combined band
-    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [202.0, 12.0]
-    assert policy.band_limits(9, ["seen task"]).tolist() == [205.0]  # held past the calibrated horizon
+    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [102.0, 2.0]
+    assert policy.band_limits(9, ["seen task"]).tolist() == [105.0]  # held past the calibrated horizon
     policy.config.detector.band = "combined"
-    assert policy.band_limits(1, ["seen task"]).tolist() == [12.0]
+    assert policy.band_limits(1, ["seen task"]).tolist() == [2.0]
     # an unseen instruction runs the combined band at unseen_alpha; a seen one its own band at alpha
     policy.config.detector.band = "per_task"
-    policy.set_detector_bands({"*": {0.1: ramp, 0.2: ramp + 10}, "seen task": {0.1: ramp + 100, 0.2: ramp + 200}},
-                              alpha=0.2, replan_steps=5, unseen_alpha=0.1)  # fmt: skip
-    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [202.0, 2.0]
+    policy.set_detector_bands(two, alpha=0.2, replan_steps=5, unseen_alpha=0.1)
+    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [102.0, 12.0]
     policy.config.detector.band = "combined"  # every instruction on the combined band: alpha for all
-    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [12.0, 12.0]
-    with pytest.raises(Exception, match="no calibrated band"):
+    assert policy.band_limits(1, ["seen task", "new task"]).tolist() == [2.0, 2.0]
+    with pytest.raises(CalibrationError, match=r"detector.alpha=0.3 has no calibrated band; choose one of \[0.1\]"):
         policy.set_detector_bands({"*": {0.1: ramp}}, alpha=0.3)
-    with pytest.raises(Exception, match=r"unseen_alpha=0\.3 has no calibrated band"):
+    with pytest.raises(CalibrationError, match=r"unseen_alpha=0\.3 has no calibrated band"):
         policy.set_detector_bands({"*": {0.1: ramp}}, alpha=0.1, unseen_alpha=0.3)
-    assert torch.isfinite(policy.detector_bands).all()
     # a task's own α (the alpha stage's per-task pick) overrides alpha on that task's band only
     policy.config.detector.band = "per_task"
-    policy.set_detector_bands({"*": {0.1: ramp, 0.2: ramp + 10}, "seen task": {0.1: ramp + 100, 0.2: ramp + 200},
-                               "other task": {0.1: ramp + 300, 0.2: ramp + 400}}, alpha=0.2, replan_steps=5,
-                              unseen_alpha=0.1)  # fmt: skip
-    policy.config.detector.task_alphas = {"seen task": 0.1}
-    assert policy.band_limits(1, ["seen task", "other task", "new task"]).tolist() == [102.0, 402.0, 2.0]
+    three = {**two, "other task": {0.1: ramp + 400, 0.2: ramp + 300}}
+    policy.set_detector_bands(three, alpha=0.2, replan_steps=5, unseen_alpha=0.1)
+    policy.rl2_state.detector.task_alphas = {"seen task": 0.1}
+    assert policy.band_limits(1, ["seen task", "other task", "new task"]).tolist() == [202.0, 302.0, 12.0]
+    policy.config.detector.alpha = 0.1  # --policy.detector.alpha: every instruction with a band of its own
+    assert policy.band_limits(1, ["seen task", "other task", "new task"]).tolist() == [202.0, 402.0, 12.0]
 
 
-def test_per_task_alphas_are_checked_against_the_stored_bands():
-    from lerobot_rl2.configuration_rl2 import DetectorConfig, RL2ConfigError
+def _calibration(**kw):
+    from lerobot_rl2.calibration import DetectorCalibration
 
-    bands = {"band_tasks": ["*", "a"], "band_alphas": [0.1, 0.2], "band_length": 3}
-    assert DetectorConfig(**bands, task_alphas={"a": 0.2}).alpha_index(task="a") == 1
-    with pytest.raises(RL2ConfigError, match=r"task_alphas names \['b'\], which have no band of their own"):
-        DetectorConfig(**bands, task_alphas={"b": 0.1})
-    with pytest.raises(RL2ConfigError, match=r"task_alphas\['a'\]=0.3 has no calibrated band"):
-        DetectorConfig(**bands, task_alphas={"a": 0.3})
-    with pytest.raises(RL2ConfigError, match=r"task_alphas\['a'\] must be in \(0, 1\), got 1.5"):
-        DetectorConfig(task_alphas={"a": 1.5})
+    bands = {"*": {0.1: np.array([3.0, 3.0]), 0.2: np.array([2.0, 2.0])}, "a": {0.1: np.ones(2), 0.2: np.zeros(2)}}
+    return DetectorCalibration(**{"bands": bands, "replan_steps": 5, "alpha": 0.1, **kw})
+
+
+def test_calibrations_are_validated_by_name():
+    assert _calibration(task_alphas={"a": 0.2}).band("a").tolist() == [0.0, 0.0]
+    with pytest.raises(CalibrationError, match=r"task_alphas names \['b'\], which have no band of their own"):
+        _calibration(task_alphas={"b": 0.1})
+    with pytest.raises(CalibrationError, match=r"task_alphas\['a'\]=0.3 has no calibrated band"):
+        _calibration(task_alphas={"a": 0.3})
+    with pytest.raises(CalibrationError, match=r"task_alphas\['a'\] must be an α in \(0, 1\), got 1.5"):
+        _calibration(task_alphas={"a": 1.5})
+    nan = {"*": {0.1: np.array([np.nan, 1.0])}}
+    with pytest.raises(CalibrationError, match=r"bands\['\*'\]\[0.1\] must be a non-empty list of numbers, no NaN"):
+        _calibration(bands=nan)
+    rising = {"*": {0.1: np.array([1.0, 1.0]), 0.2: np.array([1.0, 1.5])}}
+    with pytest.raises(CalibrationError, match=r"bands\['\*'\] rises from α=0.1 to α=0.2"):
+        _calibration(bands=rising)
+    with pytest.raises(CalibrationError, match=r"bands\['a'\] has α \[0.1\], the others \[0.1, 0.2\]"):
+        _calibration(bands={**_calibration().bands, "a": {0.1: np.ones(2)}})
+    with pytest.raises(CalibrationError, match=r'needs the combined band "\*"'):
+        _calibration(bands={"a": {0.1: np.ones(2)}})
+
+
+def test_rl2_state_round_trips_and_a_bad_file_names_its_path_and_field(tmp_path):
+    from lerobot_rl2.calibration import STATE_FILE, RL2State
+
+    state = RL2State(detector=_calibration(unseen_alpha=0.2, task_alphas={"a": 0.2}), contrastive_verifier=True)
+    state.save(tmp_path)
+    back = RL2State.load(tmp_path)
+    assert back.contrastive_verifier and back.detector.to_json() == state.detector.to_json()
+    assert RL2State.load(tmp_path / "nothing_here") == RL2State()  # an untrained checkpoint
+    path = tmp_path / STATE_FILE
+    data = json.loads(path.read_text())
+    # reordering instructions or α changes nothing: bands are found by name
+    data["detector"]["bands"] = dict(reversed(list(data["detector"]["bands"].items())))
+    path.write_text(json.dumps(data))
+    assert RL2State.load(tmp_path).detector.band("a").tolist() == [0.0, 0.0]
+    data["detector"]["bands"]["a"]["0.1"][1] = float("nan")
+    path.write_text(json.dumps(data))
+    with pytest.raises(CalibrationError, match=rf"{path}: detector.bands\['a'\]\[0.1\] must be a non-empty list"):
+        RL2State.load(tmp_path)
+    data["detector"]["bands"]["a"]["0.1"] = "high"
+    path.write_text(json.dumps(data))
+    with pytest.raises(CalibrationError, match=rf"{path}: detector.bands\['a'\]\[0.1\] must be a list of numbers"):
+        RL2State.load(tmp_path)
+    path.write_text("{not json")
+    with pytest.raises(CalibrationError, match=rf"{path} is not valid JSON"):
+        RL2State.load(tmp_path)
 
 
 def test_per_task_alpha_ranking_uses_each_tasks_own_rollouts_and_band():
@@ -243,3 +284,47 @@ def test_per_task_alpha_ranking_uses_each_tasks_own_rollouts_and_band():
     bands["c"] = bands["a"]
     again = rank_alphas_per_task(bands, [r for r, _ in more], [c for _, c in more], alphas, 1.0, 3, True)
     assert again["a"] == ranked["a"] and set(again) == {"a", "c"}
+
+
+def test_a_checkpoint_of_the_earlier_layout_is_named_and_converts_exactly(tiny_base_dirs, tmp_path):
+    """Before rl2_state.json, the bands sat in the weights (detector_bands) and the α in config.json: such a
+    checkpoint fails with the command that converts it, and converted it runs the same bands."""
+    from safetensors.torch import load_file, save_file
+
+    from lerobot_rl2 import RL2Config, RL2Policy
+    from lerobot_rl2.scripts.common import rl2_config_from_path
+    from lerobot_rl2.scripts.convert_checkpoint import ConvertCheckpointConfig, run
+
+    policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False))
+    ramp = np.arange(4, dtype=np.float32)
+    bands = {"*": {0.1: ramp + 10, 0.2: ramp}, "seen task": {0.1: ramp + 200, 0.2: ramp + 100}}
+    policy.set_detector_bands(bands, alpha=0.2, replan_steps=5, unseen_alpha=0.1)
+    policy.rl2_state.detector.task_alphas = {"seen task": 0.1}
+    ckpt = tmp_path / "ckpt"
+    policy.save_pretrained(ckpt)
+    want = policy.band_limits(1, ["seen task", "new task"])
+    # the earlier layout, as its code wrote it
+    config = json.loads((ckpt / "config.json").read_text())
+    config["detector"] |= {"band_tasks": ["*", "seen task"], "band_alphas": [0.1, 0.2], "band_length": 4,
+                           "band_replan_steps": 5, "task_alphas": {"seen task": 0.1}, "alpha": 0.2,
+                           "unseen_alpha": 0.1}  # fmt: skip
+    config["verifier"]["contrastive_trained"] = False
+    (ckpt / "config.json").write_text(json.dumps(config))
+    stacked = torch.tensor(np.array([[bands[t][a] for a in (0.1, 0.2)] for t in ("*", "seen task")]))
+    save_file(
+        {**load_file(str(ckpt / "model.safetensors")), "detector_bands": stacked}, str(ckpt / "model.safetensors")
+    )
+    (ckpt / "rl2_state.json").unlink()
+
+    msg = (
+        r"holds learned state in its config \(detector.band_tasks, .*verifier.contrastive_trained\), the layout "
+        rf"before rl2_state.json: convert it once with `rl2-convert-checkpoint --path={ckpt}`"
+    )
+    with pytest.raises(CalibrationError, match=msg):
+        rl2_config_from_path(str(ckpt))
+    assert "converted" in run(ConvertCheckpointConfig(path=str(ckpt)))
+    back = RL2Policy.from_pretrained(ckpt)
+    torch.testing.assert_close(back.band_limits(1, ["seen task", "new task"]), want)
+    assert back.rl2_state.detector.task_alphas == {"seen task": 0.1} and "detector_bands" not in load_file(
+        str(ckpt / "model.safetensors"))  # fmt: skip
+    assert "already has the current layout" in run(ConvertCheckpointConfig(path=str(ckpt)))

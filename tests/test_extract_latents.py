@@ -184,3 +184,29 @@ def test_action_dim_mismatch_is_a_clear_error(tiny_base_dirs, tmp_path):
     r = _cli(["--repo_id=local/toy", f"--root={root}", f"--base_policy_path={tiny_base_dirs['pi0']}",
               f"--output_dir={tmp_path / 'o'}"], check=False)  # fmt: skip
     assert r.returncode != 0 and "Action dim mismatch" in r.stderr
+
+
+def test_a_finished_output_from_another_base_is_refused_naming_both(uninterrupted, toy_dataset, tiny_base_dirs):
+    """Extracting into a finished output with another base used to return the old latents without a word."""
+    r = _cli(["--repo_id=local/toy", f"--root={toy_dataset}", f"--base_policy_path={tiny_base_dirs['pi05']}",
+              f"--output_dir={uninterrupted}", "--batch_size=4"], check=False)  # fmt: skip
+    assert r.returncode != 0
+    assert f"{uninterrupted} holds rl2 latents made from other inputs or settings" in r.stderr
+    assert "base_fingerprint: '" in r.stderr and "base_policy_path: " in r.stderr and "another --output_dir" in r.stderr
+    same = _cli(["--repo_id=local/toy", f"--root={toy_dataset}", f"--base_policy_path={tiny_base_dirs['pi0']}",
+                 f"--output_dir={uninterrupted}", "--batch_size=8"])  # fmt: skip
+    assert "already complete (same inputs)" in same.stdout  # the batch size does not change a finished dataset
+
+
+def test_resuming_with_another_batch_size_or_base_is_refused(toy_dataset, tiny_base_dirs, tmp_path):
+    """Resuming with another base (same latent size) used to mix two bases' latents in one dataset."""
+    args = ["--repo_id=local/toy", f"--root={toy_dataset}", f"--output_dir={tmp_path / 'out'}"]
+    r = _cli([*args, f"--base_policy_path={tiny_base_dirs['pi0']}", "--batch_size=4", "--stop_after_batches=1"],
+             check=False)  # fmt: skip
+    assert r.returncode == -9
+    r = _cli([*args, f"--base_policy_path={tiny_base_dirs['pi0']}", "--batch_size=8"], check=False)
+    assert r.returncode != 0 and "latent batches made from other inputs or settings (batch_size: 4 there, 8 now)" \
+        in r.stderr  # fmt: skip
+    r = _cli([*args, f"--base_policy_path={tiny_base_dirs['pi05']}", "--batch_size=4"], check=False)
+    assert r.returncode != 0 and "base_fingerprint: " in r.stderr and f"delete {tmp_path / 'out.parts'}" in r.stderr
+    assert len(list((tmp_path / "out.parts").glob("batch-*.safetensors"))) == 1  # nothing was added to them

@@ -7,12 +7,13 @@ import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import torch
 from safetensors import safe_open
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 
-HEADS = ("steering.", "detector.", "detector_bands")  # all an rl2 checkpoint may hold
+HEADS = ("steering.", "detector.")  # all an rl2 checkpoint's weights may hold (learned state: rl2_state.json)
 
 
 class LocalHub:
@@ -60,6 +61,7 @@ def test_push_uploads_heads_config_processors_and_card_then_reloads(tiny_base_di
     )
     cfg.steering.hidden_dim, cfg.steering.num_critics = 32, 2
     policy = RL2Policy(cfg)
+    policy.set_detector_bands({"*": {0.1: np.arange(5.0) + 1, 0.2: np.arange(5.0)}}, alpha=0.2, replan_steps=5)
     pre, post = make_rl2_pre_post_processors(policy.config)
     train_cfg = TrainPipelineConfig(dataset=DatasetConfig(repo_id="local/toy"), policy=policy.config, steps=10)
     # what lerobot-train does at the end of training with --policy.push_to_hub=true
@@ -75,6 +77,7 @@ def test_push_uploads_heads_config_processors_and_card_then_reloads(tiny_base_di
         "model.safetensors",
         "policy_postprocessor.json",
         "policy_preprocessor.json",
+        "rl2_state.json",
         "train_config.json",
     ], files
     with safe_open(str(repo / "model.safetensors"), framework="pt") as f:
@@ -89,3 +92,19 @@ def test_push_uploads_heads_config_processors_and_card_then_reloads(tiny_base_di
     with torch.no_grad():
         torch.testing.assert_close(reloaded.steering.velocity(e, x, 0.5), policy.steering.velocity(e, x, 0.5))
     assert reloaded.config.base_policy_path == str(tiny_base_dirs["pi0"])
+
+    # and by its Hub id: the learned state (rl2_state.json) comes down with the weights
+    import huggingface_hub
+    import lerobot.configs.policies as policies_mod
+
+    def download(repo_id: str, filename: str, **_: object) -> str:
+        path = tmp_path / "hub" / repo_id / filename
+        if not path.is_file():
+            raise huggingface_hub.errors.EntryNotFoundError(f"{filename} not in {repo_id}")
+        return str(path)
+
+    for mod in (huggingface_hub, policies_mod, pretrained_mod):
+        monkeypatch.setattr(mod, "hf_hub_download", download)
+    pulled = RL2Policy.from_pretrained("me/rl2-tiny")
+    assert pulled.rl2_state.detector.to_json() == policy.rl2_state.detector.to_json()
+    torch.testing.assert_close(pulled.band_limits(0, ["any task"]), torch.tensor([0.0]))  # alpha 0.2, step 0

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import make_batch
+from conftest import make_batch, placeholder_state
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.configs import bundled
@@ -41,9 +41,8 @@ def _policy(base_dir, mode, rephrases=None, **sampling):
     cfg = RL2Config(base_policy_path=str(base_dir), mode=mode, rephrases_path=rephrases, push_to_hub=False)
     cfg.steering.hidden_dim, cfg.steering.num_critics, cfg.steering.flow_steps = 16, 2, 4
     cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = sampling.get("p", 3), sampling.get("s", 2)
-    if mode == "compose_adaptive":  # a placeholder band, replaced by set_detector_band(...) below
-        cfg.detector.band_tasks, cfg.detector.band_alphas, cfg.detector.band_length = ["*"], [0.1], 5
-    return RL2Policy(cfg)
+    # compose_adaptive: a placeholder band, replaced by set_detector_band(...) below
+    return RL2Policy(cfg, rl2_state=placeholder_state() if mode == "compose_adaptive" else None)
 
 
 def _rollout(policy, steps=3, seed=0):
@@ -94,7 +93,7 @@ def test_adaptive_with_infinite_bands_equals_its_two_branches(pi0, rephrases_fil
     ref = _policy(pi0, reference, rephrases_file)
     ada = _policy(pi0, "compose_adaptive", rephrases_file)
     ada.config.sampling.adaptive_fallback = fallback
-    ada.load_state_dict(ref.state_dict() | {"detector_bands": ada.detector_bands}, strict=False)
+    ada.load_state_dict(ref.state_dict(), strict=False)
     ada.set_detector_band(np.full(5, band))
     a, b = _rollout(ref), _rollout(ada)
     assert torch.equal(a, b)
@@ -148,7 +147,7 @@ def test_adaptive_vanilla_fallback_mixes_the_branches_per_observation(pi0, rephr
     always = _policy(pi0, "compose_always", rephrases_file)
     ada = _policy(pi0, "compose_adaptive", rephrases_file)
     ada.config.sampling.adaptive_fallback = "vanilla"
-    ada.load_state_dict(always.state_dict() | {"detector_bands": ada.detector_bands}, strict=False)
+    ada.load_state_dict(always.state_dict(), strict=False)
     ada.set_detector_bands({TASK: {0.1: np.full(5, np.inf)}, OTHER: {0.1: np.full(5, -np.inf)},
                             "*": {0.1: np.full(5, np.inf)}})  # fmt: skip
     got, ref = step0(ada), step0(always)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import placeholder_state
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
@@ -49,8 +50,6 @@ def _config(base, mode="vanilla", rephrases=None, **kw):
     cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = kw.get("p", 3), kw.get("s", 2)
     cfg.sampling.gripper_dim, cfg.sampling.gripper_threshold = 6, 0.035
     cfg.openvla.unnorm_key = kw.get("unnorm")
-    if mode == "compose_adaptive":
-        cfg.detector.band_tasks, cfg.detector.band_alphas, cfg.detector.band_length = ["*"], [0.1], 5
     return cfg
 
 
@@ -120,7 +119,7 @@ def test_compose_candidates_are_gaussian_draws_of_an_equal_vla_head_mix(openvla_
     ],
 )
 def test_adaptive_with_infinite_bands_equals_its_two_branches(openvla_dir, rephrases_file, band, reference, fallback):
-    adaptive = RL2Policy(_config(openvla_dir, "compose_adaptive", rephrases_file))
+    adaptive = RL2Policy(_config(openvla_dir, "compose_adaptive", rephrases_file), rl2_state=placeholder_state())
     adaptive.config.sampling.adaptive_fallback = fallback
     adaptive.set_detector_band(np.full(5, band))
     ref = RL2Policy(_config(openvla_dir, reference, rephrases_file))
@@ -134,7 +133,7 @@ def test_adaptive_with_infinite_bands_equals_its_two_branches(openvla_dir, rephr
 def test_mixed_gating_plans_each_observation_with_its_branch(openvla_dir, rephrases_file, fallback):
     """Two observations, one flagged (its task's band is −∞, the other's +∞): each gets exactly the candidates of its
     branch (M = 32 Gaussian draws vs S samples per prompt, or the base's one greedy action)."""
-    policy = RL2Policy(_config(openvla_dir, "compose_adaptive", rephrases_file))
+    policy = RL2Policy(_config(openvla_dir, "compose_adaptive", rephrases_file), rl2_state=placeholder_state())
     policy.config.sampling.adaptive_fallback = fallback
     policy.set_detector_bands({TASK: {0.1: np.full(5, -np.inf)}, "*": {0.1: np.full(5, np.inf)}})
     _rollout(policy, steps=1, tasks=[TASK, OTHER])

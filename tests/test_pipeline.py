@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lerobot_rl2.calibration import RL2State
 from lerobot_rl2.eval_jobs import RUN_THREADS
 from lerobot_rl2.pipeline import MODES, SCALES, STAGES, eval_start_seed
 from lerobot_rl2.rollouts import env_seed, load_reworded_tasks
@@ -53,10 +54,10 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert det["detect_by"] == s.detector_detect_by
     assert {g["lambda_reg"] for g in det["grid"]} == set(s.detector_lambda_regs)  # the scale's grid, not the default
     final = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
-    assert final.detector.has_bands and final.base_policy_path == str(out / "base" / "checkpoints" / "last" /
-                                                                       "pretrained_model")  # fmt: skip
+    assert RL2State.load(out / "detector" / "pretrained_model").detector is not None
+    assert final.base_policy_path == str(out / "base" / "checkpoints" / "last" / "pretrained_model")
     verifier = RL2Config.from_pretrained(out / "verifier" / "pretrained_model").verifier
-    assert verifier.type == "contrastive" and verifier.contrastive_trained
+    assert verifier.type == "contrastive" and RL2State.load(out / "verifier" / "pretrained_model").contrastive_verifier
     assert 0.0 <= json.loads((out / "verifier.done.json").read_text())["top1_all"] <= 1.0
     res = json.loads((out / "results.json").read_text())
     assert res["run"]["verifier"] == "contrastive"
@@ -98,9 +99,9 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     from lerobot_rl2.sim.tasks import get_task
 
     sweep = json.loads((out / "alpha.done.json").read_text())
-    final = RL2Config.from_pretrained(out / "alpha" / "pretrained_model").detector
+    final = RL2State.load(out / "alpha" / "pretrained_model").detector
     instruction = {t: get_task(t).instruction for t in s.in_domain}
-    own = [t for t in s.in_domain if instruction[t] in final.band_tasks]  # tasks with a band of their own
+    own = [t for t in s.in_domain if instruction[t] in final.instructions]  # tasks with a band of their own
     ranked = {t: det["top_alphas_per_task"].get(instruction[t], det["top_alphas"]) for t in own}
     ranked[COMBINED_GROUP] = det["top_alphas_unseen"]  # the unseen wordings (and in-domain tasks without a band)
     assert sweep["ranked"] == ranked and set(sweep["success"]) == set(ranked) == set(sweep["chosen"])
@@ -124,7 +125,8 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert "--policy.mode=vanilla" in (out / "logs" / "detector.log").read_text()
     assert f"--policy.path={out / 'verifier' / 'pretrained_model'} " in (out / "logs" / "detector.log").read_text()
     detector_ckpt = RL2Config.from_pretrained(out / "detector" / "pretrained_model")
-    assert detector_ckpt.verifier.contrastive_trained and detector_ckpt.sampling.adaptive_fallback == "vanilla"
+    assert RL2State.load(out / "detector" / "pretrained_model").contrastive_verifier
+    assert detector_ckpt.sampling.adaptive_fallback == "vanilla"
 
 
 def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its_command(smoke, tmp_path):
@@ -364,20 +366,23 @@ def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_dete
     p = Pipeline(PipelineConfig(output_dir=str(tmp_path / "run")))
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
-    weights = {"steering.w": torch.zeros(3), "detector.lstm.w": torch.zeros(2), "detector_bands": torch.zeros(1, 1, 4)}
+    weights = {"steering.w": torch.zeros(3), "detector.lstm.w": torch.zeros(2)}
+    learned = {"format": 1, "detector": {"alpha": 0.1, "bands": {"*": {"0.1": [0, 0, 0, 0]}}}}
 
-    def fingerprints(config: dict | None = None, **changed: torch.Tensor) -> dict[str, str]:
+    def fingerprints(config: dict | None = None, state: dict | None = None, **changed: torch.Tensor) -> dict[str, str]:
         save_file({**weights, **changed}, str(ckpt / "model.safetensors"))
-        config = config or {"type": "rl2", "detector": {"hidden_dim": 8, "alpha": 0.1}}
+        config = config or {"type": "rl2", "detector": {"hidden_dim": 8, "alpha": None}}
         (ckpt / "config.json").write_text(json.dumps(config))
+        (ckpt / "rl2_state.json").write_text(json.dumps(state or learned))
         return {m: p.ckpt_fingerprint(ckpt, mode=m) for m in ("vanilla", "compose_always", "compose_adaptive")}
 
     a = fingerprints()
     for other in (
         fingerprints({"type": "rl2", "detector": {"hidden_dim": 8, "alpha": 0.3, "unseen_alpha": 0.25}}),
-        fingerprints({"type": "rl2", "detector": {"hidden_dim": 16, "alpha": 0.1}}),
+        fingerprints({"type": "rl2", "detector": {"hidden_dim": 16, "alpha": None}}),
         fingerprints(**{"detector.lstm.w": torch.ones(2)}),
-        fingerprints(detector_bands=torch.ones(1, 1, 4)),
+        fingerprints(state={"format": 1, "detector": {"alpha": 0.1, "bands": {"*": {"0.1": [1, 1, 1, 1]}}}}),
+        fingerprints(state={**learned, "detector": {**learned["detector"], "task_alphas": {"t": 0.1}}}),
     ):
         assert other["vanilla"] == a["vanilla"] and other["compose_always"] == a["compose_always"]
         assert other["compose_adaptive"] != a["compose_adaptive"]
@@ -387,6 +392,7 @@ def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_dete
         fingerprints({"type": "rl2", "n_action_steps": 5, "detector": {"hidden_dim": 8, "alpha": 0.1}}),
         fingerprints(**{"steering.w": torch.ones(3)}),
         fingerprints(**{"steering.w": torch.zeros(1, 3)}),
+        fingerprints(state={**learned, "contrastive_verifier": True}),
     ):
         assert all(other[m] != a[m] for m in a)
 

@@ -16,7 +16,7 @@ from safetensors import safe_open
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.base_loading import BaseCheckpointError
 
-HEADS = ("steering.", "detector.", "detector_bands")  # all an rl2 checkpoint may hold
+HEADS = ("steering.", "detector.")  # all an rl2 checkpoint's weights may hold (learned state: rl2_state.json)
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}

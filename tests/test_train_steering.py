@@ -13,7 +13,7 @@ import torch
 from safetensors import safe_open
 from toy_data import write_toy_dataset
 
-HEADS = ("steering.", "detector.", "detector_bands")  # all an rl2 checkpoint may hold
+HEADS = ("steering.", "detector.")  # all an rl2 checkpoint's weights may hold (learned state: rl2_state.json)
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -183,3 +183,20 @@ def test_latents_without_images_train_and_the_checkpoint_keeps_the_base_cameras(
     assert {"observation.images.front", "observation.images.wrist", "observation.state"} <= set(features)
     info = lerobot_eval(ckpt, tmp_path / "eval", "--env.image_size=32", episodes=1, episode_length=4)
     assert info["overall"]["n_episodes"] == 1
+
+
+def test_latents_of_another_base_are_refused_at_training(latent_dataset, tmp_path):
+    """The latents' metadata records the base's weights: a head is never trained on another base's latents."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_rl2 import RL2Config
+    from lerobot_rl2.tiny_bases import make_tiny_base
+
+    other = make_tiny_base("smolvla", tmp_path / "other", seed=2)  # same architecture, other weights
+    meta = LeRobotDatasetMetadata("local/toy_rl2_latents", root=latent_dataset)
+    cfg = RL2Config(base_policy_path=str(other), push_to_hub=False)
+    with pytest.raises(ValueError, match=r"were extracted from the base .* \(weights fingerprint [0-9a-f]{16}\), and "
+                                         r"this policy's base .*other' has fingerprint [0-9a-f]{16}: a head trained "
+                                         r"on them would steer another VLA"):  # fmt: skip
+        make_policy(cfg, ds_meta=meta)

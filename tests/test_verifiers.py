@@ -148,7 +148,7 @@ def test_contrastive_verifier_round_trips_in_the_checkpoint(trained_contrastive,
 
     ckpt = trained_contrastive / "pretrained_model"
     policy = RL2Policy.from_pretrained(ckpt)
-    assert policy.config.verifier.type == "contrastive" and policy.config.verifier.contrastive_trained
+    assert policy.config.verifier.type == "contrastive" and policy.rl2_state.contrastive_verifier
     saved = load_file(ckpt / "model.safetensors")
     for k, v in policy.contrastive.state_dict().items():
         assert torch.equal(saved[f"contrastive.{k}"], v)

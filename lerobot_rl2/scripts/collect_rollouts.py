@@ -36,7 +36,15 @@ class CollectRolloutsConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
+        from lerobot_rl2.inputs import check_writable
         from lerobot_rl2.scripts.common import policy_path_from_cli, rl2_config_from_path
+
+        for name in ("episodes_per_seed", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name}={getattr(self, name)}: give a positive number")
+        if not self.seeds:
+            raise ValueError("--seeds is empty: give the collection seeds, e.g. --seeds='[0,1,2]'")
+        check_writable(self.root, "--root")
 
         path, overrides = policy_path_from_cli()
         if not path:

@@ -15,7 +15,7 @@ def rl2_config_from_path(path: str, overrides: list[str] | None = None) -> Any:
     from lerobot_rl2 import RL2Config
 
     overrides = list(overrides or [])
-    saved = PreTrainedConfig.from_pretrained(path)
+    saved = _read_config(path)
     if saved.type == "rl2":
         cfg = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
         cfg.pretrained_path = Path(path)
@@ -23,6 +23,27 @@ def rl2_config_from_path(path: str, overrides: list[str] | None = None) -> Any:
     cfg = draccus.parse(config_class=RL2Config, args=[f"--base_policy_path={path}", "--push_to_hub=false", *overrides])
     cfg.pretrained_path = None
     return cfg
+
+
+def _read_config(path: str) -> Any:
+    """``PreTrainedConfig.from_pretrained(path)``; a checkpoint of the earlier layout (learned state in its config)
+    is named, with the command that converts it."""
+    import json
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_rl2.calibration import CONVERT_HINT, CalibrationError, legacy_fields
+
+    try:
+        return PreTrainedConfig.from_pretrained(path)
+    except Exception:
+        config_file = Path(path) / "config.json"
+        old = legacy_fields(json.loads(config_file.read_text())) if config_file.is_file() else []
+        if old:
+            raise CalibrationError(f"{config_file} holds learned state in its config ({', '.join(old)}), the layout "
+                                   f"before rl2_state.json: {CONVERT_HINT.replace('<checkpoint dir>', str(path))}"
+                                   ) from None  # fmt: skip
+        raise
 
 
 def load_rl2_policy(cfg: Any) -> Any:
@@ -55,21 +76,3 @@ def run_cli(config_class: type, run: Any) -> Any:
     entry.__annotations__ = {"cfg": config_class}  # parser.wrap reads the config class from the annotation
     register_third_party_plugins()
     return parser.wrap()(entry)()
-
-
-def open_dataset(repo_id: str, root: str | Path | None, root_flag: str) -> Any:
-    """``LeRobotDataset(repo_id, root=root)``, with a local ``root`` checked first: one that does not exist, is not a
-    dataset or was left half written is reported as such (LeRobot would go to the Hub and report being offline)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from lerobot_rl2.recording import check_resumable
-
-    if root is not None:
-        path = Path(root).expanduser()
-        if not path.exists():
-            raise FileNotFoundError(f"{root_flag}={root} does not exist: give the folder of a local LeRobotDataset "
-                                    "(the one that holds meta/info.json)")  # fmt: skip
-        if not (path / "meta" / "info.json").is_file():
-            raise FileNotFoundError(f"{root_flag}={root} is not a LeRobotDataset: it has no meta/info.json")
-        check_resumable(path)
-    return LeRobotDataset(repo_id, root=root)

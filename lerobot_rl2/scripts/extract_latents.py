@@ -74,7 +74,46 @@ class ExtractLatentsConfig:
 
 
 class ExtractionError(ValueError):
-    """The dataset and the base VLA do not fit together."""
+    """The dataset and the base VLA do not fit together, or an output was made from other inputs."""
+
+
+IDENTITY_FILE = "rl2_identity.json"  # in the work dir: what its batches were computed from
+# settings that change a batch's boundaries but not a finished dataset's values
+BATCHING = ("batch_size",)
+
+
+def dataset_fingerprint(root: Path) -> str:
+    """A short fingerprint of a LeRobotDataset on disk: its info.json and the names and sizes of its data and
+    episode-index files."""
+    import hashlib
+
+    h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
+    for f in sorted([*(root / "data").rglob("*.parquet"), *(root / "meta" / "episodes").rglob("*.parquet")]):
+        h.update(f"{f.relative_to(root).as_posix()}:{f.stat().st_size}".encode())
+    return h.hexdigest()[:16]
+
+
+def extraction_identity(cfg: ExtractLatentsConfig, dataset_root: Path, base_dir: Path) -> dict:
+    """What the latents depend on: the source dataset, the base's weights and every setting that changes a value
+    (or, ``batch_size``, a batch boundary of the work dir)."""
+    from lerobot_rl2.base_loading import weights_fingerprint
+
+    return {"source_repo_id": cfg.repo_id, "source_fingerprint": dataset_fingerprint(dataset_root),
+            "base_policy_path": cfg.base_policy_path, "base_policy_revision": cfg.base_policy_revision,
+            "base_fingerprint": weights_fingerprint(base_dir), "latent": asdict(cfg.latent), "horizon": cfg.horizon,
+            "discount": cfg.discount, "rewards": asdict(cfg.rewards), "seed": cfg.seed, "keep_images": cfg.keep_images,
+            "batch_size": cfg.batch_size}  # fmt: skip
+
+
+def check_identity(stored: dict, now: dict, where: Path, what: str, ignore: tuple[str, ...] = ()) -> None:
+    """Refuse to resume or reuse ``where`` (``what`` it holds) unless it was made from ``now``'s inputs."""
+    diff = [f"{k}: {stored.get(k)!r} there, {v!r} now" for k, v in now.items() if k not in ignore and
+            stored.get(k) != v]  # fmt: skip
+    if diff:
+        raise ExtractionError(
+            f"{where} holds {what} made from other inputs or settings ({'; '.join(diff)}). Re-run with the same "
+            f"ones, or give another --output_dir (or delete {where} to start over)."
+        )
 
 
 def check_compatibility(ds_features: dict, base_cfg) -> None:
@@ -133,7 +172,7 @@ def compute_batches(cfg: ExtractLatentsConfig, dataset, extractor: LatentExtract
     state.wait_for_everyone()
 
 
-def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, out: Path) -> Path:
+def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, out: Path, identity: dict) -> Path:
     """Gather all batches (each frame exactly once) and write the derived dataset with recomputed stats."""
     from lerobot.datasets.dataset_tools import modify_features, recompute_stats
     from lerobot.utils.constants import DONE, REWARD
@@ -189,6 +228,7 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
                              repo_id=repo_id)  # fmt: skip
     recompute_stats(new_ds)
     meta = {
+        "identity": identity,
         "source_repo_id": cfg.repo_id,
         "base_policy_path": cfg.base_policy_path,
         "base_policy_revision": cfg.base_policy_revision,
@@ -209,20 +249,24 @@ def run(cfg: ExtractLatentsConfig) -> Path:
     from accelerate import PartialState
 
     from lerobot_rl2.base_loading import load_base_config, load_base_policy, load_base_processors
-    from lerobot_rl2.scripts.common import open_dataset
+    from lerobot_rl2.inputs import check_writable, open_dataset
 
     for name in ("repo_id", "base_policy_path", "output_dir"):
         if not getattr(cfg, name):
             raise SystemExit(f"rl2-extract-latents: --{name} is required")
+    check_writable(cfg.output_dir, "--output_dir")
     out = Path(cfg.output_dir)
-    if (out / "meta" / META_FILE).is_file():
-        logger.info("%s already complete; nothing to do", out)
-        return out
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and any(out.iterdir()) and not (out / "meta" / META_FILE).is_file():
         raise SystemExit(f"{out} exists and was not written by rl2-extract-latents; choose another --output_dir")
     state = PartialState()
     dataset = open_dataset(cfg.repo_id, cfg.root, "--root")
-    base_cfg, _ = load_base_config(cfg.base_policy_path, cfg.base_policy_revision)
+    base_cfg, base_dir = load_base_config(cfg.base_policy_path, cfg.base_policy_revision)
+    identity = extraction_identity(cfg, Path(dataset.root), base_dir)
+    if (out / "meta" / META_FILE).is_file():
+        stored = json.loads((out / "meta" / META_FILE).read_text()).get("identity", {})
+        check_identity(stored, identity, out, "rl2 latents", ignore=BATCHING)
+        print(f"{out} already complete (same inputs); nothing to do")
+        return out
     check_compatibility(dataset.meta.features, base_cfg)
     device = cfg.device or str(state.device)
     policy, base_dir = load_base_policy(cfg.base_policy_path, cfg.base_policy_revision, device=device)
@@ -230,6 +274,13 @@ def run(cfg: ExtractLatentsConfig) -> Path:
     extractor = LatentExtractor(policy, pre, post, cfg.latent, seed=cfg.seed)
     work = Path(cfg.work_dir or f"{out}.parts")
     work.mkdir(parents=True, exist_ok=True)
+    if (work / IDENTITY_FILE).is_file():
+        check_identity(json.loads((work / IDENTITY_FILE).read_text()), identity, work, "latent batches")
+    elif any(work.glob("batch-*.safetensors")):
+        raise ExtractionError(f"{work} holds latent batches of unknown origin (no {IDENTITY_FILE}): delete it to "
+                              "start over, or give another --work_dir")  # fmt: skip
+    else:
+        (work / IDENTITY_FILE).write_text(json.dumps(identity, indent=2))
     (work / "config.json").write_text(json.dumps(draccus.encode(cfg), indent=2, default=str))
     compute_batches(cfg, dataset, extractor, work)
     if state.is_main_process:
@@ -238,7 +289,7 @@ def run(cfg: ExtractLatentsConfig) -> Path:
         if staging.exists():
             shutil.rmtree(staging)
         staging.parent.mkdir(parents=True, exist_ok=True)
-        assemble(cfg, dataset, work, extractor.latent_dim, staging)
+        assemble(cfg, dataset, work, extractor.latent_dim, staging, identity)
         if out.exists():
             out.rmdir()
         os.replace(staging, out)

@@ -42,6 +42,16 @@ class MakeDemosConfig:
     action_noise: float = 0.005  # Gaussian noise on each expert action (joint targets; Meta-World: in [-1, 1])
     max_attempts_factor: int = 3  # give up on a task after this many attempts per wanted episode
 
+    def __post_init__(self) -> None:
+        for name in ("episodes_per_task", "image_size", "max_attempts_factor"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name}={getattr(self, name)}: give a positive number")
+        if not self.tasks:
+            raise ValueError("--tasks is empty: name the tasks to record, e.g. --tasks='[cube_in_toolbox]'")
+        from lerobot_rl2.inputs import check_writable
+
+        check_writable(self.root, "--root")
+
 
 def _features(image_size: int, use_videos: bool) -> dict:
     from lerobot_rl2.sim import CAMERAS

@@ -61,6 +61,9 @@ def _same_base(a: str, b: str) -> bool:
 
 def run(cfg: TrainDetectorConfig) -> dict:
     from lerobot_rl2 import make_rl2_pre_post_processors
+    from lerobot_rl2.inputs import check_writable
+
+    check_writable(cfg.output_dir, "--output_dir")
     from lerobot_rl2.detector_training import train_and_calibrate
     from lerobot_rl2.plotting import plot_detector
     from lerobot_rl2.rollouts import RolloutError, load_rollouts

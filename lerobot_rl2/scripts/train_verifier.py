@@ -84,6 +84,10 @@ def _spaced(ex, n: int):
 def run(cfg: TrainVerifierConfig) -> dict:
     import matplotlib
 
+    from lerobot_rl2.inputs import check_writable
+
+    check_writable(cfg.output_dir, "--output_dir")
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import torch
@@ -97,8 +101,9 @@ def run(cfg: TrainVerifierConfig) -> dict:
         top1_accuracy,
         train_verifier,
     )
+    from lerobot_rl2.inputs import open_dataset
     from lerobot_rl2.rephrases import load_rephrases
-    from lerobot_rl2.scripts.common import load_rl2_policy, open_dataset, rl2_config_from_path
+    from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
 
     vc = cfg.verifier
     ds = open_dataset(cfg.dataset_repo_id, cfg.dataset_root, "--dataset_root")
@@ -113,7 +118,9 @@ def run(cfg: TrainVerifierConfig) -> dict:
     if len(set(ex.instructions)) < 2:
         raise ValueError("the verifier learns which actions fit which instruction: give demos of at least two tasks")
     pcfg = rl2_config_from_path(cfg._policy_path, [*cfg._policy_overrides, f"--device={cfg.device}"])
-    pcfg.verifier = VerifierConfig(**{**asdict(vc), "type": "contrastive", "contrastive_trained": True})
+    # the contrastive model is installed once trained (install_contrastive_verifier); until then the candidates are
+    # sampled with the --verifier.* sizes under a verifier that needs no weights
+    pcfg.verifier = VerifierConfig(**{**asdict(vc), "type": "random"})
     torch.manual_seed(cfg.seed)  # heads that a base-only --policy.path leaves untrained start from the same weights
     policy = load_rl2_policy(pcfg).eval()
     ranked = val_ranked = None
@@ -130,7 +137,7 @@ def run(cfg: TrainVerifierConfig) -> dict:
     if val_ranked is not None:
         metrics |= candidate_ranking(model, val_ranked)
 
-    policy.contrastive.load_state_dict(model.state_dict())
+    policy.install_contrastive_verifier(model, vc)
     out = Path(cfg.output_dir)
     ckpt = out / "pretrained_model"
     policy.save_pretrained(ckpt)
