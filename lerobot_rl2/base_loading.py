@@ -113,6 +113,28 @@ class _KeyName(str):
         return self
 
 
+def check_safetensors(path: str | Path, what: str) -> None:
+    """Raise :class:`BaseCheckpointError` naming ``path`` unless it is a whole safetensors file: a readable header,
+    and as many bytes as the header's tensors need (a truncated download or copy has fewer)."""
+    import struct
+
+    path = Path(path)
+    size = path.stat().st_size
+    try:
+        with path.open("rb") as fh:
+            (n,) = struct.unpack("<Q", fh.read(8))
+            if n > size - 8:
+                raise ValueError(f"its header claims {n} bytes and the file has {size}")
+            header = json.loads(fh.read(n))
+        end = max((t["data_offsets"][1] for k, t in header.items() if k != "__metadata__"), default=0)
+    except (ValueError, KeyError, TypeError, struct.error) as e:
+        raise BaseCheckpointError(f"{what} {str(path)!r} is not a readable safetensors file ({e}): the checkpoint is "
+                                  "corrupt or was not fully written; save or download it again") from None  # fmt: skip
+    if size < 8 + n + end:
+        raise BaseCheckpointError(f"{what} {str(path)!r} is truncated: {size} bytes, its header needs {8 + n + end}; "
+                                  "it was not fully written or downloaded: save or download it again")  # fmt: skip
+
+
 def verify_weights_loaded(policy: PreTrainedPolicy, weights_file: Path) -> None:
     """Check that every tensor of ``weights_file`` was loaded into ``policy`` unchanged, and that every
     parameter of ``policy`` came from the file. Raises :class:`BaseCheckpointError` otherwise."""
@@ -199,6 +221,7 @@ def load_base_policy(
     if device is not None:
         cfg.device = device
     policy_cls = get_policy_class(cfg.type)
+    check_safetensors(base_dir / SAFETENSORS_SINGLE_FILE, "Base VLA weights")
     with _sizes_context(base_dir):
         policy = policy_cls.from_pretrained(str(base_dir), config=cfg)
     verify_weights_loaded(policy, base_dir / SAFETENSORS_SINGLE_FILE)

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from .base_loading import (
     OPENVLA,
     base_kind,
+    check_safetensors,
     load_base_policy,
     load_base_processors,
     resolve_base_dir,
@@ -301,6 +302,7 @@ class RL2Policy(PreTrainedPolicy):
         (torch would only report a size mismatch)."""
         from safetensors import safe_open
 
+        check_safetensors(model_file, "The rl2 heads' weights")
         state = model.state_dict()
         bad = []
         with safe_open(model_file, framework="pt") as f:

@@ -440,8 +440,10 @@ class Pipeline:
                                  "--output_dir")  # fmt: skip
 
     def run(self) -> Path:
+        """Run the stages of ``--stages`` in order; returns where the report is (written by the report stage)."""
         self._check_same_scale()
         todo = [s for s in STAGES if s in self.cfg.stages]
+        self.check_prerequisites(todo)
         for stage in self.cfg.redo:
             self.clear(stage)
         for stage in (bar := tqdm(todo, desc="rl2-pipeline", unit="stage")):
@@ -457,6 +459,16 @@ class Pipeline:
                                                          "scale": asdict(self.s),
                                                          **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
+
+    def check_prerequisites(self, todo: list[str]) -> None:
+        """Refuse, before any work, a stage whose previous stage has neither run in this output dir nor is about to
+        (the stages form one chain: each reads what the one before wrote)."""
+        for stage in todo:
+            i = STAGES.index(stage)
+            before = STAGES[i - 1] if i else None
+            if before and before not in todo and not self.done_file(before).is_file():
+                raise ValueError(f"stage {stage} reads what stage {before} writes, and {before} has not run in "
+                                 f"{self.out}: add it to --stages (or leave --stages out to run them all)")  # fmt: skip
 
     def clear(self, stage: str) -> None:
         """Remove what ``stage`` wrote (:data:`STAGE_OUTPUTS`) and its done file (``--redo``)."""

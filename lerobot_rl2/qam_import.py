@@ -44,6 +44,8 @@ QAM_TO_RL2 = {
 
 def load_qam_pickle(path: str | Path) -> dict[str, Any]:
     """Unpickle a QAM checkpoint. Arrays saved from JAX need ``jax`` installed to unpickle."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"--pickle={path} does not exist: give the QAM checkpoint file (params_<step>.pkl)")
     try:
         with open(path, "rb") as f:
             return pickle.load(f)
@@ -51,6 +53,9 @@ def load_qam_pickle(path: str | Path) -> dict[str, Any]:
         raise ModuleNotFoundError(
             f"{path} holds {e.name} objects; install it to read the checkpoint (`pip install jax`)."
         ) from e
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as e:
+        raise ValueError(f"{path} is not a QAM checkpoint pickle ({type(e).__name__}: {e}): give the params_<step>.pkl "
+                         "that QAM's training script saves") from None  # fmt: skip
 
 
 def find_params(tree: Any) -> dict[str, Any]:

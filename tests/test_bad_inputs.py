@@ -83,6 +83,11 @@ def _cases(tmp: Path) -> list[tuple[str, list[str], str]]:
         ("rl2-pipeline", ["--scale=smal"], r"rl2-pipeline: error: --scale='smal': choose one of \['paper', 'small'"),
         ("rl2-pipeline", ["--stages=[demos,evals]"], r"unknown --stages / --redo \['evals'\]; stages are \['demos'"),
         ("rl2-pipeline", ["--jobs=0"], r"--jobs=0: give at least 1"),
+        (
+            "rl2-pipeline",
+            [f"--output_dir={tmp / 'p'}", "--stages=[eval,report]"],
+            r"stage eval reads what stage alpha writes, and alpha has not run in .*: add it to --stages",
+        ),
         ("rl2-pipeline", [f"--output_dir={a_file}/run"], r"--output_dir=.*a_file/run cannot be created: .* is a file"),
         ("rl2-make-demos", ["--episodes_per_task=0"], r"--episodes_per_task=0: give a positive number"),
         ("rl2-make-demos", [f"--root={tmp / 'd'}", "--tasks=[nope]"], r"unknown piperx task 'nope'; known: \["),
@@ -164,3 +169,78 @@ def test_a_bad_command_line_ends_with_one_line_and_no_traceback(tmp_path):
     r = subprocess.run([str(BIN / "rl2-pipeline"), "--scale=smal"], capture_output=True, text=True,
                        env={**env, "RL2_TRACEBACK": "1"}, timeout=300, cwd=tmp_path)  # fmt: skip
     assert "Traceback" in r.stderr and "choose one of" in r.stderr
+
+
+GOOD_TASK = {"instruction": "put the cube in the toolbox", "container": "toolbox",
+             "object": {"shape": "box", "size": [0.015, 0.015, 0.015], "rgba": [1, 0, 0, 1]}}  # fmt: skip
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"object": {**GOOD_TASK["object"], "size": [0.01, "a", 0.01]}},
+     r"object.size \(a box\) must be a list of 3 numbers, got \[0.01, 'a', 0.01\]"),
+    ({"object": {**GOOD_TASK["object"], "shape": "cone"}}, r"object.shape='cone': choose one of \['box'"),
+    ({"object": {**GOOD_TASK["object"], "rgba": [1, 0, 0]}}, r"object.rgba must be a list of 4 numbers"),
+    ({"object": {**GOOD_TASK["object"], "mass": 0}}, r"object.mass must be a positive number"),
+    ({"object": "cube"}, r"object must be a mapping with shape, size and rgba"),
+    ({"object_xy": [[0.3, 0.2], [0.0, 0.1]]}, r"object_xy\[0\] is a range \[low, high\] and its low 0.3 is above its "
+                                              r"high 0.2"),
+    ({"light": [0.5]}, r"light must be a list of 2 numbers"),
+    ({"container": "bucket"}, r"container='bucket': choose one of \['toolbox', 'basket', 'plate', 'towel'\]"),
+    ({"max_steps": -1}, r"max_steps must be a positive integer, got -1"),
+    ({"container": None, "_drop": "container"}, r"missing task fields \['container'\]"),
+    ({"wheels": 4}, r"unknown task fields \['wheels'\]"),
+    ({"distractors": {"tape": {"shape": "cylinder", "size": [0.02], "rgba": [1, 1, 0, 1]}}},
+     r"distractors\['tape'\].size \(a cylinder\) must be a list of 2 numbers"),
+])  # fmt: skip
+def test_task_file_errors_name_the_file_the_task_and_the_field(tmp_path, change, message):
+    import yaml
+
+    from lerobot_rl2.sim.tasks import TaskSpecError, load_task_file
+
+    task = {**GOOD_TASK, **{k: v for k, v in change.items() if not k.startswith("_")}}
+    task.pop(change.get("_drop", "_none"), None)
+    path = tmp_path / "tasks.yaml"
+    path.write_text(yaml.safe_dump({"good": GOOD_TASK, "bad": task}))
+    with pytest.raises(TaskSpecError, match=rf"{path}: task 'bad': {message}"):
+        load_task_file(path)
+
+
+def test_a_task_file_that_is_not_yaml_or_not_a_mapping_is_named(tmp_path):
+    from lerobot_rl2.sim.tasks import TaskSpecError, load_task_file
+
+    (tmp_path / "a.yaml").write_text("good: [unclosed")
+    with pytest.raises(TaskSpecError, match=r"a.yaml is not valid YAML"):
+        load_task_file(tmp_path / "a.yaml")
+    (tmp_path / "b.yaml").write_text("- just\n- a list\n")
+    with pytest.raises(TaskSpecError, match=r"b.yaml must map task names to their fields, got list"):
+        load_task_file(tmp_path / "b.yaml")
+    (tmp_path / "c.yaml").write_text("good: 3\n")
+    with pytest.raises(TaskSpecError, match=r"c.yaml: task 'good': a task must be a mapping of its fields, got 3"):
+        load_task_file(tmp_path / "c.yaml")
+
+
+def test_a_truncated_weights_file_is_named_before_loading(tiny_base_dirs, tmp_path):
+    import shutil
+
+    from lerobot_rl2.base_loading import BaseCheckpointError, load_base_policy
+
+    base = tmp_path / "base"
+    shutil.copytree(tiny_base_dirs["pi0"], base)
+    weights = base / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1000])  # a download cut short
+    with pytest.raises(BaseCheckpointError, match=rf"Base VLA weights '{weights}' is truncated: \d+ bytes, its header "
+                                                  r"needs \d+; .*save or download it again"):  # fmt: skip
+        load_base_policy(base)
+    weights.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all")
+    with pytest.raises(BaseCheckpointError, match=rf"'{weights}' is not a readable safetensors file"):
+        load_base_policy(base)
+
+
+def test_a_garbage_or_missing_qam_pickle_is_named(tmp_path):
+    from lerobot_rl2.qam_import import load_qam_pickle
+
+    (tmp_path / "params.pkl").write_bytes(b"this is not a pickle")
+    with pytest.raises(ValueError, match=r"params.pkl is not a QAM checkpoint pickle \(UnpicklingError"):
+        load_qam_pickle(tmp_path / "params.pkl")
+    with pytest.raises(FileNotFoundError, match=r"--pickle=.*nope.pkl does not exist"):
+        load_qam_pickle(tmp_path / "nope.pkl")

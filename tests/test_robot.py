@@ -117,6 +117,31 @@ def test_ten_thousand_fuzzed_actions_never_leave_the_limits_or_the_step(robot):
     np.testing.assert_allclose(bus[-1], sent[-1][:6], atol=q)
 
 
+def test_malformed_actions_are_refused_and_nothing_is_sent(robot):
+    """An extra key (an action meant for another robot), an array or a string as a joint value: refused before
+    the bus, each naming the key."""
+    robot.connect()
+    sim = robot._sim
+    time.sleep(0.3)
+    before = len(sim.joint_commands)
+    good = _act(np.zeros(7))
+    for bad, msg in (
+        ({**good, "joint_7.pos": 0.1}, r"keys this arm does not take: \['joint_7.pos'\]"),
+        (
+            {**good, "joint_2.pos": np.zeros(3)},
+            r"action\['joint_2.pos'\] must be one number, got an "
+            r"array of shape \(3,\)",
+        ),
+        ({**good, "gripper.pos": "open"}, r"action\['gripper.pos'\] must be a number .* got 'open'"),
+    ):
+        with pytest.raises(UnsafeActionError, match=msg):
+            robot.send_action(bad)
+    time.sleep(0.3)
+    assert len(sim.joint_commands) == before  # nothing reached the bus
+    sent = robot.send_action({**good, "joint_1.pos": np.array([0.01])})  # a one-element array is one number
+    assert sent["joint_1.pos"] == pytest.approx(0.01)
+
+
 def test_bus_silence_holds_and_raises_one_clear_error(robot, caplog):
     robot.connect()
     sim = robot._sim

@@ -281,7 +281,11 @@ class PiperXRobot(Robot):
         missing = [f"{m}.pos" for m in MOTORS if f"{m}.pos" not in action]
         if missing:
             raise UnsafeActionError(f"action lacks {missing}; a piperx action has {list(self.action_features)}")
-        target = [float(action[f"{m}.pos"]) for m in MOTORS]
+        extra = sorted(set(action) - {f"{m}.pos" for m in MOTORS})
+        if extra:  # a policy or teleop for another robot: refuse rather than drop what it meant to command
+            raise UnsafeActionError(f"action has keys this arm does not take: {extra}; a piperx action has exactly "
+                                    f"{list(self.action_features)} (nothing was sent)")  # fmt: skip
+        target = [_scalar(action[f"{m}.pos"], f"{m}.pos") for m in MOTORS]
         with self._lock:
             if self._held:  # after connect / a watchdog hold: start from where the arm is
                 self.limiter.reset(self._measured())
@@ -332,3 +336,16 @@ class PiperXRobot(Robot):
             self._hold()
         except Exception as e:  # the bus may be gone: the arm's own firmware then holds its last target
             logger.error("%s: hold command failed too: %s", self, e)
+
+
+def _scalar(value: Any, key: str) -> float:
+    """One joint target as a float; an array of one element is one, anything else an error (nothing is sent)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UnsafeActionError(f"action[{key!r}] must be a number (rad; m for the gripper), got {value!r} (nothing "
+                                "was sent)") from None  # fmt: skip
+    if arr.size != 1:
+        raise UnsafeActionError(f"action[{key!r}] must be one number, got an array of shape {arr.shape} (nothing was "
+                                "sent)")  # fmt: skip
+    return float(arr.reshape(-1)[0])

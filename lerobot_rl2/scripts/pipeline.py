@@ -23,7 +23,10 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = draccus.parse(PipelineConfig)
     out = Pipeline(cfg).run()
-    print(f"results: {out}")
+    if out.is_file():
+        print(f"results: {out}")
+    else:
+        print(f"stages {cfg.stages} done in {cfg.output_dir}; no results yet: the report stage writes {out.name}")
 
 
 if __name__ == "__main__":

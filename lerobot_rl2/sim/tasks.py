@@ -14,6 +14,35 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+CONTAINERS = ("toolbox", "basket", "plate", "towel")
+SPLITS = ("in_domain", "unseen_object", "ood_prompt", "custom")
+SIZES = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}  # MuJoCo geom size entries per shape
+
+
+class TaskSpecError(ValueError):
+    """A task definition (a YAML task file, or ``--env.*``) that cannot be built, naming the field."""
+
+
+def _numbers(value: object, n: int | None, where: str, lo: float | None = None, hi: float | None = None
+             ) -> tuple[float, ...]:  # fmt: skip
+    """``value`` as a tuple of ``n`` numbers (any count when None) within [lo, hi]."""
+    if isinstance(value, str) or not hasattr(value, "__iter__"):
+        raise TaskSpecError(f"{where} must be a list of {n or 'some'} numbers, got {value!r}")
+    out = tuple(value)
+    numeric = all(isinstance(x, int | float) and not isinstance(x, bool) for x in out)
+    if not numeric or (n is not None and len(out) != n):
+        raise TaskSpecError(f"{where} must be a list of {n or 'some'} numbers, got {value!r}")
+    if (lo is not None and min(out, default=lo) < lo) or (hi is not None and max(out, default=hi) > hi):
+        raise TaskSpecError(f"{where} must lie in [{lo}, {hi}], got {value!r}")
+    return tuple(float(x) for x in out)
+
+
+def _range(value: object, where: str, lo: float | None = None) -> tuple[float, float]:
+    a, b = _numbers(value, 2, where, lo=lo)
+    if a > b:
+        raise TaskSpecError(f"{where} is a range [low, high] and its low {a} is above its high {b}")
+    return a, b
+
 
 @dataclass
 class ObjectSpec:
@@ -21,6 +50,14 @@ class ObjectSpec:
     size: tuple[float, ...]  # MuJoCo geom size (half extents / radius, half-length)
     rgba: tuple[float, float, float, float]
     mass: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.shape not in SIZES:
+            raise TaskSpecError(f"object.shape={self.shape!r}: choose one of {list(SIZES)}")
+        self.size = _numbers(self.size, SIZES[self.shape], f"object.size (a {self.shape})", lo=1e-4)
+        self.rgba = _numbers(self.rgba, 4, "object.rgba", 0.0, 1.0)
+        if not isinstance(self.mass, int | float) or isinstance(self.mass, bool) or self.mass <= 0:
+            raise TaskSpecError(f"object.mass must be a positive number (kg), got {self.mass!r}")
 
 
 @dataclass
@@ -38,29 +75,58 @@ class TaskSpec:
     split: str = "in_domain"  # in_domain | unseen_object | ood_prompt | custom
     max_steps: int = 120
 
+    def __post_init__(self) -> None:
+        for name in ("name", "instruction"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name).strip():
+                raise TaskSpecError(f"{name} must be a non-empty string, got {getattr(self, name)!r}")
+        if self.container not in CONTAINERS:
+            raise TaskSpecError(f"container={self.container!r}: choose one of {list(CONTAINERS)}")
+        if self.split not in SPLITS:
+            raise TaskSpecError(f"split={self.split!r}: choose one of {list(SPLITS)}")
+        self.container_rgba = _numbers(self.container_rgba, 4, "container_rgba", 0.0, 1.0)
+        for name in ("object_xy", "container_xy", "distractor_xy"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not hasattr(value, "__len__") or len(value) != 2:
+                raise TaskSpecError(f"{name} must be [[x_low, x_high], [y_low, y_high]], got {value!r}")
+            setattr(self, name, tuple(_range(r, f"{name}[{i}]") for i, r in enumerate(value)))
+        self.light = _range(self.light, "light", lo=0.0)
+        if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool) or self.max_steps < 1:
+            raise TaskSpecError(f"max_steps must be a positive integer, got {self.max_steps!r}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def _obj(d: dict) -> ObjectSpec:
-    return ObjectSpec(shape=d["shape"], size=tuple(d["size"]), rgba=tuple(d["rgba"]), mass=d.get("mass", 0.05))
+def _obj(d: object, where: str = "object") -> ObjectSpec:
+    if not isinstance(d, dict) or not {"shape", "size", "rgba"} <= set(d):
+        raise TaskSpecError(f"{where} must be a mapping with shape, size and rgba (and optionally mass), got {d!r}")
+    extra = set(d) - {"shape", "size", "rgba", "mass"}
+    if extra:
+        raise TaskSpecError(f"{where} has unknown fields {sorted(extra)}; known: mass, rgba, shape, size")
+    try:
+        return ObjectSpec(shape=d["shape"], size=d["size"], rgba=d["rgba"], mass=d.get("mass", 0.05))
+    except TaskSpecError as e:
+        raise TaskSpecError(str(e).replace("object.", f"{where}.", 1)) from None
 
 
 def task_from_dict(d: dict) -> TaskSpec:
-    """A TaskSpec from plain data (YAML / JSON / --env.* options); unknown keys are an error."""
+    """A TaskSpec from plain data (YAML / JSON / --env.* options), validated (:class:`TaskSpecError` names the
+    field); unknown keys are an error."""
+    if not isinstance(d, dict):
+        raise TaskSpecError(f"a task must be a mapping of its fields, got {d!r}")
     known = set(TaskSpec.__dataclass_fields__)
     extra = set(d) - known
     if extra:
-        raise ValueError(f"unknown task fields {sorted(extra)}; known: {sorted(known)}")
+        raise TaskSpecError(f"unknown task fields {sorted(extra)}; known: {sorted(known)}")
+    missing = [k for k in ("instruction", "object", "container") if k not in d]
+    if missing:
+        raise TaskSpecError(f"missing task fields {missing}")
     d = dict(d)
     d["object"] = _obj(d["object"])
-    d["distractors"] = {k: _obj(v) for k, v in d.get("distractors", {}).items()}
-    for k in ("object_xy", "container_xy", "distractor_xy"):
-        if k in d:
-            d[k] = tuple(tuple(r) for r in d[k])
-    for k in ("container_rgba", "light"):
-        if k in d:
-            d[k] = tuple(d[k])
+    distractors = d.get("distractors", {})
+    if not isinstance(distractors, dict):
+        raise TaskSpecError(f"distractors must map names to objects, got {distractors!r}")
+    d["distractors"] = {k: _obj(v, f"distractors[{k!r}]") for k, v in distractors.items()}
     return TaskSpec(**d)
 
 
@@ -108,8 +174,19 @@ def load_task_file(path: str | Path) -> dict[str, TaskSpec]:
     from lerobot_rl2.configs import resolve_table
 
     p = resolve_table(path, "--env.task_file")
-    data = yaml.safe_load(p.read_text()) if p.suffix in (".yaml", ".yml") else json.loads(p.read_text())
-    return {name: task_from_dict({"name": name, **spec}) for name, spec in data.items()}
+    try:
+        data = yaml.safe_load(p.read_text()) if p.suffix in (".yaml", ".yml") else json.loads(p.read_text())
+    except (yaml.YAMLError, json.JSONDecodeError) as e:
+        raise TaskSpecError(f"{p} is not valid {'YAML' if p.suffix in ('.yaml', '.yml') else 'JSON'}: {e}") from None
+    if not isinstance(data, dict):
+        raise TaskSpecError(f"{p} must map task names to their fields, got {type(data).__name__}")
+    tasks = {}
+    for name, spec in data.items():
+        try:
+            tasks[name] = task_from_dict({"name": name, **spec} if isinstance(spec, dict) else spec)
+        except TaskSpecError as e:
+            raise TaskSpecError(f"{p}: task {name!r}: {e}") from None
+    return tasks
 
 
 def get_task(name: str, task_file: str | Path | None = None) -> TaskSpec:
