@@ -52,6 +52,7 @@ from .latent_extraction import (
     episode_ends,
 )
 from .openvla import OpenVLABase, OpenVLAExtractor
+from .recording import fault_point
 from .rephrases import load_rephrases, prompts_for
 from .steering import SteeringBatch, make_steering_head, network_param_groups
 from .telemetry import TelemetryWriter
@@ -457,8 +458,19 @@ class RL2Policy(PreTrainedPolicy):
         """One QAM / BC update's losses on a lerobot-train batch (``reduction`` other than mean unsupported)."""
         if reduction != "mean":
             raise ValueError("rl2 trains with reduction='mean' only (no per-sample weighting)")
-        sb = self.steering_batch(batch)
-        loss, info = self.steering.compute_losses(sb)
+        fault_point("train_step")  # kill-and-resume tests (LEROBOT_RL2_FAULT); a no-op otherwise
+        head = self.steering
+        if int(head.noise_seed) < 0:  # the first update: from lerobot-train's --seed, then kept in the checkpoint
+            head.noise_seed.fill_(int(torch.randint(0, 2**31 - 1, ())))
+        seed = int(head.noise_seed) * 1_000_003 + int(head.updates)
+        head.updates += 1
+        # the update's noise depends on (noise_seed, update number) only, not on what else drew from torch's RNG
+        # before it: a run resumed from a checkpoint draws what the uninterrupted run drew
+        device = next(head.parameters()).device
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            torch.manual_seed(seed)
+            sb = self.steering_batch(batch)
+            loss, info = head.compute_losses(sb)
         return loss, info
 
     def _normalized_head_actions(self, batch: dict[str, Any]) -> Tensor:

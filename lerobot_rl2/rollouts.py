@@ -41,6 +41,8 @@ from tqdm import tqdm
 from .latent_extraction import LATENT, RL2_PREFIX
 from .recording import CrashSafeRecorder, fault_point
 
+logger = logging.getLogger(__name__)
+
 META = "rl2_rollouts.json"
 PER_STEP = f"{RL2_PREFIX}per_step"
 REPLAN, INFERENCE_STEP = "rl2.replan", "rl2.inference_step"
@@ -153,8 +155,11 @@ def collect_rollouts(
     done = episodes_done(root) if rec.exists else set()
     plan = [(ti, s, e) for ti in range(len(env_tasks)) for s in seeds for e in range(episodes_per_seed)]
     todo = [k for k in plan if k not in done]
-    if not todo:
-        raise RolloutError(f"nothing to collect: {root} already holds all {len(plan)} episodes")
+    if not plan:
+        raise RolloutError("nothing to collect: no task, seed or episode was given")
+    if not todo:  # complete already: the re-run of a finished collection
+        logger.info("%s already holds all %d episodes", root, len(plan))
+        return rec.read()
     bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="rollouts", unit="ep")
     policy.record_latents = True
     try:

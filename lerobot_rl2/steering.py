@@ -152,6 +152,7 @@ class SteeringHead(nn.Module):
         self.actor = VelocityField(obs_dim, self.act_dim, cfg.hidden_dim, cfg.num_layers)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.target_prior = copy.deepcopy(self.prior).requires_grad_(False)
+        add_update_counter(self)
 
     # ------------------------------------------------------------------------------- inference
     @property
@@ -290,6 +291,17 @@ class SteeringHead(nn.Module):
                 tp.lerp_(p, tau)
 
 
+def add_update_counter(head: nn.Module) -> None:
+    """Buffers that make a training run's noise a function of the update number (saved in the checkpoint, so a
+    resumed run draws what an uninterrupted one does): ``updates`` so far and ``noise_seed`` (-1 until the first
+    update draws it from torch's RNG, which lerobot-train seeds with ``--seed``). See ``RL2Policy.forward``."""
+    head.register_buffer("updates", torch.zeros((), dtype=torch.long))
+    head.register_buffer("noise_seed", torch.full((), -1, dtype=torch.long))
+
+
+UPDATE_COUNTERS = ("updates", "noise_seed")
+
+
 def network_param_groups(head: nn.Module) -> list[dict]:
     """One optimizer parameter group per trainable network of a steering head (critic, prior, actor / policy;
     loose parameters such as CQL's temperature form one more), for per-network gradient clipping."""
@@ -339,6 +351,7 @@ class CQLSteeringHead(nn.Module):
         self.policy = TanhGaussianActor(obs_dim, self.act_dim, cfg.hidden_dim, cfg.num_layers, self.scale)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.cql_init_temperature)))
         self.target_entropy = -float(self.act_dim)
+        add_update_counter(self)
 
     def q_values(self, obs: Tensor, actions: Tensor, target: bool = False) -> Tensor:
         net = self.target_critic if target else self.critic

@@ -84,7 +84,8 @@ def test_converted_head_reproduces_the_flax_networks():
         DEPTH,
     )
     head = SteeringHead(cfg, obs_dim)
-    head.load_state_dict(convert_qam_params(params), strict=True)
+    missing, unexpected = head.load_state_dict(convert_qam_params(params), strict=False)
+    assert not unexpected and set(missing) == {"updates", "noise_seed"}  # every network, only the counters left
 
     rng = np.random.default_rng(1)
     e, x, s = rng.normal(size=(5, OBS)), rng.normal(size=(5, ACT)), 0.3

@@ -162,3 +162,20 @@ def test_a_partly_written_dataset_without_journal_is_refused_with_what_to_do(tmp
         CrashSafeRecorder(root, "local/t").dataset()
     (tmp_path / "index.parquet").rename(index[0])
     assert CrashSafeRecorder(root, "local/t").dataset().meta.total_episodes == 1  # whole again: resumes
+
+
+def test_rl2_pipeline_killed_in_its_demos_stage_resumes_exactly(tmp_path):
+    """The pipeline's own demos stage (rl2-make-demos as it runs it) killed mid-recording: re-running the pipeline
+    ends with the demos an uninterrupted pipeline records."""
+
+    def pipeline(out: Path, fault: str | None = None) -> subprocess.CompletedProcess:
+        env = {k: v for k, v in os.environ.items() if k != FAULT_ENV} | ({FAULT_ENV: fault} if fault else {})
+        return subprocess.run([str(BIN / "rl2-pipeline"), "--scale=smoke", "--stages=[demos]", f"--output_dir={out}"],
+                              capture_output=True, text=True, env=env, timeout=900)  # fmt: skip
+
+    assert (r := pipeline(tmp_path / "straight")).returncode == 0, r.stderr[-3000:]
+    killed = pipeline(tmp_path / "killed", "saved:4")
+    assert killed.returncode != 0 and "rl2-make-demos" in killed.stderr + killed.stdout
+    assert (r := pipeline(tmp_path / "killed")).returncode == 0, r.stderr[-3000:]
+    assert "no results yet: the report stage writes results.md" in r.stdout
+    assert_same_dataset(tmp_path / "killed" / "demos", tmp_path / "straight" / "demos")

@@ -200,3 +200,32 @@ def test_latents_of_another_base_are_refused_at_training(latent_dataset, tmp_pat
                                          r"this policy's base .*other' has fingerprint [0-9a-f]{16}: a head trained "
                                          r"on them would steer another VLA"):  # fmt: skip
         make_policy(cfg, ds_meta=meta)
+
+
+def test_lerobot_train_killed_mid_run_resumes_to_the_uninterrupted_weights(latent_dataset, tiny_base_dirs, tmp_path):
+    """SIGKILL after step 4's checkpoint, at step 5; `--resume=true` from the last checkpoint ends at step 6 with the
+    weights an uninterrupted run has (LeRobot restores the RNG and the sampler's position; the heads draw all their
+    noise from torch's RNG)."""
+    from lerobot_rl2.recording import FAULT_ENV
+
+    def train(out: Path, *extra: str, fault: str | None = None) -> subprocess.CompletedProcess:
+        env = {k: v for k, v in ENV.items() if k != FAULT_ENV} | ({FAULT_ENV: fault} if fault else {})
+        args = extra or ("--policy.type=rl2", f"--policy.base_policy_path={tiny_base_dirs['smolvla']}", *HEAD,
+                         "--dataset.repo_id=local/toy_rl2_latents", f"--dataset.root={latent_dataset}", "--steps=6",
+                         "--batch_size=4", "--save_freq=2", "--num_workers=0", "--policy.push_to_hub=false",
+                         f"--output_dir={out}", "--wandb.enable=false", "--seed=3")  # fmt: skip
+        return subprocess.run([str(BIN / "lerobot-train"), *args], capture_output=True, text=True, env=env,
+                              timeout=600)  # fmt: skip
+
+    assert (r := train(tmp_path / "straight")).returncode == 0, r.stderr[-3000:]
+    killed = train(tmp_path / "killed", fault="train_step:5")
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    last = tmp_path / "killed" / "checkpoints" / "last" / "pretrained_model"
+    assert last.resolve().parent.name == "000004"
+    r = train(tmp_path / "killed", f"--config_path={last / 'train_config.json'}", "--resume=true")
+    assert r.returncode == 0, r.stderr[-3000:]
+    want = _load(tmp_path / "straight" / "checkpoints" / "000006" / "pretrained_model")
+    got = _load(tmp_path / "killed" / "checkpoints" / "000006" / "pretrained_model")
+    assert want.keys() == got.keys()
+    diff = {k: float((want[k].float() - got[k].float()).abs().max()) for k in want if not torch.equal(want[k], got[k])}
+    assert not diff, diff

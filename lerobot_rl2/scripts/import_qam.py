@@ -32,6 +32,7 @@ class ImportQAMConfig:
 def run(cfg: ImportQAMConfig) -> Path:
     from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
     from lerobot_rl2.qam_import import convert_qam_params, find_params, infer_steering_config, load_qam_pickle
+    from lerobot_rl2.steering import UPDATE_COUNTERS
 
     for name in ("pickle", "base_policy_path", "output_dir"):
         if not getattr(cfg, name):
@@ -56,7 +57,10 @@ def run(cfg: ImportQAMConfig) -> Path:
             f"The QAM checkpoint expects {obs_dim}-d latents, but {cfg.base_policy_path} with --latent.* gives "
             f"{policy.steering.obs_dim}-d. Use the base (and latent aggregation) the head was trained on."
         )
-    policy.steering.load_state_dict(convert_qam_params(params), strict=True)
+    missing, unexpected = policy.steering.load_state_dict(convert_qam_params(params), strict=False)
+    if unexpected or set(missing) - set(UPDATE_COUNTERS):  # every network converted, nothing left over
+        raise ValueError(f"the QAM parameters do not map onto the steering head: missing {missing}, unexpected "
+                         f"{unexpected}")  # fmt: skip
     out = Path(cfg.output_dir)
     policy.save_pretrained(out)
     pre, post = make_rl2_pre_post_processors(policy.config)
