@@ -62,7 +62,8 @@ PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
 
 
 class RL2Policy(PreTrainedPolicy):
-    """RL² around a frozen pi0 / pi0.5 / SmolVLA base (see ``configuration_rl2`` for the options)."""
+    """RL² around a frozen base VLA: pi0 / pi0.5 / SmolVLA (flow) or OpenVLA (autoregressive); see
+    ``configuration_rl2`` for the options and ``calibration`` for the learned state besides the weights."""
 
     config_class = RL2Config
     name = "rl2"
