@@ -138,6 +138,7 @@ class CrashSafeRecorder:
         self.root, self.repo_id, self.create_kwargs = Path(root), repo_id, create_kwargs
         self.recovered = recover(self.root)
         self._ds: Any = None
+        self._whole = False  # checked on the first open; every unit after that ends finalized by this recorder
 
     @property
     def exists(self) -> bool:
@@ -148,7 +149,9 @@ class CrashSafeRecorder:
         if self._ds is None and self.exists:
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            check_resumable(self.root)
+            if not self._whole:
+                check_resumable(self.root)
+                self._whole = True
             self._ds = LeRobotDataset.resume(self.repo_id, root=self.root)
         return self._ds
 
