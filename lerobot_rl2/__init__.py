@@ -5,12 +5,14 @@ simulator (``--env.type=piperx``) and the arm driver (``--robot.type=piperx``), 
 :mod:`lerobot_rl2.patches` says what this project changes there, and when it asks for it.
 """
 
-from . import patches as _patches
-from .configuration_rl2 import RL2Config
-from .modeling_rl2 import RL2Policy
-from .processor_rl2 import make_rl2_pre_post_processors
-from .robot import PiperXRobotConfig  # registers --robot.type=piperx (the driver imports piper-sdk on connect)
-from .sim.configuration_piperx import PiperXEnvConfig  # registers --env.type=piperx
+from lerobot_rl2 import patches as _patches
+from lerobot_rl2.configuration_rl2 import RL2Config
+from lerobot_rl2.modeling_rl2 import RL2Policy
+from lerobot_rl2.processor_rl2 import make_rl2_pre_post_processors
+from lerobot_rl2.robot import (
+    PiperXRobotConfig,  # registers --robot.type=piperx (the driver imports piper-sdk on connect)
+)
+from lerobot_rl2.sim.configuration_piperx import PiperXEnvConfig  # registers --env.type=piperx
 
 _patches.install(*_patches.requested())  # only what LEROBOT_RL2_PATCHES names; unset: nothing
 

@@ -115,7 +115,7 @@ class DetectorConfig:
     """The SAFE failure detector on the same latents, with functional conformal bands.
 
     The bands and the chosen α are learned state: ``rl2-train-detector`` writes them to the checkpoint's
-    ``rl2_state.json`` (:mod:`lerobot_rl2.calibration`). ``alpha`` / ``unseen_alpha`` here override the stored
+    ``rl2_state.json`` (:mod:`lerobot_rl2.heads.calibration`). ``alpha`` / ``unseen_alpha`` here override the stored
     choices at run time (each must be one of the calibrated α).
     """
 
@@ -270,7 +270,7 @@ class RL2Config(PreTrainedConfig):
 
     def _fill_from_base(self) -> None:
         """Copy chunk_size / n_action_steps from the base's config.json (clear error if unreadable)."""
-        from .base_loading import OPENVLA, base_kind, load_base_config, resolve_base_dir
+        from lerobot_rl2.bases.loading import OPENVLA, base_kind, load_base_config, resolve_base_dir
 
         if base_kind(resolve_base_dir(self.base_policy_path, self.base_policy_revision)) == OPENVLA:
             self.chunk_size = self.chunk_size or 1  # one action per forward pass: replan every step
@@ -336,7 +336,7 @@ class NetworkClippedAdamConfig(AdamConfig):
     pipeline's latents, 1000 steps: BC prior sample MSE 0.60 with the global clip vs 0.20 with none). The losses
     already move disjoint networks, so each gets its own clip. LeRobot's global clip stays off
     (``grad_clip_norm=0``: the train loop then only logs the norm); the param groups come from
-    :func:`lerobot_rl2.steering.network_param_groups`.
+    :func:`lerobot_rl2.heads.qam.network_param_groups`.
     """
 
     grad_clip_norm: float = 0.0

@@ -22,7 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, REWARD
 from torch import Tensor, nn
 
-from .base_loading import (
+from lerobot_rl2.bases.loading import (
     OPENVLA,
     base_kind,
     check_safetensors,
@@ -31,14 +31,9 @@ from .base_loading import (
     resolve_base_dir,
     weights_fingerprint,
 )
-from .calibration import CONVERT_HINT, LEGACY_BANDS, STATE_FILE, CalibrationError, RL2State, make_calibration
-from .configuration_rl2 import RL2Config
-from .conformal import COMBINED_BAND
-from .contrastive import ContrastiveVerifierModel
-from .detector import make_detector
-from .gaussian_steering import GaussianSteeringPlanner
-from .inference import RL2Planner, StepTelemetry
-from .latent_extraction import (
+from lerobot_rl2.bases.openvla import OpenVLABase, OpenVLAExtractor
+from lerobot_rl2.configuration_rl2 import RL2Config
+from lerobot_rl2.data.extraction import (
     CHUNK_REWARD,
     LATENT,
     META_FILE,
@@ -51,12 +46,25 @@ from .latent_extraction import (
     convention_rewards,
     episode_ends,
 )
-from .openvla import OpenVLABase, OpenVLAExtractor
-from .recording import fault_point
-from .rephrases import load_rephrases, prompts_for
-from .steering import SteeringBatch, make_steering_head, network_param_groups
-from .telemetry import TelemetryWriter
-from .verifiers import make_verifier
+from lerobot_rl2.data.recording import fault_point
+from lerobot_rl2.data.rephrases import load_rephrases, prompts_for
+from lerobot_rl2.heads import make_steering_head
+from lerobot_rl2.heads.calibration import (
+    CONVERT_HINT,
+    LEGACY_BANDS,
+    STATE_FILE,
+    CalibrationError,
+    RL2State,
+    make_calibration,
+)
+from lerobot_rl2.heads.conformal import COMBINED_BAND
+from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
+from lerobot_rl2.heads.detector import make_detector
+from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
+from lerobot_rl2.heads.verifiers import make_verifier
+from lerobot_rl2.inference.flow import RL2Planner, StepTelemetry
+from lerobot_rl2.inference.gaussian import GaussianSteeringPlanner
+from lerobot_rl2.inference.telemetry import TelemetryWriter
 
 PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
 
@@ -74,7 +82,7 @@ class RL2Policy(PreTrainedPolicy):
                  rl2_state: RL2State | None = None, **kwargs: Any):  # fmt: skip
         super().__init__(config)
         config.require_base()
-        from .patches import install
+        from lerobot_rl2.patches import install
 
         install("dataset_query")  # lerobot-train --policy.type=rl2 reads its batches through it (same tensors)
         # learned state besides the weights (rl2_state.json): detector calibration, contrastive verifier
@@ -414,7 +422,7 @@ class RL2Policy(PreTrainedPolicy):
                            replan_steps: int | None = None, unseen_alpha: float | None = None) -> None:  # fmt: skip
         """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
         task with the same alphas; shorter bands are edge-padded) and the α that runs (``unseen_alpha``: for
-        instructions without a band of their own; see :mod:`lerobot_rl2.calibration`). Run-time α overrides in the
+        instructions without a band of their own; see :mod:`lerobot_rl2.heads.calibration`). Run-time α overrides in the
         config are cleared: they named the old bands' α."""
         calibration = make_calibration(bands, replan_steps or self.config.n_action_steps, alpha, unseen_alpha)
         self.rl2_state.detector = calibration
@@ -557,7 +565,7 @@ class RL2Policy(PreTrainedPolicy):
         ``batch`` is what the rl2 preprocessor outputs: raw observations plus ``task`` strings. The base's
         own processors normalize and tokenize them. ``vanilla`` runs the base's own sampler (``noise``
         (B, chunk, max_action_dim) fixes its flow noise); every other mode runs Algorithm 1
-        (:class:`~lerobot_rl2.inference.RL2Planner`).
+        (:class:`~lerobot_rl2.inference.flow.RL2Planner`).
         """
         if self.config.mode != "vanilla" or self.record_latents or self.is_autoregressive:
             return self._plan(batch)

@@ -16,7 +16,7 @@ import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
-from .configuration_rl2 import RL2Config
+from lerobot_rl2.configuration_rl2 import RL2Config
 
 
 def make_rl2_pre_post_processors(

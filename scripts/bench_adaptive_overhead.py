@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-from lerobot_rl2.calibration import RL2State, make_calibration
-from lerobot_rl2.tiny_bases import default_features, make_tiny_base, pi0_proportioned_spec
+from lerobot_rl2.bases.tiny import default_features, make_tiny_base, pi0_proportioned_spec
+from lerobot_rl2.heads.calibration import RL2State, make_calibration
 
 TASK = "put the red cube in the toolbox"
 

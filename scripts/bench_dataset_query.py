@@ -1,5 +1,5 @@
 """Benchmark: LeRobotDataset items with an action chunk, LeRobot's own delta query vs the plugin's one-column query
-(:mod:`lerobot_rl2.dataset_query`), side by side on the same dataset and indices; checks the items are equal.
+(:mod:`lerobot_rl2.patches.dataset_query`), side by side on the same dataset and indices; checks the items are equal.
 
     .venv/bin/python scripts/bench_dataset_query.py --root outputs/rl2_small/demos --repo_id local/rl2_pipeline_demos
     .venv/bin/python scripts/bench_dataset_query.py   # a fresh 2-camera, 64 px demo set from the scripted expert

@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from lerobot_rl2.detector import LSTMDetector
+from lerobot_rl2.heads.detector import LSTMDetector
 
 
 def main() -> None:

@@ -14,7 +14,8 @@ import time
 import torch
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.steering import SteeringBatch, SteeringHead
+from lerobot_rl2.heads.networks import SteeringBatch
+from lerobot_rl2.heads.qam import SteeringHead
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """Benchmark: N = P x S candidates with a shared prefix (one per prompt) vs naive repetition.
 
 Runs both side by side on a pi0-proportioned base (real pi0 widths, few layers: see
-``lerobot_rl2.tiny_bases.pi0_proportioned_spec``), checks they agree, and prints the ratio.
+``lerobot_rl2.bases.tiny.pi0_proportioned_spec``), checks they agree, and prints the ratio.
 
     .venv/bin/python scripts/bench_shared_prefix.py --prompts 8 --samples 5 --depth 2 --repeats 3
 """
@@ -19,8 +19,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_rl2.adapters import CandidateSampler
-from lerobot_rl2.tiny_bases import (
+from lerobot_rl2.bases.flow import CandidateSampler
+from lerobot_rl2.bases.tiny import (
     build_tiny_policy,
     default_features,
     pi0_proportioned_spec,

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_rl2.tiny_bases import SUPPORTED_KINDS, make_tiny_base
+from lerobot_rl2.bases.tiny import SUPPORTED_KINDS, make_tiny_base
 
 B = 2
 # The slowest files first. scripts/run_tests.sh runs the files on two pytest-xdist workers (--dist=loadfile: a file's
@@ -55,6 +55,6 @@ def placeholder_state(length: int = 5):
     test then sets itself."""
     import numpy as np
 
-    from lerobot_rl2.calibration import RL2State, make_calibration
+    from lerobot_rl2.heads.calibration import RL2State, make_calibration
 
     return RL2State(detector=make_calibration({"*": {0.1: np.full(length, np.inf)}}, replan_steps=length))

@@ -6,10 +6,10 @@ import pytest
 import torch
 from conftest import make_batch
 
-from lerobot_rl2.adapters import CandidateSampler, make_adapter
-from lerobot_rl2.base_loading import load_base_policy, load_base_processors
+from lerobot_rl2.bases.flow import CandidateSampler, make_adapter
+from lerobot_rl2.bases.latents import aggregate_latents, latent_dim
+from lerobot_rl2.bases.loading import load_base_policy, load_base_processors
 from lerobot_rl2.configuration_rl2 import LatentConfig
-from lerobot_rl2.latents import aggregate_latents, latent_dim
 
 KINDS = ["pi0", "pi05", "smolvla"]
 PROMPTS = ["pick up the red cube", "grab the red block and drop it in the toolbox", "lift the cube"]

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_rl2.inputs import open_dataset
-from lerobot_rl2.latent_extraction import RewardConvention, convention_rewards
+from lerobot_rl2.data.extraction import RewardConvention, convention_rewards
+from lerobot_rl2.data.inputs import open_dataset
+from lerobot_rl2.data.recording import RecordingError
 from lerobot_rl2.modeling_rl2 import RL2Policy
-from lerobot_rl2.recording import RecordingError
 
 
 def test_a_local_dataset_root_that_does_not_exist_is_named_not_sent_to_the_hub(tmp_path):
@@ -222,7 +222,7 @@ def test_a_task_file_that_is_not_yaml_or_not_a_mapping_is_named(tmp_path):
 def test_a_truncated_weights_file_is_named_before_loading(tiny_base_dirs, tmp_path):
     import shutil
 
-    from lerobot_rl2.base_loading import BaseCheckpointError, load_base_policy
+    from lerobot_rl2.bases.loading import BaseCheckpointError, load_base_policy
 
     base = tmp_path / "base"
     shutil.copytree(tiny_base_dirs["pi0"], base)
@@ -237,7 +237,7 @@ def test_a_truncated_weights_file_is_named_before_loading(tiny_base_dirs, tmp_pa
 
 
 def test_a_garbage_or_missing_qam_pickle_is_named(tmp_path):
-    from lerobot_rl2.qam_import import load_qam_pickle
+    from lerobot_rl2.heads.qam_import import load_qam_pickle
 
     (tmp_path / "params.pkl").write_bytes(b"this is not a pickle")
     with pytest.raises(ValueError, match=r"params.pkl is not a QAM checkpoint pickle \(UnpicklingError"):

@@ -1,4 +1,4 @@
-"""The plugin's LeRobotDataset delta query (lerobot_rl2.dataset_query) returns what LeRobot's own query returns."""
+"""The plugin's LeRobotDataset delta query (lerobot_rl2.patches.dataset_query) returns what LeRobot's own query returns."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import pytest
 import torch
 from toy_data import write_toy_dataset
 
-from lerobot_rl2.dataset_query import column_query
 from lerobot_rl2.patches import install
+from lerobot_rl2.patches.dataset_query import column_query
 
 install("dataset_query")  # what the rl2-* commands and an RL2Policy do
 
@@ -70,7 +70,7 @@ def test_importing_the_plugin_changes_nothing_in_lerobot_unless_asked(tmp_path):
     assert plain.returncode == 0, plain.stderr[-2000:]
     assert plain.stdout.split() == ["lerobot.datasets.dataset_reader", "False"]
     asked = run(LEROBOT_RL2_PATCHES="dataset_query,metaworld")
-    assert asked.returncode == 0 and asked.stdout.split() == ["lerobot_rl2.dataset_query", "True"], asked.stderr
+    assert asked.returncode == 0 and asked.stdout.split() == ["lerobot_rl2.patches.dataset_query", "True"], asked.stderr
     bad = run("import lerobot_rl2", LEROBOT_RL2_PATCHES="dataset_query,fast_everything")
     assert bad.returncode != 0 and "names ['fast_everything']; give a comma-separated subset of" in bad.stderr
 

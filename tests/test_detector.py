@@ -8,7 +8,7 @@ import torch
 from sklearn.metrics import roc_auc_score
 
 from lerobot_rl2.configuration_rl2 import DetectorConfig
-from lerobot_rl2.conformal import (
+from lerobot_rl2.heads.conformal import (
     ConformalBand,
     DetectionMetrics,
     band_on_env_steps,
@@ -17,7 +17,7 @@ from lerobot_rl2.conformal import (
     select_alphas,
     select_swept_alpha,
 )
-from lerobot_rl2.detector import LSTMDetector, MLPDetector, detector_loss, make_detector
+from lerobot_rl2.heads.detector import LSTMDetector, MLPDetector, detector_loss, make_detector
 
 
 def _success_curves(rng, n, t=40):

@@ -11,11 +11,11 @@ import pytest
 import torch
 from eval_helpers import run_script
 
-from lerobot_rl2.calibration import CalibrationError
 from lerobot_rl2.configs import bundled
-from lerobot_rl2.conformal import COMBINED_BAND
-from lerobot_rl2.detector_training import DetectorGrid, check_labels, train_and_calibrate
-from lerobot_rl2.rollouts import Rollout, RolloutError, load_rollouts
+from lerobot_rl2.data.rollouts import Rollout, RolloutError, load_rollouts
+from lerobot_rl2.heads.calibration import CalibrationError
+from lerobot_rl2.heads.conformal import COMBINED_BAND
+from lerobot_rl2.heads.detector_training import DetectorGrid, check_labels, train_and_calibrate
 
 TASK_FILE = str(bundled("piperx_detector_smoke_tasks.yaml"))
 TASKS = ["cube_on_towel_or_not", "carrot_on_plate_or_not"]
@@ -71,7 +71,7 @@ def test_collect_rollouts_refuses_a_different_policy_setup_on_resume(rollouts_ro
 def test_reworded_tasks_tell_the_env_another_instruction_and_nothing_else(rollouts_root, tiny_base_dirs, tmp_path):
     """``--reworded_tasks`` (how rollouts run Meta-World under other wordings): told its own instruction, a task
     gives the first collection's episodes bit for bit; told another, the same episodes record it and its latents."""
-    from lerobot_rl2.rollouts import save_reworded_tasks
+    from lerobot_rl2.data.rollouts import save_reworded_tasks
 
     _, first = rollouts_root
     told = {"same_words": (TASKS[0], "put the red cube on the towel"), "new_words": (TASKS[1], "plate up the carrot")}
@@ -148,7 +148,7 @@ def test_rollouts_with_one_outcome_only_get_a_clear_error(success):
 
 def test_too_few_successes_to_calibrate_are_refused_before_training():
     """2 successes of 32 split 60/40 leave < 4 in validation: no band can be calibrated, and training says so first."""
-    from lerobot_rl2.detector_training import check_trainable
+    from lerobot_rl2.heads.detector_training import check_trainable
 
     few = _synthetic(2, True) + _synthetic(30, False)
     with pytest.raises(RolloutError, match="needs >= 4"):
@@ -199,7 +199,7 @@ def test_band_lookup_per_task_combined_fallback_and_env_time(tiny_base_dirs):
 
 
 def _calibration(**kw):
-    from lerobot_rl2.calibration import DetectorCalibration
+    from lerobot_rl2.heads.calibration import DetectorCalibration
 
     bands = {"*": {0.1: np.array([3.0, 3.0]), 0.2: np.array([2.0, 2.0])}, "a": {0.1: np.ones(2), 0.2: np.zeros(2)}}
     return DetectorCalibration(**{"bands": bands, "replan_steps": 5, "alpha": 0.1, **kw})
@@ -226,7 +226,7 @@ def test_calibrations_are_validated_by_name():
 
 
 def test_rl2_state_round_trips_and_a_bad_file_names_its_path_and_field(tmp_path):
-    from lerobot_rl2.calibration import STATE_FILE, RL2State
+    from lerobot_rl2.heads.calibration import STATE_FILE, RL2State
 
     state = RL2State(detector=_calibration(unseen_alpha=0.2, task_alphas={"a": 0.2}), contrastive_verifier=True)
     state.save(tmp_path)
@@ -257,8 +257,8 @@ def test_per_task_alpha_ranking_uses_each_tasks_own_rollouts_and_band():
     (successes only) get no ranking; and adding task c's rollouts leaves task a's ranking as it was."""
     from types import SimpleNamespace
 
-    from lerobot_rl2.conformal import COMBINED_BAND, calibrate_band, evaluate_band, select_alphas
-    from lerobot_rl2.detector_training import rank_alphas_per_task
+    from lerobot_rl2.heads.conformal import COMBINED_BAND, calibrate_band, evaluate_band, select_alphas
+    from lerobot_rl2.heads.detector_training import rank_alphas_per_task
 
     alphas = [0.1, 0.2, 0.3, 0.4]
     rng = np.random.default_rng(0)

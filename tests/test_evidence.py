@@ -55,8 +55,8 @@ def test_statistics_refuse_impossible_counts():
 
 # ------------------------------------------------------------------------------------------------ seed blocks
 def test_the_suites_blocks_hold_every_stage_of_the_pipeline():
+    from lerobot_rl2.data.rollouts import env_seed
     from lerobot_rl2.pipeline import SCALES
-    from lerobot_rl2.rollouts import env_seed
 
     for suite in ("piperx", "metaworld"):
         b = seed_blocks(suite)

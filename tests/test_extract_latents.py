@@ -12,7 +12,7 @@ import pytest
 import torch
 from toy_data import write_toy_dataset
 
-from lerobot_rl2.latent_extraction import (
+from lerobot_rl2.data.extraction import (
     BASE_ACTION,
     CHUNK_REWARD,
     LATENT,
@@ -66,7 +66,7 @@ def uninterrupted(toy_dataset, tiny_base_dirs, tmp_path_factory):
 def test_derived_dataset_has_one_row_per_frame_and_right_values(uninterrupted, toy_dataset, tiny_base_dirs):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_rl2.base_loading import load_base_policy, load_base_processors
+    from lerobot_rl2.bases.loading import load_base_policy, load_base_processors
     from lerobot_rl2.configuration_rl2 import LatentConfig
 
     src = LeRobotDataset("local/toy", root=toy_dataset)

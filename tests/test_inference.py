@@ -11,11 +11,11 @@ import torch
 from conftest import make_batch, placeholder_state
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
+from lerobot_rl2.bases.latents import aggregate_latents
 from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import MODES
-from lerobot_rl2.inference import composed_velocity, gripper_vote, select
-from lerobot_rl2.latents import aggregate_latents
-from lerobot_rl2.rephrases import RephraseError, load_rephrases
+from lerobot_rl2.data.rephrases import RephraseError, load_rephrases
+from lerobot_rl2.inference.flow import composed_velocity, gripper_vote, select
 
 REPO = Path(__file__).resolve().parents[1]
 TASK = "pick up the red cube and put it in the toolbox"
@@ -273,7 +273,7 @@ def test_lerobot_eval_runs_every_mode_and_writes_telemetry(mode, rl2_checkpoint,
 
 
 def test_shipped_rephrases_cover_every_bundled_task():
-    from lerobot_rl2.rephrases import prompts_for
+    from lerobot_rl2.data.rephrases import prompts_for
     from lerobot_rl2.sim.tasks import TASKS
 
     reph = load_rephrases(bundled("rephrases_piperx.yaml"))

@@ -50,8 +50,8 @@ def test_lerobot_metaworld_envs_reset_and_step_on_this_mujoco(use_async):
 def test_the_weld_fix_writes_metaworlds_values_in_the_wider_rows():
     import mujoco
 
-    from lerobot_rl2.metaworld import _WELD
-    from lerobot_rl2.metaworld_env import MetaworldEnv
+    from lerobot_rl2.sim.metaworld import _WELD
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
 
     env = MetaworldEnv(task=TASK)
     env.reset(seed=0)
@@ -69,9 +69,9 @@ def test_expert_demos_hold_what_the_base_sees_at_evaluation(tmp_path):
     from lerobot.policies.common.vla_utils import resize_with_pad
     from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-    from lerobot_rl2.metaworld import run_expert_episode
-    from lerobot_rl2.metaworld_env import MetaworldEnv
     from lerobot_rl2.scripts.make_demos import MakeDemosConfig, run
+    from lerobot_rl2.sim.metaworld import run_expert_episode
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
 
     root = tmp_path / "demos"
     instructions = str(SUITES["metaworld"].instructions)
@@ -134,7 +134,7 @@ def test_pipeline_on_metaworld_smoke(tmp_path):
 def test_render_returns_the_frame_a_second_render_would_give():
     from lerobot.envs.metaworld import MetaworldEnv as LeRobotMetaworldEnv
 
-    from lerobot_rl2.metaworld_env import MetaworldEnv
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
 
     env = MetaworldEnv(task=TASK)
     obs, _ = env.reset(seed=5)

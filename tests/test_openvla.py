@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_rl2.openvla import ActionNormalizer, ActionTokenizer, OpenVLAAdapter
-from lerobot_rl2.tiny_bases import build_tiny_llava
+from lerobot_rl2.bases.openvla import ActionNormalizer, ActionTokenizer, OpenVLAAdapter
+from lerobot_rl2.bases.tiny import build_tiny_llava
 
 PROMPT = "<image>In: What action should the robot take to {instruction}?\nOut:"
 STATS = {"q01": [-0.5] * 6 + [0.0], "q99": [0.5] * 6 + [1.0], "mask": [True] * 6 + [False]}

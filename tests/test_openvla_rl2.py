@@ -12,11 +12,11 @@ from conftest import placeholder_state
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-from lerobot_rl2.base_loading import BaseCheckpointError
+from lerobot_rl2.bases.loading import BaseCheckpointError
+from lerobot_rl2.bases.tiny import make_tiny_openvla, piperx_action_stats
 from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import MODES
-from lerobot_rl2.gaussian_steering import gaussian_perturbation
-from lerobot_rl2.tiny_bases import make_tiny_openvla, piperx_action_stats
+from lerobot_rl2.inference.gaussian import gaussian_perturbation
 
 TASK = "pick up the red cube and put it in the toolbox"
 OTHER = "put the carrot on the plate"

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_rl2.configs import TableNotFoundError, bundled, bundled_names, resolve_table
-from lerobot_rl2.rephrases import load_rephrases
+from lerobot_rl2.data.rephrases import load_rephrases
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot_rl2.configs import resolve_table
 from lerobot_rl2.evidence.seeds import seed_blocks
 from lerobot_rl2.pipeline import SUITES, PipelineConfig
-from lerobot_rl2.rephrases import load_rephrases
+from lerobot_rl2.data.rephrases import load_rephrases
 
 PreTrainedConfig.get_choice_class("rl2")
 cfg = PipelineConfig(output_dir="unused")

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_rl2.calibration import RL2State
-from lerobot_rl2.eval_jobs import RUN_THREADS
+from lerobot_rl2.data.rollouts import env_seed, load_reworded_tasks
+from lerobot_rl2.heads.calibration import RL2State
 from lerobot_rl2.pipeline import MODES, SCALES, STAGES, eval_start_seed
-from lerobot_rl2.rollouts import env_seed, load_reworded_tasks
+from lerobot_rl2.pipeline.jobs import RUN_THREADS
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -134,8 +134,8 @@ def test_runs_made_side_by_side_equal_runs_made_alone_and_a_failed_run_names_its
     every run gets (RUN_THREADS, whatever --jobs), the base's latents come out the same to the bit."""
     import shlex
 
-    from lerobot_rl2.eval_jobs import run_lerobot_evals
-    from lerobot_rl2.rollouts import load_rollouts
+    from lerobot_rl2.data.rollouts import load_rollouts
+    from lerobot_rl2.pipeline.jobs import run_lerobot_evals
 
     out, _ = smoke
     lines = (out / "logs" / "detector.log").read_text().splitlines()
@@ -225,8 +225,8 @@ def test_more_eval_episodes_redo_the_eval_runs_and_a_missing_detector_is_reporte
 def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
     import yaml
 
+    from lerobot_rl2.data.rephrases import load_rephrases, phrasings
     from lerobot_rl2.pipeline import DEFAULT_INSTRUCTIONS, DEFAULT_REPHRASES
-    from lerobot_rl2.rephrases import load_rephrases, phrasings
 
     out, _ = smoke
     ckpt = out / "steering" / "checkpoints" / "last" / "pretrained_model"
@@ -289,8 +289,8 @@ def test_language_tables_default_to_the_suites_and_none_records_the_instruction_
 def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refused(tmp_path):
     import yaml
 
+    from lerobot_rl2.data.rephrases import load_rephrases, phrasings
     from lerobot_rl2.pipeline import SUITES, Pipeline, PipelineConfig
-    from lerobot_rl2.rephrases import load_rephrases, phrasings
     from lerobot_rl2.sim.tasks import get_task
 
     ok = Pipeline(PipelineConfig(output_dir=str(tmp_path / "ok")))
@@ -402,8 +402,8 @@ def test_rephrase_fallback_collects_the_detectors_rollouts_in_rephrase_mode_with
     instructions get a rephrases table in which each of their instructions has enough rephrases of its own."""
     import shlex
 
+    from lerobot_rl2.data.rephrases import load_rephrases, prompts_for
     from lerobot_rl2.pipeline import Pipeline, PipelineConfig
-    from lerobot_rl2.rephrases import load_rephrases, prompts_for
     from lerobot_rl2.sim.tasks import load_task_file
 
     p = Pipeline(PipelineConfig(scale="smoke", adaptive_fallback="rephrase", output_dir=str(tmp_path)))

@@ -14,7 +14,7 @@ from conftest import make_batch
 from safetensors import safe_open
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-from lerobot_rl2.base_loading import BaseCheckpointError
+from lerobot_rl2.bases.loading import BaseCheckpointError
 
 HEADS = ("steering.", "detector.")  # all an rl2 checkpoint's weights may hold (learned state: rl2_state.json)
 

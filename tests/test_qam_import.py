@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_rl2.qam_import import convert_qam_params, find_params, infer_steering_config
-from lerobot_rl2.steering import SteeringHead
+from lerobot_rl2.heads.qam import SteeringHead
+from lerobot_rl2.heads.qam_import import convert_qam_params, find_params, infer_steering_config
 
 OBS, ACT, H, WIDTH, DEPTH, K = 64, 8, 2, 16, 3, 4
 

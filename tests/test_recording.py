@@ -1,5 +1,5 @@
 """Crash-safe recording: a recorder killed anywhere (SIGKILL, SIGTERM, Ctrl-C) re-runs to the dataset an
-uninterrupted run writes (``lerobot_rl2/recording.py``, ``rl2-make-demos``, ``rl2-collect-rollouts``)."""
+uninterrupted run writes (``lerobot_rl2/data/recording.py``, ``rl2-make-demos``, ``rl2-collect-rollouts``)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from lerobot_rl2.configs import bundled
-from lerobot_rl2.recording import FAULT_ENV, CrashSafeRecorder, RecordingError, journal_dir, recover
+from lerobot_rl2.data.recording import FAULT_ENV, CrashSafeRecorder, RecordingError, journal_dir, recover
 
 BIN = Path(sys.executable).parent
 DEMOS = ["--tasks=[cube_in_toolbox]", "--episodes_per_task=3", "--image_size=16", "--use_videos=false"]

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from lerobot_rl2.configuration_rl2 import VerifierConfig
-from lerobot_rl2.verifiers import RandomVerifier, RemoteVerifier, RemoteVerifierError, VerifierInput
+from lerobot_rl2.heads.verifiers import RandomVerifier, RemoteVerifier, RemoteVerifierError, VerifierInput
 
 
 class _Handler(BaseHTTPRequestHandler):

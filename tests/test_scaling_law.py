@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_rl2.scaling_law import fit_exp_power_law, nrmse, split_for
+from lerobot_rl2.evidence.scaling_law import fit_exp_power_law, nrmse, split_for
 
 
 def test_nrmse_is_eq1_over_the_flattened_chunk():

@@ -120,7 +120,7 @@ def test_tasks_as_data_from_a_file(tmp_path):
 
 
 def test_rephrased_tasks_round_trip_through_a_task_file(tmp_path):
-    from lerobot_rl2.rephrases import RephraseError, load_rephrases
+    from lerobot_rl2.data.rephrases import RephraseError, load_rephrases
 
     table = load_rephrases(bundled("rephrases_piperx.yaml"))
     variants = rephrased_tasks(["cube_in_toolbox", "carrot_on_plate"], table)

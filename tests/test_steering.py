@@ -9,7 +9,8 @@ import torch
 from torch import nn
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.steering import EnsembleMLP, SteeringBatch, SteeringHead, ensemble_std
+from lerobot_rl2.heads.networks import EnsembleMLP, SteeringBatch
+from lerobot_rl2.heads.qam import SteeringHead, ensemble_std
 
 
 def _train(head: SteeringHead, sample_batch, steps: int, lr: float = 1e-3) -> None:
@@ -128,7 +129,8 @@ def test_cql_is_conservative_and_stays_in_the_data_support():
     """Data actions a ~ U(−0.6, 0.6) with reward a, one step. A plain critic would extrapolate the trend and
     rate a = 0.95 (never seen) highest; CQL must rate it below every in-support action, and its actor must
     stay inside the data's support."""
-    from lerobot_rl2.steering import CQLSteeringHead, make_steering_head
+    from lerobot_rl2.heads import make_steering_head
+    from lerobot_rl2.heads.cql import CQLSteeringHead
 
     torch.manual_seed(0)
     cfg = SteeringConfig(algo="cql", horizon=1, action_dims=1, hidden_dim=64, num_layers=2, num_critics=2,
@@ -158,7 +160,8 @@ def test_each_network_gets_its_own_gradient_clip(algo):
     critic gradient far over the limit is cut to it while the flow / policy network's gradient is left as is (one
     global clip would have scaled it down with the critic's)."""
     from lerobot_rl2.configuration_rl2 import NetworkClippedAdamConfig
-    from lerobot_rl2.steering import make_steering_head, network_param_groups
+    from lerobot_rl2.heads import make_steering_head
+    from lerobot_rl2.heads.networks import network_param_groups
 
     torch.manual_seed(0)
     head = make_steering_head(SteeringConfig(algo=algo, hidden_dim=16, num_layers=2, num_critics=2), obs_dim=4)

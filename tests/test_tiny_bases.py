@@ -9,8 +9,8 @@ import pytest
 import torch
 from conftest import make_batch
 
-from lerobot_rl2.base_loading import BaseCheckpointError, load_base_policy, load_base_processors
-from lerobot_rl2.tiny_bases import TINY_SPEC_FILENAME, TinyVLASpec, build_tiny_policy, tiny_pi_sizes
+from lerobot_rl2.bases.loading import BaseCheckpointError, load_base_policy, load_base_processors
+from lerobot_rl2.bases.tiny import TINY_SPEC_FILENAME, TinyVLASpec, build_tiny_policy, tiny_pi_sizes
 
 KINDS = ["pi0", "pi05", "smolvla"]
 
@@ -41,7 +41,7 @@ def test_select_action_save_reload_identical(kind, tmp_path):
     """Build in memory, act, save, reload from the directory, act again with the same noise: identical."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_rl2.tiny_bases import make_tiny_base, unit_stats
+    from lerobot_rl2.bases.tiny import make_tiny_base, unit_stats
 
     save_dir = make_tiny_base(kind, tmp_path / kind, seed=7)
     fresh, spec = build_tiny_policy(kind, tmp_path / "fresh", seed=7)

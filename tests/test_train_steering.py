@@ -191,7 +191,7 @@ def test_latents_of_another_base_are_refused_at_training(latent_dataset, tmp_pat
     from lerobot.policies.factory import make_policy
 
     from lerobot_rl2 import RL2Config
-    from lerobot_rl2.tiny_bases import make_tiny_base
+    from lerobot_rl2.bases.tiny import make_tiny_base
 
     other = make_tiny_base("smolvla", tmp_path / "other", seed=2)  # same architecture, other weights
     meta = LeRobotDatasetMetadata("local/toy_rl2_latents", root=latent_dataset)
@@ -206,7 +206,7 @@ def test_lerobot_train_killed_mid_run_resumes_to_the_uninterrupted_weights(laten
     """SIGKILL after step 4's checkpoint, at step 5; `--resume=true` from the last checkpoint ends at step 6 with the
     weights an uninterrupted run has (LeRobot restores the RNG and the sampler's position; the heads draw all their
     noise from torch's RNG)."""
-    from lerobot_rl2.recording import FAULT_ENV
+    from lerobot_rl2.data.recording import FAULT_ENV
 
     def train(out: Path, *extra: str, fault: str | None = None) -> subprocess.CompletedProcess:
         env = {k: v for k, v in ENV.items() if k != FAULT_ENV} | ({FAULT_ENV: fault} if fault else {})

@@ -13,8 +13,9 @@ from eval_helpers import run_script
 
 from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.steering import SteeringBatch, SteeringHead
-from lerobot_rl2.verifiers import CriticVerifier, VerifierInput
+from lerobot_rl2.heads.networks import SteeringBatch
+from lerobot_rl2.heads.qam import SteeringHead
+from lerobot_rl2.heads.verifiers import CriticVerifier, VerifierInput
 
 
 def test_critic_verifier_scores_correlate_with_return_on_a_toy_mdp():
@@ -53,7 +54,7 @@ def test_ranking_loss_learns_which_candidates_are_close_to_the_demo_chunk():
     and noised. Trained with the ranking loss alone, the contrastive model must order fresh candidates by their
     distance to the (unseen) demo chunk: Spearman > 0.8 and a pick far closer than chance (regret < 0.3)."""
     from lerobot_rl2.configuration_rl2 import VerifierConfig
-    from lerobot_rl2.contrastive import (
+    from lerobot_rl2.heads.contrastive import (
         ContrastiveVerifierModel,
         VerifierExamples,
         candidate_ranking,
@@ -205,8 +206,8 @@ def test_contrastive_verifier_scores_every_candidate_against_the_current_instruc
     """CoVer's selection embeds one reference text per observation: the same chunk scores the same in every prompt
     group, whatever that group's rephrase, and the rephrases do not change any score."""
     from lerobot_rl2.configuration_rl2 import VerifierConfig
-    from lerobot_rl2.contrastive import ContrastiveVerifierModel
-    from lerobot_rl2.verifiers import ContrastiveVerifier, VerifierInput
+    from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
+    from lerobot_rl2.heads.verifiers import ContrastiveVerifier, VerifierInput
 
     torch.manual_seed(0)
     cfg = VerifierConfig(type="contrastive", contrastive_dim=16, contrastive_image_size=16, contrastive_history=2,

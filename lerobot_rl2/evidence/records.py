@@ -4,7 +4,7 @@ A record holds the suite, scale, task, split (``in_domain`` / ``ood``), mode, se
 seed, the episode's index and env seed, its success and length (env steps), the first replanning step at which the
 detector flagged it (``compose_adaptive``; None if never, or another mode) and the checkpoint fingerprint. They are
 made from a finished ``lerobot-eval`` run directory: LeRobot's ``eval_info.json`` (success, seed per episode), the
-lengths :func:`lerobot_rl2.eval_jobs.run_lerobot_eval` writes beside it, the rl2 telemetry (``telemetry/``) and the
+lengths :func:`lerobot_rl2.pipeline.jobs.run_lerobot_eval` writes beside it, the rl2 telemetry (``telemetry/``) and the
 pipeline's ``rl2_checkpoint.json``.
 """
 
@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..eval_jobs import EPISODE_LENGTHS
+from lerobot_rl2.pipeline.jobs import EPISODE_LENGTHS
 
 FIELDS: dict[str, type | tuple[type, ...]] = {
     "suite": str, "scale": str, "task": str, "split": str, "mode": str, "seed_block": str, "seed": int,

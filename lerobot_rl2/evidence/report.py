@@ -14,9 +14,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..configuration_rl2 import MODES
-from .records import SPLITS, load_episodes
-from .stats import exact_mcnemar, wilson_interval
+from lerobot_rl2.configuration_rl2 import MODES
+from lerobot_rl2.evidence.records import SPLITS, load_episodes
+from lerobot_rl2.evidence.stats import exact_mcnemar, wilson_interval
 
 REFERENCE = "compose_adaptive"  # the mode every other is compared with, episode by episode
 RUN_INFO = "run.json"
@@ -145,7 +145,7 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
 def write_report(episodes: Path, output_dir: Path | None = None) -> Path:
     """Compute the report of ``episodes`` (with ``run.json`` beside it, if any) and write ``results.md``,
     ``results.json`` and ``results.png`` to ``output_dir`` (default: the episodes file's folder)."""
-    from ..plotting import plot_report
+    from lerobot_rl2.evidence.plotting import plot_report
 
     episodes = Path(episodes)
     out = Path(output_dir) if output_dir else episodes.parent

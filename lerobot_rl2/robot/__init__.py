@@ -8,11 +8,11 @@
 - :mod:`.protocol` — the CAN frames the simulated arm speaks.
 """
 
-from .config_piperx import PiperXLeaderConfig, PiperXRobotConfig, PiperXSimCameraConfig
-from .leader import PiperXLeader, SimulatedPiperLeader
-from .piperx import PiperXError, PiperXRobot
-from .safety import ActionLimiter, UnsafeActionError
-from .sim_arm import PiperXSimCamera, SimulatedPiperArm
+from lerobot_rl2.robot.config_piperx import PiperXLeaderConfig, PiperXRobotConfig, PiperXSimCameraConfig
+from lerobot_rl2.robot.leader import PiperXLeader, SimulatedPiperLeader
+from lerobot_rl2.robot.piperx import PiperXError, PiperXRobot
+from lerobot_rl2.robot.safety import ActionLimiter, UnsafeActionError
+from lerobot_rl2.robot.sim_arm import PiperXSimCamera, SimulatedPiperArm
 
 __all__ = ["ActionLimiter", "PiperXError", "PiperXLeader", "PiperXLeaderConfig", "PiperXRobot", "PiperXRobotConfig",
            "PiperXSimCamera", "PiperXSimCameraConfig", "SimulatedPiperArm", "SimulatedPiperLeader",

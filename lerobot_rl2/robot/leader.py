@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 from lerobot.teleoperators.teleoperator import Teleoperator
 
-from . import protocol as proto
-from .config_piperx import PiperXLeaderConfig
-from .piperx import MOTORS, open_sdk
-from .sim_arm import SimulatedPiperArm, VirtualBusNode, acquire_sim_arm, release_sim_arm, zero_offset
+from lerobot_rl2.robot import protocol as proto
+from lerobot_rl2.robot.config_piperx import PiperXLeaderConfig
+from lerobot_rl2.robot.piperx import MOTORS, open_sdk
+from lerobot_rl2.robot.sim_arm import SimulatedPiperArm, VirtualBusNode, acquire_sim_arm, release_sim_arm, zero_offset
 
 logger = logging.getLogger(__name__)
 

@@ -26,12 +26,11 @@ from lerobot.cameras import make_cameras_from_configs
 from lerobot.motors import MotorCalibration
 from lerobot.robots.robot import Robot
 
+from lerobot_rl2.robot import protocol as proto
+from lerobot_rl2.robot.config_piperx import PiperXRobotConfig
+from lerobot_rl2.robot.safety import ActionLimiter, UnsafeActionError
+from lerobot_rl2.robot.sim_arm import SimulatedPiperArm, acquire_sim_arm, release_sim_arm, zero_offset
 from lerobot_rl2.sim.scene import GRIPPER_STROKE, JOINT_LIMITS
-
-from . import protocol as proto
-from .config_piperx import PiperXRobotConfig
-from .safety import ActionLimiter, UnsafeActionError
-from .sim_arm import SimulatedPiperArm, acquire_sim_arm, release_sim_arm, zero_offset
 
 logger = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 import numpy as np
 from lerobot.cameras.camera import Camera
 
-from . import protocol as proto
+from lerobot_rl2.robot import protocol as proto
 
 logger = logging.getLogger(__name__)
 

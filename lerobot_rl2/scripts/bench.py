@@ -53,8 +53,8 @@ def _time(fn, repeats: int, device: str) -> float:
 
 def run(cfg: BenchConfig) -> str:
     from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-    from lerobot_rl2.tiny_bases import default_features, make_tiny_base, pi0_proportioned_spec
-    from lerobot_rl2.verifiers import CriticVerifier, VerifierInput
+    from lerobot_rl2.bases.tiny import default_features, make_tiny_base, pi0_proportioned_spec
+    from lerobot_rl2.heads.verifiers import CriticVerifier, VerifierInput
 
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     work = Path(tempfile.mkdtemp())

@@ -1,5 +1,5 @@
 """``rl2-collect-rollouts``: run a policy in a LeRobot env and record rollouts with per-step latents, for
-training the failure detector (``rl2-train-detector``). See :mod:`lerobot_rl2.rollouts` for the columns.
+training the failure detector (``rl2-train-detector``). See :mod:`lerobot_rl2.data.rollouts` for the columns.
 
     rl2-collect-rollouts --policy.path=<base VLA dir / Hub id, or rl2 checkpoint> [--policy.mode=vanilla] \\
         --env.type=piperx --tasks='[cube_in_toolbox,carrot_on_plate]' --episodes_per_seed=100 --seeds='[0,1,2]' \\
@@ -36,7 +36,7 @@ class CollectRolloutsConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        from lerobot_rl2.inputs import check_writable
+        from lerobot_rl2.data.inputs import check_writable
         from lerobot_rl2.scripts.common import policy_path_from_cli, rl2_config_from_path
 
         for name in ("episodes_per_seed", "batch_size"):
@@ -64,7 +64,7 @@ class CollectRolloutsConfig:
 def collect(cfg: CollectRolloutsConfig):
     from pathlib import Path
 
-    from lerobot_rl2.rollouts import collect_rollouts, load_reworded_tasks
+    from lerobot_rl2.data.rollouts import collect_rollouts, load_reworded_tasks
     from lerobot_rl2.scripts.common import load_rl2_policy
 
     reworded = load_reworded_tasks(cfg.reworded_tasks) if cfg.reworded_tasks else None

@@ -32,7 +32,7 @@ def _read_config(path: str) -> Any:
 
     from lerobot.configs.policies import PreTrainedConfig
 
-    from lerobot_rl2.calibration import CONVERT_HINT, CalibrationError, legacy_fields
+    from lerobot_rl2.heads.calibration import CONVERT_HINT, CalibrationError, legacy_fields
 
     try:
         return PreTrainedConfig.from_pretrained(path)

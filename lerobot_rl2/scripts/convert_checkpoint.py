@@ -22,7 +22,7 @@ class ConvertCheckpointConfig:
 
 
 def run(cfg: ConvertCheckpointConfig) -> str:
-    from lerobot_rl2.calibration import convert_legacy_checkpoint
+    from lerobot_rl2.heads.calibration import convert_legacy_checkpoint
 
     path = Path(cfg.path)
     if not (path / "config.json").is_file():

@@ -17,7 +17,7 @@ import draccus
 import torch
 from tqdm import tqdm
 
-from lerobot_rl2.tiny_bases import SUPPORTED_KINDS
+from lerobot_rl2.bases.tiny import SUPPORTED_KINDS
 
 
 @dataclass
@@ -33,7 +33,7 @@ def main() -> None:
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-    from lerobot_rl2.tiny_bases import make_tiny_base
+    from lerobot_rl2.bases.tiny import make_tiny_base
 
     out = Path(cfg.output_dir)
     rows = []

@@ -2,7 +2,7 @@
 
 Reads any LeRobotDataset v3 (``--repo_id`` with optional ``--root``) and writes a *derived* dataset to
 ``--output_dir`` holding every original column plus the ``rl2.*`` columns described in
-:mod:`lerobot_rl2.latent_extraction`; statistics are recomputed for the new columns.
+:mod:`lerobot_rl2.data.extraction`; statistics are recomputed for the new columns.
 
 - **Resumable**: each batch of frames is written atomically to ``<work_dir>/batch-XXXXXX.safetensors``
   before the next starts; a re-run skips finished batches (same batch boundaries, same per-frame noise:
@@ -34,7 +34,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from lerobot_rl2.configuration_rl2 import LatentConfig
-from lerobot_rl2.latent_extraction import (
+from lerobot_rl2.data.extraction import (
     BASE_ACTION,
     CHUNK_REWARD,
     LATENT,
@@ -96,7 +96,7 @@ def dataset_fingerprint(root: Path) -> str:
 def extraction_identity(cfg: ExtractLatentsConfig, dataset_root: Path, base_dir: Path) -> dict:
     """What the latents depend on: the source dataset, the base's weights and every setting that changes a value
     (or, ``batch_size``, a batch boundary of the work dir)."""
-    from lerobot_rl2.base_loading import weights_fingerprint
+    from lerobot_rl2.bases.loading import weights_fingerprint
 
     return {"source_repo_id": cfg.repo_id, "source_fingerprint": dataset_fingerprint(dataset_root),
             "base_policy_path": cfg.base_policy_path, "base_policy_revision": cfg.base_policy_revision,
@@ -248,8 +248,8 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
 def run(cfg: ExtractLatentsConfig) -> Path:
     from accelerate import PartialState
 
-    from lerobot_rl2.base_loading import load_base_config, load_base_policy, load_base_processors
-    from lerobot_rl2.inputs import check_writable, open_dataset
+    from lerobot_rl2.bases.loading import load_base_config, load_base_policy, load_base_processors
+    from lerobot_rl2.data.inputs import check_writable, open_dataset
 
     for name in ("repo_id", "base_policy_path", "output_dir"):
         if not getattr(cfg, name):

@@ -31,8 +31,8 @@ class ImportQAMConfig:
 
 def run(cfg: ImportQAMConfig) -> Path:
     from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-    from lerobot_rl2.qam_import import convert_qam_params, find_params, infer_steering_config, load_qam_pickle
-    from lerobot_rl2.steering import UPDATE_COUNTERS
+    from lerobot_rl2.heads.networks import UPDATE_COUNTERS
+    from lerobot_rl2.heads.qam_import import convert_qam_params, find_params, infer_steering_config, load_qam_pickle
 
     for name in ("pickle", "base_policy_path", "output_dir"):
         if not getattr(cfg, name):

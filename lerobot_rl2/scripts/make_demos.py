@@ -1,6 +1,6 @@
 """``rl2-make-demos``: record a scripted expert into a LeRobotDataset v3 — ours on PiperX tasks (default), or
 Meta-World's own on its tasks in LeRobot's ``--env.type=metaworld`` (``--env=metaworld``, see
-:mod:`lerobot_rl2.metaworld`).
+:mod:`lerobot_rl2.sim.metaworld`).
 
 Only successful episodes are kept (the expert's noise makes them imperfect, not failed). Images are stored
 as video (default) or PNG (``--use_videos=false``); features follow ``--env.type=piperx``:
@@ -48,7 +48,7 @@ class MakeDemosConfig:
                 raise ValueError(f"--{name}={getattr(self, name)}: give a positive number")
         if not self.tasks:
             raise ValueError("--tasks is empty: name the tasks to record, e.g. --tasks='[cube_in_toolbox]'")
-        from lerobot_rl2.inputs import check_writable
+        from lerobot_rl2.data.inputs import check_writable
 
         check_writable(self.root, "--root")
 
@@ -68,14 +68,14 @@ def run(cfg: MakeDemosConfig):
     if cfg.env == "metaworld":
         if cfg.use_videos:
             raise ValueError("--env=metaworld writes images (PNG) only: pass --use_videos=false")
-        from lerobot_rl2.metaworld import record_demos
+        from lerobot_rl2.sim.metaworld import record_demos
 
         return record_demos(Path(cfg.root), cfg.repo_id, cfg.tasks, cfg.episodes_per_task, cfg.image_size, cfg.seed,
                             cfg.instructions_path, cfg.action_noise, cfg.max_attempts_factor)  # fmt: skip
     if cfg.env != "piperx":
         raise ValueError(f"--env={cfg.env!r}: choose piperx or metaworld")
-    from lerobot_rl2.demos import open_demo_dataset, record_task
-    from lerobot_rl2.rephrases import load_rephrases, phrasings
+    from lerobot_rl2.data.demos import open_demo_dataset, record_task
+    from lerobot_rl2.data.rephrases import load_rephrases, phrasings
     from lerobot_rl2.sim import CAMERAS
     from lerobot_rl2.sim.env import PiperXEnv
     from lerobot_rl2.sim.expert import ExpertConfig, ScriptedExpert, run_episode

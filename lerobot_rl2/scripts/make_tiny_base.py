@@ -1,6 +1,6 @@
 """``rl2-make-tiny-base``: write a tiny, randomly initialised pi0 / pi05 / smolvla / openvla base VLA to a directory.
 
-Offline stand-ins with LeRobot's own classes (see :mod:`lerobot_rl2.tiny_bases`), for trying the plugin
+Offline stand-ins with LeRobot's own classes (see :mod:`lerobot_rl2.bases.tiny`), for trying the plugin
 without downloading a real VLA::
 
     rl2-make-tiny-base --kind=pi0 --output_dir=outputs/tiny_pi0
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import draccus
 
-from lerobot_rl2.tiny_bases import SUPPORTED_KINDS, default_features, make_tiny_base, make_tiny_openvla
+from lerobot_rl2.bases.tiny import SUPPORTED_KINDS, default_features, make_tiny_base, make_tiny_openvla
 
 
 @dataclass

@@ -1,5 +1,5 @@
 """``rl2-scaling-law``: mean NRMSE vs number of samples (oracle verifier) per steering method, on failure and
-success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section IV; :mod:`lerobot_rl2.scaling_law`)::
+success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section IV; :mod:`lerobot_rl2.evidence.scaling_law`)::
 
     rl2-scaling-law --policy_path=<rl2 checkpoint> --repo_id=<id> --root=<dataset dir> \\
         --rephrases_path=rl2:rephrases_piperx.yaml --tuples=256 --k=64 --output_dir=outputs/scaling_law
@@ -20,8 +20,8 @@ import draccus
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_rl2.evidence.scaling_law import METHOD_MODES
 from lerobot_rl2.pipeline import DEFAULT_REPHRASES
-from lerobot_rl2.scaling_law import METHOD_MODES
 
 
 @dataclass
@@ -46,7 +46,7 @@ def run(cfg: ScalingLawConfig) -> Path:
     from torch.utils.data import default_collate
 
     from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-    from lerobot_rl2.scaling_law import plot_scaling_law, run_scaling_law, table_markdown
+    from lerobot_rl2.evidence.scaling_law import plot_scaling_law, run_scaling_law, table_markdown
 
     for name in ("policy_path", "repo_id"):
         if not getattr(cfg, name):

@@ -17,8 +17,8 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_rl2.configuration_rl2 import DetectorConfig
-from lerobot_rl2.conformal import DEFAULT_ALPHAS
-from lerobot_rl2.detector_training import DetectorGrid
+from lerobot_rl2.heads.conformal import DEFAULT_ALPHAS
+from lerobot_rl2.heads.detector_training import DetectorGrid
 
 
 @dataclass
@@ -61,12 +61,12 @@ def _same_base(a: str, b: str) -> bool:
 
 def run(cfg: TrainDetectorConfig) -> dict:
     from lerobot_rl2 import make_rl2_pre_post_processors
-    from lerobot_rl2.inputs import check_writable
+    from lerobot_rl2.data.inputs import check_writable
 
     check_writable(cfg.output_dir, "--output_dir")
-    from lerobot_rl2.detector_training import train_and_calibrate
-    from lerobot_rl2.plotting import plot_detector
-    from lerobot_rl2.rollouts import RolloutError, load_rollouts
+    from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
+    from lerobot_rl2.evidence.plotting import plot_detector
+    from lerobot_rl2.heads.detector_training import train_and_calibrate
     from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
 
     rollouts, metas = [], []

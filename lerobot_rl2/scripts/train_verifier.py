@@ -13,7 +13,7 @@ lerobot-eval), ``verifier_report.json`` (top-1 accuracy on held-out episodes vs 
 ``--ranking_val_frames``, the ranking of the policy's own candidates on held-out episodes: Spearman, pick / random /
 oracle distance to the demo chunk) and ``plots/verifier_loss.png``. With ``--candidate_frames`` the policy (its
 ``--policy.sampling.*`` P x S, its rephrases and steering head) samples its candidates at that many training frames
-and the verifier also learns to rank them by distance to the demo chunk (:mod:`lerobot_rl2.contrastive`).
+and the verifier also learns to rank them by distance to the demo chunk (:mod:`lerobot_rl2.heads.contrastive`).
 ``--verifier.chunk``: how many actions of each candidate it judges; set it to the policy's executed actions
 (``n_action_steps``).
 """
@@ -84,7 +84,7 @@ def _spaced(ex, n: int):
 def run(cfg: TrainVerifierConfig) -> dict:
     import matplotlib
 
-    from lerobot_rl2.inputs import check_writable
+    from lerobot_rl2.data.inputs import check_writable
 
     check_writable(cfg.output_dir, "--output_dir")
 
@@ -93,7 +93,9 @@ def run(cfg: TrainVerifierConfig) -> dict:
     import torch
 
     from lerobot_rl2 import make_rl2_pre_post_processors
-    from lerobot_rl2.contrastive import (
+    from lerobot_rl2.data.inputs import open_dataset
+    from lerobot_rl2.data.rephrases import load_rephrases
+    from lerobot_rl2.heads.contrastive import (
         ContrastiveVerifierModel,
         candidate_ranking,
         examples_from_dataset,
@@ -101,8 +103,6 @@ def run(cfg: TrainVerifierConfig) -> dict:
         top1_accuracy,
         train_verifier,
     )
-    from lerobot_rl2.inputs import open_dataset
-    from lerobot_rl2.rephrases import load_rephrases
     from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
 
     vc = cfg.verifier

@@ -8,7 +8,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from . import CAMERAS, GYM_ID
+from lerobot_rl2.sim import CAMERAS, GYM_ID
 
 
 @EnvConfig.register_subclass("piperx")

@@ -22,9 +22,17 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from . import CAMERAS
-from .scene import GRIPPER_STROKE, HOME, JOINT_LIMITS, SceneObject, container_interior, container_parts, scene_xml
-from .tasks import TaskSpec, get_task
+from lerobot_rl2.sim import CAMERAS
+from lerobot_rl2.sim.scene import (
+    GRIPPER_STROKE,
+    HOME,
+    JOINT_LIMITS,
+    SceneObject,
+    container_interior,
+    container_parts,
+    scene_xml,
+)
+from lerobot_rl2.sim.tasks import TaskSpec, get_task
 
 
 class PiperXEnv(gym.Env):

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .env import PiperXEnv
-from .scene import JOINT_LIMITS, container_interior
+from lerobot_rl2.sim.env import PiperXEnv
+from lerobot_rl2.sim.scene import JOINT_LIMITS, container_interior
 
 OPEN, CLOSED = 0.06, 0.0
 

@@ -213,9 +213,9 @@ def save_task_file(tasks: dict[str, TaskSpec], path: str | Path) -> Path:
 
 def rephrased_tasks(names: list[str], rephrases: dict[str, list[str]], task_file: str | Path | None = None,
                     suffix: str = "rephrase") -> dict[str, TaskSpec]:  # fmt: skip
-    """Each task once per rephrase of its instruction in ``rephrases`` (a :func:`~lerobot_rl2.rephrases.
+    """Each task once per rephrase of its instruction in ``rephrases`` (a :func:`~lerobot_rl2.data.rephrases.
     load_rephrases` table), named ``<task>_<suffix><k>``: the same scene, told in other words."""
-    from ..rephrases import reworded
+    from lerobot_rl2.data.rephrases import reworded
 
     specs = {name: get_task(name, task_file) for name in names}
     told = reworded({name: t.instruction for name, t in specs.items()}, rephrases, suffix)

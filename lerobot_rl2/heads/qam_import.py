@@ -3,7 +3,7 @@
 The release is a pickled Flax agent (``rl2_vla_qam_bridge_500k.pkl``: ``{"agent": state_dict}``) plus the
 training ``flags.json``. QAM's networks are Flax ``MLP`` stacks — ``Dense → gelu(tanh) → LayerNorm`` per
 hidden layer, a final ``Dense`` — held in a ``ModuleDict`` as ``modules_<name>``; the critic ensemble is
-``nn.vmap``-ed, so its kernels carry a leading ensemble axis. :mod:`lerobot_rl2.steering` uses the same
+``nn.vmap``-ed, so its kernels carry a leading ensemble axis. :mod:`lerobot_rl2.heads.qam` uses the same
 layer order and numerics, so the conversion is exact:
 
 =========================  ==========================
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .configuration_rl2 import SteeringConfig
+from lerobot_rl2.configuration_rl2 import SteeringConfig
 
 QAM_TO_RL2 = {
     "modules_critic": "critic",
@@ -119,7 +119,7 @@ def infer_steering_config(params: dict[str, Any], flags: dict[str, Any] | None =
 
 
 def convert_qam_params(params: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """State dict of :class:`~lerobot_rl2.steering.SteeringHead` (keys without the ``steering.`` prefix)."""
+    """State dict of :class:`~lerobot_rl2.heads.qam.SteeringHead` (keys without the ``steering.`` prefix)."""
     out: dict[str, torch.Tensor] = {}
     for qam_name, ours in QAM_TO_RL2.items():
         if qam_name not in params:

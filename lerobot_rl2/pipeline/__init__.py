@@ -30,7 +30,7 @@ Stages (each skips work already done and can be run alone with ``--stages='[name
    prompts); from the validation seed block; the best ones are written into the final checkpoint
    (``alpha/pretrained_model``);
 8. ``eval``     — ``lerobot-eval`` for every mode x task x seed (``--jobs`` at a time, in worker processes that
-   import LeRobot once: :mod:`lerobot_rl2.eval_jobs`; seed k resets from its own part of the test seed block,
+   import LeRobot once: :mod:`lerobot_rl2.pipeline.jobs`; seed k resets from its own part of the test seed block,
    :func:`eval_start_seed`), after the run's choices are written to ``run.json``;
 9. ``report``   — the episode records ``episodes.jsonl`` and, from them alone, ``rl2-report``'s ``results.md`` /
    ``results.json`` / ``results.png`` (:mod:`lerobot_rl2.evidence.report`).
@@ -59,12 +59,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-from .calibration import STATE_FILE, RL2State
-from .configs import bundled
-from .configuration_rl2 import ADAPTIVE_FALLBACKS
-from .eval_jobs import RUN_THREADS, default_jobs, run_lerobot_evals
-from .evidence.seeds import SeedBlocks, seed_blocks
-from .patches import env_requesting
+from lerobot_rl2.configs import bundled
+from lerobot_rl2.configuration_rl2 import ADAPTIVE_FALLBACKS
+from lerobot_rl2.evidence.seeds import SeedBlocks, seed_blocks
+from lerobot_rl2.heads.calibration import STATE_FILE, RL2State
+from lerobot_rl2.patches import env_requesting
+from lerobot_rl2.pipeline.jobs import RUN_THREADS, default_jobs, run_lerobot_evals
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": [
                  "report": ["episodes.jsonl", "stages.json", "results.md", "results.json",
                             "results.png"]}  # fmt: skip
 VERIFIERS = ("contrastive", "critic")
-REPO_ROOT = Path(__file__).resolve().parents[1]  # a clone's root (its git commit is recorded in run.json)
+REPO_ROOT = Path(__file__).resolve().parents[2]  # a clone's root (its git commit is recorded in run.json)
 DEFAULT_REPHRASES = bundled("rephrases_piperx.yaml")
 DEFAULT_INSTRUCTIONS = bundled("instructions_piperx_train.yaml")  # the demos' language augmentation
 DEFAULT_DETECTOR_WORDINGS = bundled("detector_wordings_piperx.yaml")  # unseen wordings, detector rollouts only
@@ -311,7 +311,7 @@ class PipelineConfig:
         left_out = [s for s in self.redo if s not in self.stages]
         if left_out:
             raise ValueError(f"--redo={left_out} names stages that --stages={self.stages} leaves out; add them there")
-        from .inputs import check_writable
+        from lerobot_rl2.data.inputs import check_writable
 
         check_writable(self.output_dir, "--output_dir")
 
@@ -534,7 +534,7 @@ class Pipeline:
                 )  # fmt: skip
 
     def stage_base(self) -> None:
-        from .tiny_bases import make_tiny_base
+        from lerobot_rl2.bases.tiny import make_tiny_base
 
         s = self.s
         init = self.out / "base_init"
@@ -626,7 +626,7 @@ class Pipeline:
             from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 
             return TASK_DESCRIPTIONS[task.removeprefix("metaworld-")]
-        from .sim.tasks import get_task
+        from lerobot_rl2.sim.tasks import get_task
 
         return get_task(task, task_file).instruction
 
@@ -639,7 +639,7 @@ class Pipeline:
         tasks = s.in_domain
         task_file = s.detector_task_file
         if task_file:
-            from .sim.tasks import load_task_file
+            from lerobot_rl2.sim.tasks import load_task_file
 
             tasks = list(load_task_file(task_file))
         roots = [self.out / "rollouts"]
@@ -647,7 +647,7 @@ class Pipeline:
         # rollouts under other wordings of the instructions: (wordings table, name, task suffix, episodes, seed offset)
         variants = []
         if s.detector_rephrase_episodes:
-            from .rephrases import load_rephrases
+            from lerobot_rl2.data.rephrases import load_rephrases
 
             variants.append((load_rephrases(self.cfg.rephrases_path), "rephrased", "rephrase",
                              s.detector_rephrase_episodes, 1))  # fmt: skip
@@ -661,15 +661,15 @@ class Pipeline:
         for table, name, suffix, episodes, seed in variants:
             path, seeds = self.out / DETECTOR_VARIANT_TASKS[name], [max(s.rollout_seeds) + seed]
             if self.cfg.suite_spec.env_type == "piperx":
-                from .sim.tasks import rephrased_tasks, save_task_file
+                from lerobot_rl2.sim.tasks import rephrased_tasks, save_task_file
 
                 specs = rephrased_tasks(tasks, table, task_file, suffix=suffix)
                 roots.append(self.out / f"rollouts_{name}")
                 collect.append(self._rollouts_argv(list(specs), str(save_task_file(specs, path)), episodes, seeds,
                                                    roots[-1], rephrases=reph))  # fmt: skip
             else:
-                from .rephrases import reworded
-                from .rollouts import save_reworded_tasks
+                from lerobot_rl2.data.rephrases import reworded
+                from lerobot_rl2.data.rollouts import save_reworded_tasks
 
                 told = reworded({task: self.instruction(task) for task in tasks}, table, suffix)
                 save_reworded_tasks(told, path)
@@ -688,7 +688,7 @@ class Pipeline:
     def detector_other_tasks(self) -> list[str]:
         """:attr:`Scale.detector_other_tasks`, refused if one of them is trained or evaluated on, or its
         instruction is a wording the base was trained on or a mode is evaluated with (it would leak the test)."""
-        from .rephrases import shared_wordings
+        from lerobot_rl2.data.rephrases import shared_wordings
 
         s = self.s
         clash = [t for t in s.detector_other_tasks if t in [*s.in_domain, *s.ood]]
@@ -706,8 +706,8 @@ class Pipeline:
         collect, roots = self.detector_collections()
         fallback = {"adaptive_fallback": self.cfg.adaptive_fallback}
         self.sh_many("detector", collect, threads=RUN_THREADS)  # ``--jobs`` at a time, like the evaluations
-        from .detector_training import check_trainable
-        from .rollouts import RolloutError, load_rollouts
+        from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
+        from lerobot_rl2.heads.detector_training import check_trainable
 
         try:
             check_trainable([r for root in roots for r in load_rollouts(root)[0]])
@@ -729,7 +729,7 @@ class Pipeline:
         them is a wording the base was trained on or a mode is evaluated with (the instruction of an evaluated task
         or of ``tasks``, from ``task_file``, or one of their rephrases), or, for the alpha stage's, a detector
         wording."""
-        from .rephrases import load_rephrases, shared_wordings
+        from lerobot_rl2.data.rephrases import load_rephrases, shared_wordings
 
         wordings = load_rephrases(path)
         known = self.known_wordings(tasks, task_file)
@@ -746,7 +746,7 @@ class Pipeline:
         """The wordings the base was trained on (``--instructions_path``) and every phrasing (the instruction and its
         rephrases) of the evaluated tasks and of ``tasks`` (from ``task_file``): what the detector's unseen data must
         not hold."""
-        from .rephrases import load_rephrases, phrasings
+        from lerobot_rl2.data.rephrases import load_rephrases, phrasings
 
         rephrases = load_rephrases(self.cfg.rephrases_path)
         known = [p for ps in load_rephrases(self.cfg.instructions_path).values() for p in ps] if (
@@ -869,7 +869,7 @@ class Pipeline:
         s = self.s
         runs = [("in_domain", t, None, s.alpha_sweep_episodes) for t in s.in_domain if s.alpha_sweep_episodes]
         if s.alpha_sweep_wording_episodes and self.cfg.alpha_wordings_path:
-            from .sim.tasks import rephrased_tasks, save_task_file
+            from lerobot_rl2.sim.tasks import rephrased_tasks, save_task_file
 
             wordings = self.unseen_wordings(self.cfg.alpha_wordings_path, s.in_domain)
             variants = rephrased_tasks(s.in_domain, wordings, suffix="sweep_wording")
@@ -883,7 +883,7 @@ class Pipeline:
         does not know), written to ``path``: for runs under reworded instructions in a mode that samples prompts."""
         import yaml
 
-        from .rephrases import load_rephrases
+        from lerobot_rl2.data.rephrases import load_rephrases
 
         table = {ps[0]: ps[1:] for ps in load_rephrases(self.cfg.rephrases_path).values()}
         for t in tables:
@@ -920,7 +920,7 @@ class Pipeline:
         ``detector.unseen_alpha``), as :meth:`alpha_groups` says. Each candidate α runs ``compose_adaptive`` on its
         group's tasks from the validation seed block, and so do ``vanilla`` and ``compose_always`` (the base alone,
         the steering alone). The best mean success wins, a tie broken as
-        :func:`~lerobot_rl2.conformal.select_swept_alpha` says. The choices go into ``alpha/pretrained_model``, the
+        :func:`~lerobot_rl2.heads.conformal.select_swept_alpha` says. The choices go into ``alpha/pretrained_model``, the
         checkpoint the eval stage then uses."""
         import shutil
 
@@ -983,8 +983,8 @@ class Pipeline:
     def stage_report(self) -> None:
         """The episode records of every eval run (``episodes.jsonl``) and the stage times (``stages.json``), then
         ``rl2-report`` on the records."""
-        from .evidence.records import run_records, write_episodes
-        from .evidence.report import write_report
+        from lerobot_rl2.evidence.records import run_records, write_episodes
+        from lerobot_rl2.evidence.report import write_report
 
         records, fingerprints = [], self.eval_fingerprints()
         for mode, task, seed in self.eval_runs():
@@ -1006,9 +1006,9 @@ class Pipeline:
 
 def choose_swept_alphas(ranked: dict[str, list[float]], success: dict[str, dict[str, float]]
                         ) -> tuple[dict[str, float], dict[str, bool | None]]:  # fmt: skip
-    """Each group's α from its sweep (:func:`~lerobot_rl2.conformal.select_swept_alpha`: the best success, a tie
+    """Each group's α from its sweep (:func:`~lerobot_rl2.heads.conformal.select_swept_alpha`: the best success, a tie
     broken by whether ``compose_always`` beat ``vanilla`` on the group's runs) → (chosen, steering beat base)."""
-    from .conformal import select_swept_alpha
+    from lerobot_rl2.heads.conformal import select_swept_alpha
 
     chosen, beats = {}, {}
     for g, m in success.items():

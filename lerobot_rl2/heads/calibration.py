@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .conformal import COMBINED_BAND
+from lerobot_rl2.heads.conformal import COMBINED_BAND
 
 STATE_FILE = "rl2_state.json"
 FORMAT = 1

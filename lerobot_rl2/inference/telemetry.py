@@ -27,7 +27,7 @@ class TelemetryWriter:
         self._file = (self.dir / "telemetry.jsonl").open("a")
 
     def write(self, t: Any) -> None:
-        """Append one replanning step (a :class:`~lerobot_rl2.inference.StepTelemetry`)."""
+        """Append one replanning step (a :class:`~lerobot_rl2.inference.flow.StepTelemetry`)."""
         self._steps.append(t)
         for i in range(len(t.branch)):
             self._file.write(json.dumps({
@@ -42,7 +42,7 @@ class TelemetryWriter:
         """Plot the finished episode batch; the next steps belong to a new one."""
         path = None
         if self._steps:
-            from .plotting import plot_telemetry
+            from lerobot_rl2.evidence.plotting import plot_telemetry
 
             path = plot_telemetry(self._steps, self.dir / f"episode_batch_{self.batch}.png", self.n_action_steps)
             self.batch += 1

@@ -11,7 +11,7 @@ def open_dataset(repo_id: str, root: str | Path | None, root_flag: str) -> Any:
     dataset or was left half written is reported as such (LeRobot would go to the Hub and report being offline)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from .recording import check_resumable
+    from lerobot_rl2.data.recording import check_resumable
 
     if root is not None:
         path = Path(root).expanduser()

@@ -40,10 +40,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .adapters import CandidateSampler, FlowContext, VelocityFn
-from .configuration_rl2 import RL2Config, SamplingConfig
-from .latents import step_aggregate, token_aggregate
-from .verifiers import Verifier, VerifierInput
+from lerobot_rl2.bases.flow import CandidateSampler, FlowContext, VelocityFn
+from lerobot_rl2.bases.latents import step_aggregate, token_aggregate
+from lerobot_rl2.configuration_rl2 import RL2Config, SamplingConfig
+from lerobot_rl2.heads.verifiers import Verifier, VerifierInput
 
 PLAIN_MODES = ("vanilla", "repeated", "rephrase")
 SINGLE_PROMPT_MODES = ("vanilla", "repeated", "rl", "concat")

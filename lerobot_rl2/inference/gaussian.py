@@ -8,7 +8,7 @@ head), draw M candidates from it (``gaussian_samples``, 32), set the gripper to 
 the mean (RoboMonkey's binarization), and clip every dim to the dataset's action bounds.
 
 :class:`GaussianSteeringPlanner` runs one replanning step for B observations with the same contract as
-:class:`~lerobot_rl2.inference.RL2Planner`. Candidates per mode, P prompts x S samples as for flow bases:
+:class:`~lerobot_rl2.inference.flow.RL2Planner`. Candidates per mode, P prompts x S samples as for flow bases:
 
 - ``vanilla``: greedy decoding (OpenVLA's own ``predict_action``); ``repeated`` / ``rephrase``: samples at
   ``--policy.openvla.temperature``; ``rl``: the steering head alone; ``concat``: half VLA, half head;
@@ -30,10 +30,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .configuration_rl2 import RL2Config
-from .inference import StepTelemetry, candidate_shape, choose, falls_back_to_base, spread
-from .openvla import OpenVLABase
-from .verifiers import Verifier, VerifierInput
+from lerobot_rl2.bases.openvla import OpenVLABase
+from lerobot_rl2.configuration_rl2 import RL2Config
+from lerobot_rl2.heads.verifiers import Verifier, VerifierInput
+from lerobot_rl2.inference.flow import StepTelemetry, candidate_shape, choose, falls_back_to_base, spread
 
 FLOW_ONLY_MODES = ("rbf",)
 
@@ -69,7 +69,7 @@ def _rows(batch: dict[str, Any], idx: list[int], b: int) -> dict[str, Any]:
 
 
 class GaussianSteeringPlanner:
-    """One replanning step of Algorithm 1 on an :class:`~lerobot_rl2.openvla.OpenVLABase`."""
+    """One replanning step of Algorithm 1 on an :class:`~lerobot_rl2.bases.openvla.OpenVLABase`."""
 
     def __init__(self, config: RL2Config, base: OpenVLABase, steering: Any, verifier: Verifier,
                  detector: Any = None):  # fmt: skip
@@ -137,7 +137,7 @@ class GaussianSteeringPlanner:
         band: Tensor | None = None,
     ) -> tuple[Tensor, list[int], StepTelemetry]:  # fmt: skip
         """Returns the chosen action (B, 1, A) in robot units, the winning prompt index per observation, and the
-        telemetry of this step (see :meth:`lerobot_rl2.inference.RL2Planner.plan`)."""
+        telemetry of this step (see :meth:`lerobot_rl2.inference.flow.RL2Planner.plan`)."""
         p, s = candidate_shape(self.mode, self.cfg.sampling)
         prompts = [ps[:p] for ps in prompts]
         b = len(prompts)

@@ -1,4 +1,4 @@
-"""LeRobot's ``MetaworldEnv`` with metaworld patched for MuJoCo 4 (see :mod:`lerobot_rl2.metaworld`).
+"""LeRobot's ``MetaworldEnv`` with metaworld patched for MuJoCo 4 (see :mod:`lerobot_rl2.sim.metaworld`).
 
 A module of its own because importing it imports Meta-World: a process that unpickles one of these envs (an async
 ``lerobot-eval`` worker) imports this module, and with it the fix.
@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from lerobot.envs.metaworld import MetaworldEnv as _LeRobotMetaworldEnv
 
-from .metaworld import patch_metaworld
+from lerobot_rl2.sim.metaworld import patch_metaworld
 
 patch_metaworld()
 

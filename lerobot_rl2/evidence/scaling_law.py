@@ -65,7 +65,7 @@ def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], meth
                     max_prompts: int = 8, seed: int = 0, progress: Any = None) -> ScalingLawResult:  # fmt: skip
     """``policy``: an RL2Policy with ``verifier.type=oracle`` and rephrases; ``batch``: T preprocessed observations
     with their ground-truth ``action`` chunks (T, chunk, A)."""
-    from .rephrases import prompts_for
+    from lerobot_rl2.data.rephrases import prompts_for
 
     planner, cfg = policy._planner, policy.config
     gt = batch["action"].float()

@@ -2,11 +2,11 @@
 
 1. rollouts (``rl2-collect-rollouts``) are split 60/40 into train / validation, stratified by task and outcome;
 2. a grid over learning rate, λ_reg and the latent's denoising-step aggregation is trained with SAFE's loss
-   (:func:`lerobot_rl2.detector.detector_loss`, full-batch Adam) for each seed; the configuration with the best
+   (:func:`lerobot_rl2.heads.detector.detector_loss`, full-batch Adam) for each seed; the configuration with the best
    validation ROC-AUC (rollout level, max score over the episode) averaged over seeds wins;
-3. bands (:func:`lerobot_rl2.conformal.calibrate_band`) are calibrated on the *successful* validation
+3. bands (:func:`lerobot_rl2.heads.conformal.calibrate_band`) are calibrated on the *successful* validation
    rollouts, per task and combined, for every α; balanced accuracy, TPR / TNR and the mean detection time are
-   measured on all validation rollouts; :func:`lerobot_rl2.conformal.select_alphas` keeps the top-k α. With
+   measured on all validation rollouts; :func:`lerobot_rl2.heads.conformal.select_alphas` keeps the top-k α. With
    ``detect_by`` < 1 a failure counts as detected only when flagged early enough for steering to act.
 """
 
@@ -20,8 +20,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .configuration_rl2 import DetectorConfig
-from .conformal import (
+from lerobot_rl2.bases.latents import step_aggregate
+from lerobot_rl2.configuration_rl2 import DetectorConfig
+from lerobot_rl2.data.rollouts import Rollout, RolloutError
+from lerobot_rl2.heads.conformal import (
     COMBINED_BAND,
     DEFAULT_ALPHAS,
     MIN_CALIBRATION_SUCCESSES,
@@ -32,9 +34,7 @@ from .conformal import (
     metrics_from_flags,
     select_alphas,
 )
-from .detector import FailureDetector, detector_loss, make_detector
-from .latents import step_aggregate
-from .rollouts import Rollout, RolloutError
+from lerobot_rl2.heads.detector import FailureDetector, detector_loss, make_detector
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +205,7 @@ def calibrate_all(val: list[Rollout], curves: list[np.ndarray], alphas: list[flo
 def evaluate_alphas(bands: dict, val: list[Rollout], curves: list[np.ndarray], alphas: list[float],
                     detect_by: float = 1.0) -> dict:  # fmt: skip
     """Detection metrics per α with per-task bands (combined where a task has none) and with the combined band
-    (``detect_by``: see :func:`~lerobot_rl2.conformal.metrics_from_flags`)."""
+    (``detect_by``: see :func:`~lerobot_rl2.heads.conformal.metrics_from_flags`)."""
     failed = [not r.success for r in val]
     out: dict[str, list[DetectionMetrics]] = {"per_task": [], "combined": []}
     for a in alphas:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .configuration_rl2 import LatentConfig
+from lerobot_rl2.configuration_rl2 import LatentConfig
 
 
 def _indices(spec: str, n: int) -> list[int] | None:

@@ -9,7 +9,7 @@
   weights for failed / successful rollouts, and L2 regularisation λ_reg on non-bias weights.
 
 Batches are padded sequences: ``latents`` (B, T, D), ``mask`` (B, T) true on valid steps, ``failed`` (B,).
-The conformal band lives in :mod:`lerobot_rl2.conformal`.
+The conformal band lives in :mod:`lerobot_rl2.heads.conformal`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .configuration_rl2 import DetectorConfig
+from lerobot_rl2.configuration_rl2 import DetectorConfig
 
 
 class FailureDetector(nn.Module):

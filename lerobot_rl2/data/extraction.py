@@ -29,9 +29,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .adapters import CandidateSampler
-from .configuration_rl2 import LatentConfig
-from .latents import aggregate_latents, latent_dim
+from lerobot_rl2.bases.flow import CandidateSampler
+from lerobot_rl2.bases.latents import aggregate_latents, latent_dim
+from lerobot_rl2.configuration_rl2 import LatentConfig
 
 RL2_PREFIX = "observation.rl2."
 LATENT = RL2_PREFIX + "latent"

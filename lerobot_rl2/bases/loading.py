@@ -7,7 +7,7 @@ mismatches the same way. :func:`load_base_policy` therefore
 1. resolves the base reference (local directory, or Hub repo id + revision) to a local directory and
    fails with a clear error naming the path when ``config.json`` or ``model.safetensors`` is missing;
 2. loads it with the base class's own ``from_pretrained`` (re-applying tiny-base sizes when the directory
-   carries ``rl2_tiny_vla.json``, see :mod:`lerobot_rl2.tiny_bases`);
+   carries ``rl2_tiny_vla.json``, see :mod:`lerobot_rl2.bases.tiny`);
 3. verifies, tensor by tensor, that the weights in the file are the weights in the model;
 4. freezes it (``requires_grad_(False)``, ``eval()``).
 """
@@ -27,7 +27,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from safetensors import safe_open
 
-from .tiny_bases import TINY_SPEC_FILENAME, TinyVLASpec, tiny_pi_sizes
+from lerobot_rl2.bases.tiny import TINY_SPEC_FILENAME, TinyVLASpec, tiny_pi_sizes
 
 logger = logging.getLogger(__name__)
 

@@ -12,12 +12,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .conformal import COMBINED_BAND
+from lerobot_rl2.heads.conformal import COMBINED_BAND
 
 
 def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = None) -> list[Path]:
     """``scores_and_bands.png``, ``alpha_selection.png``, ``roc.png`` for a
-    :class:`~lerobot_rl2.detector_training.DetectorTrainingResult`. Returns the written paths."""
+    :class:`~lerobot_rl2.heads.detector_training.DetectorTrainingResult`. Returns the written paths."""
     from sklearn.metrics import roc_curve
 
     out = Path(out_dir)

@@ -4,7 +4,7 @@
   0.6.1 pins ``metaworld==3.0.0``, which writes 11 weld parameters into MuJoCo's ``eq_data`` rows; since MuJoCo 4 they
   are ``mujoco.mjNEQDATA`` (12) wide and every Meta-World env fails at reset. The fix writes the same 11 values and
   zeros after them. It is installed lazily, the first time a Meta-World env is created through LeRobot's env config,
-  and LeRobot's ``MetaworldEnv`` is swapped for its subclass in :mod:`lerobot_rl2.metaworld_env`, so that the fix also
+  and LeRobot's ``MetaworldEnv`` is swapped for its subclass in :mod:`lerobot_rl2.sim.metaworld_env`, so that the fix also
   reaches ``--eval.use_async_envs=true`` workers (they unpickle the env factories and so import that module). Nothing
   else about the env changes.
 - :func:`record_demos` (``rl2-make-demos --env=metaworld``): Meta-World's own scripted expert policy for each task,
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .rephrases import load_rephrases, phrasings
+from lerobot_rl2.data.rephrases import load_rephrases, phrasings
 
 FPS = 80  # LeRobot's MetaworldEnv config (episodes are 500 steps; success ends them)
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper"]
@@ -55,7 +55,7 @@ def patch_metaworld() -> None:
 
 def install_compat() -> None:
     """Make ``--env.type=metaworld`` work on this MuJoCo: the first ``create_envs`` patches metaworld and has LeRobot
-    build :class:`lerobot_rl2.metaworld_env.MetaworldEnv`. Nothing of Meta-World is imported before that."""
+    build :class:`lerobot_rl2.sim.metaworld_env.MetaworldEnv`. Nothing of Meta-World is imported before that."""
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
     original = MetaworldEnvConfig.create_envs
@@ -66,7 +66,7 @@ def install_compat() -> None:
     def create_envs(self: Any, n_envs: int, use_async_envs: bool = False) -> Any:
         from lerobot.envs import metaworld as lerobot_metaworld
 
-        from .metaworld_env import MetaworldEnv
+        from lerobot_rl2.sim.metaworld_env import MetaworldEnv
 
         lerobot_metaworld.MetaworldEnv = MetaworldEnv
         return original(self, n_envs=n_envs, use_async_envs=use_async_envs)
@@ -145,8 +145,8 @@ def record_demos(root: Path, repo_id: str, tasks: list[str], episodes_per_task: 
     from lerobot.envs.metaworld import TASK_DESCRIPTIONS
     from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-    from .demos import open_demo_dataset, record_task
-    from .metaworld_env import MetaworldEnv
+    from lerobot_rl2.data.demos import open_demo_dataset, record_task
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
 
     unknown = [t for t in tasks if t.removeprefix("metaworld-") not in TASK_DESCRIPTIONS]
     if unknown:

@@ -8,7 +8,7 @@ LeRobot 0.6.1's *own* classes at small sizes, with no network:
 * **pi0 / pi0.5** — their Gemma / SigLIP sizes are hard-coded in LeRobot (``get_gemma_config`` and
   ``PaliGemmaWithExpertModel``). :func:`tiny_pi_sizes` is a context manager that swaps those module
   globals for the duration of construction only (nothing leaks after the ``with`` block). The sizes are
-  written to ``rl2_tiny_vla.json`` next to ``config.json``; :func:`lerobot_rl2.base_loading.load_base_policy`
+  written to ``rl2_tiny_vla.json`` next to ``config.json``; :func:`lerobot_rl2.bases.loading.load_base_policy`
   re-applies them when it loads such a directory, so the tiny base reloads exactly like a real checkpoint.
   The processors' PaliGemma tokenizer (a gated Hub repo) is replaced by the local tokenizer directory.
 * **SmolVLA** — configurable through ``vlm_model_name``: we write a local SmolVLM-style directory
@@ -17,7 +17,7 @@ LeRobot 0.6.1's *own* classes at small sizes, with no network:
 Every base is saved with ``save_pretrained`` plus its pre/post-processor pipelines, i.e. the exact layout
 of a checkpoint on the Hub. Example::
 
-    from lerobot_rl2.tiny_bases import make_tiny_base
+    from lerobot_rl2.bases.tiny import make_tiny_base
     path = make_tiny_base("pi0", "outputs/tiny_pi0")   # saved, random weights (seeded)
     # --policy.base_policy_path=outputs/tiny_pi0
 """
@@ -483,7 +483,7 @@ def piperx_action_stats(variant: str = "piper") -> dict[str, list]:
     """OpenVLA-style action ``norm_stats`` for our sim's arm: the joint limits and the gripper opening (0 … stroke,
     m) as q01/q99 = min/max. Every dim is normalized: OpenVLA leaves its 0/1 gripper raw, but a 7 cm stroke would
     then span only ~9 of the 256 bins (set ``--policy.sampling.gripper_dim=6`` for the Gaussian binarization)."""
-    from .sim.scene import GRIPPER_STROKE, JOINT_LIMITS
+    from lerobot_rl2.sim.scene import GRIPPER_STROKE, JOINT_LIMITS
 
     lim = JOINT_LIMITS[variant].tolist()
     low, high = [j[0] for j in lim] + [0.0], [j[1] for j in lim] + [GRIPPER_STROKE]

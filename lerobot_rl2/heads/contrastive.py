@@ -36,7 +36,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F  # noqa: N812
 
-from .configuration_rl2 import VerifierConfig
+from lerobot_rl2.configuration_rl2 import VerifierConfig
 
 TEXT_BUCKETS = 4096
 
@@ -228,8 +228,8 @@ def sample_base_candidates(policy, ds, ex: VerifierExamples, modes: tuple[str, .
     from torch.utils.data import default_collate
     from tqdm import tqdm
 
-    from . import make_rl2_pre_post_processors
-    from .rephrases import _key, prompts_for
+    from lerobot_rl2 import make_rl2_pre_post_processors
+    from lerobot_rl2.data.rephrases import _key, prompts_for
 
     if ex.index is None:
         raise ValueError("the examples carry no dataset rows: build them with examples_from_dataset")
@@ -296,7 +296,7 @@ def train_verifier(
     when given; returns the loss curve."""
     from tqdm import trange
 
-    from .rephrases import _key
+    from lerobot_rl2.data.rephrases import _key
 
     torch.manual_seed(seed)
     rng = random.Random(seed)

@@ -19,10 +19,10 @@ column                             content
 =================================  ======================================================================
 
 Each group of ``batch_size`` episodes (one vectorised env) is one unit of
-:class:`~lerobot_rl2.recording.CrashSafeRecorder`: after any interruption (Ctrl-C, SIGTERM, SIGKILL) re-running
+:class:`~lerobot_rl2.data.recording.CrashSafeRecorder`: after any interruption (Ctrl-C, SIGTERM, SIGKILL) re-running
 with the same arguments rolls back the unfinished group and resumes after the last complete one (the episode list
 is read back from the data, so the record cannot drift from it), ending with the episodes of an uninterrupted run.
-:func:`load_rollouts` reads the inference-step sequences back for :mod:`lerobot_rl2.detector_training`.
+:func:`load_rollouts` reads the inference-step sequences back for :mod:`lerobot_rl2.heads.detector_training`.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .latent_extraction import LATENT, RL2_PREFIX
-from .recording import CrashSafeRecorder, fault_point
+from lerobot_rl2.data.extraction import LATENT, RL2_PREFIX
+from lerobot_rl2.data.recording import CrashSafeRecorder, fault_point
 
 logger = logging.getLogger(__name__)
 
@@ -127,7 +127,7 @@ def collect_rollouts(
     reworded = reworded or {}
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
 
-    from .processor_rl2 import make_rl2_pre_post_processors
+    from lerobot_rl2.processor_rl2 import make_rl2_pre_post_processors
 
     root = Path(root)
     if preprocessor is None:

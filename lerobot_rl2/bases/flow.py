@@ -321,7 +321,7 @@ def make_adapter(policy: Any, keep_state_token: bool = False) -> FlowVLAAdapter:
     if kind not in _ADAPTERS:
         raise ValueError(
             f"rl2 has no flow-matching adapter for base type {kind!r}; supported: {sorted(_ADAPTERS)} "
-            "(OpenVLA goes through lerobot_rl2.openvla)."
+            "(OpenVLA goes through lerobot_rl2.bases.openvla)."
         )
     if kind == "smolvla" and not policy.config.use_cache:
         raise ValueError("rl2 needs the SmolVLA base's KV cache: set use_cache=true in its config.")

@@ -8,7 +8,7 @@ score per candidate, (B, P, S), higher is better, on the policy's device.
 - ``random`` — i.i.d. uniform scores: the control for ablations.
 - ``oracle`` — minus the distance to a ground-truth chunk (offline analysis on datasets); an error where
   the batch carries no ground truth.
-- ``contrastive`` — a CoVer-style model trained on demonstrations (:mod:`lerobot_rl2.contrastive`,
+- ``contrastive`` — a CoVer-style model trained on demonstrations (:mod:`lerobot_rl2.heads.contrastive`,
   ``rl2-train-verifier``): cosine of the image + instruction embedding and the executed-history + candidate
   embedding.
 - ``remote`` — an HTTP client for verifier servers in RoboMonkey's format (``POST /process`` with
@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .configuration_rl2 import VerifierConfig
+from lerobot_rl2.configuration_rl2 import VerifierConfig
 
 
 @dataclass
@@ -183,7 +183,7 @@ class RemoteVerifier(Verifier):
 
 class ContrastiveVerifier(Verifier):
     """cos(image + instruction, executed history + candidate) of a trained
-    :class:`~lerobot_rl2.contrastive.ContrastiveVerifierModel`. Every candidate of an observation is scored against
+    :class:`~lerobot_rl2.heads.contrastive.ContrastiveVerifierModel`. Every candidate of an observation is scored against
     one reference text, the observation's current instruction (``prompts[i][0]``), as CoVer's selection embeds one
     text per observation: scored against its own rephrase, a prompt group whose *text* embeds closer to the
     actions would win the group mean whatever its actions are."""

@@ -375,7 +375,7 @@ class OpenVLABase:
 class OpenVLAExtractor:
     """Frames → latent for training the steering head on an OpenVLA base (``--policy.latent_source=base``). The
     latent is deterministic (no sampling), so every epoch sees the same values; the base's own action is not
-    needed for training and is not decoded (``None``, where :class:`~lerobot_rl2.latent_extraction.LatentExtractor`
+    needed for training and is not decoded (``None``, where :class:`~lerobot_rl2.data.extraction.LatentExtractor`
     returns its chunk)."""
 
     def __init__(self, base: OpenVLABase):

@@ -3,7 +3,7 @@
 
 Episode k of a task is stored under phrasing k mod (1 + n) of its instruction (the instruction itself first), and
 a resumed dataset counts a task's episodes over all of its phrasings. Each episode is one unit of
-:class:`~lerobot_rl2.recording.CrashSafeRecorder`: an interrupted recording re-run with the same arguments ends
+:class:`~lerobot_rl2.data.recording.CrashSafeRecorder`: an interrupted recording re-run with the same arguments ends
 with the episodes of an uninterrupted one.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from .recording import CrashSafeRecorder, fault_point
+from lerobot_rl2.data.recording import CrashSafeRecorder, fault_point
 
 # one attempt of an episode: (episodes kept so far, attempt since the last kept one) → its frames, or None (failed)
 Attempt = Callable[[int, int], "list[dict] | None"]

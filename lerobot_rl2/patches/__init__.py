@@ -4,9 +4,9 @@ Importing the plugin (LeRobot does, for every policy, once it is installed) regi
 ``--env.type=piperx`` and ``--robot.type=piperx`` and nothing else. Two changes to LeRobot exist, each installed
 only where this project asks for it:
 
-- ``dataset_query`` (:mod:`lerobot_rl2.dataset_query`): LeRobotDataset delta queries read a one-column view (the
+- ``dataset_query`` (:mod:`lerobot_rl2.patches.dataset_query`): LeRobotDataset delta queries read a one-column view (the
   same tensors, ~6x faster items);
-- ``metaworld`` (:func:`lerobot_rl2.metaworld.install_compat`): ``--env.type=metaworld`` runs on MuJoCo 4;
+- ``metaworld`` (:func:`lerobot_rl2.sim.metaworld.install_compat`): ``--env.type=metaworld`` runs on MuJoCo 4;
 - ``quiet_codecs``: on a machine where torchcodec cannot load FFmpeg, LeRobot's warning (which carries every
   loader traceback, ~60 lines, at the start of each command) becomes one line saying what it affects and what to
   install.
@@ -28,13 +28,13 @@ ENV = "LEROBOT_RL2_PATCHES"
 
 
 def _dataset_query() -> bool:
-    from .dataset_query import install
+    from lerobot_rl2.patches.dataset_query import install
 
     return install()
 
 
 def _metaworld() -> bool:
-    from .metaworld import install_compat
+    from lerobot_rl2.sim.metaworld import install_compat
 
     install_compat()
     return True
