@@ -1,4 +1,5 @@
-"""The plugin's LeRobotDataset delta query (lerobot_rl2.patches.dataset_query) returns what LeRobot's own query returns."""
+"""The plugin's LeRobotDataset delta query (lerobot_rl2.patches.dataset_query) returns what LeRobot's own query
+returns."""
 
 from __future__ import annotations
 

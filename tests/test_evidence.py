@@ -56,11 +56,11 @@ def test_statistics_refuse_impossible_counts():
 # ------------------------------------------------------------------------------------------------ seed blocks
 def test_the_suites_blocks_hold_every_stage_of_the_pipeline():
     from lerobot_rl2.data.rollouts import env_seed
-    from lerobot_rl2.pipeline import SCALES
+    from lerobot_rl2.pipeline import SUITES
 
     for suite in ("piperx", "metaworld"):
         b = seed_blocks(suite)
-        for s in SCALES.values():
+        for s in SUITES[suite].scales.values():
             assert b.block_of(env_seed(max(s.rollout_seeds) + 3, s.rollout_episodes), 1) == "train"
             assert b.block_of(b.validation_start(), s.alpha_sweep_episodes) == "validation"
             for k in range(10):  # eval seeds: in the test block, no two sharing an initial state
@@ -86,9 +86,9 @@ def test_the_pipeline_refuses_a_selection_run_on_test_seeds(tmp_path):
 
     p = Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path)))
     start = p.blocks.test_start(0)
-    argv = p._eval_argv(tmp_path / "ckpt", "compose_adaptive", "cube_in_toolbox", 5, start, tmp_path / "a")
+    argv = p.eval_argv(tmp_path / "ckpt", "compose_adaptive", "cube_in_toolbox", 5, start, tmp_path / "a")
     with pytest.raises(SeedBlockError, match=r"stage alpha: .* lie in the test block"):
-        p._evaluate("alpha", [(argv, tmp_path / "a", start, "f")], tmp_path / "ckpt", block="validation")
+        p.evaluate_runs("alpha", [(argv, tmp_path / "a", start, "f")], tmp_path / "ckpt", block="validation")
     assert not (tmp_path / "logs" / "alpha.log").exists()  # refused before anything ran
 
 

@@ -15,8 +15,12 @@ import pytest
 
 from lerobot_rl2.data.rollouts import env_seed, load_reworded_tasks
 from lerobot_rl2.heads.calibration import RL2State
-from lerobot_rl2.pipeline import MODES, SCALES, STAGES, eval_start_seed
+from lerobot_rl2.pipeline import MODES, STAGES, SUITES, eval_start_seed
 from lerobot_rl2.pipeline.jobs import RUN_THREADS
+from lerobot_rl2.pipeline.stages import alpha, detector, training
+from lerobot_rl2.pipeline.wordings import unseen_wordings
+
+SCALES = SUITES["piperx"].scales
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -95,7 +99,7 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     # tasks (never the evaluated OOD prompts) and evaluated every mode with the winner
     # (per split: the in-domain tasks for their own bands' α, the unseen wordings for the combined band's) and
     # vanilla / compose_always on the same tasks, for the tie-break
-    from lerobot_rl2.pipeline import COMBINED_GROUP
+    from lerobot_rl2.heads.conformal import COMBINED_GROUP
     from lerobot_rl2.sim.tasks import get_task
 
     sweep = json.loads((out / "alpha.done.json").read_text())
@@ -226,12 +230,11 @@ def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
     import yaml
 
     from lerobot_rl2.data.rephrases import load_rephrases, phrasings
-    from lerobot_rl2.pipeline import DEFAULT_INSTRUCTIONS, DEFAULT_REPHRASES
 
     out, _ = smoke
     ckpt = out / "steering" / "checkpoints" / "last" / "pretrained_model"
     # the demos were recorded with several phrasings per task: give each of them its task's test-time rephrases
-    rephrases, trained = load_rephrases(DEFAULT_REPHRASES), load_rephrases(DEFAULT_INSTRUCTIONS)
+    rephrases, trained = load_rephrases(SUITES["piperx"].rephrases), load_rephrases(SUITES["piperx"].instructions)
     table = {p: phrasings(rephrases, ps[0])[1:] for ps in trained.values() for p in ps}
     (tmp_path / "rephrases.yaml").write_text(yaml.safe_dump(table))
     r = subprocess.run([str(BIN / "rl2-scaling-law"), f"--policy_path={ckpt}",
@@ -280,8 +283,8 @@ def test_language_tables_default_to_the_suites_and_none_records_the_instruction_
                                                                str(SUITES[suite].rephrases))  # fmt: skip
     calls = []
     monkeypatch.setattr(Pipeline, "sh", lambda self, stage, *argv: calls.append(argv))
-    Pipeline(PipelineConfig(output_dir=str(tmp_path / "plain"), instructions_path="none")).stage_demos()
-    Pipeline(PipelineConfig(output_dir=str(tmp_path / "aug"))).stage_demos()
+    training.demos(Pipeline(PipelineConfig(output_dir=str(tmp_path / "plain"), instructions_path="none")))
+    training.demos(Pipeline(PipelineConfig(output_dir=str(tmp_path / "aug"))))
     assert not any(a.startswith("--instructions_path") for a in calls[0])
     assert f"--instructions_path={SUITES['piperx'].instructions}" in calls[1]
 
@@ -294,19 +297,19 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     from lerobot_rl2.sim.tasks import get_task
 
     ok = Pipeline(PipelineConfig(output_dir=str(tmp_path / "ok")))
-    shipped = ok.unseen_wordings(ok.cfg.detector_wordings_path, ["cube_on_towel"])
+    shipped = unseen_wordings(ok, ok.cfg.detector_wordings_path, ["cube_on_towel"])
     assert {len(ws) - 1 for ws in shipped.values()} == {8} and len(shipped) == 3  # 8 of each instruction it covers
-    sweep = ok.unseen_wordings(ok.cfg.alpha_wordings_path, ["cube_in_toolbox"])  # held out from the detector's
+    sweep = unseen_wordings(ok, ok.cfg.alpha_wordings_path, ["cube_in_toolbox"])  # held out from the detector's
     assert {len(ws) - 1 for ws in sweep.values()} == {4} and len(sweep) == 2
     # the alpha stage's wordings must not be the detector's: the detector would have seen α's test prompts
     cfg = PipelineConfig(output_dir=str(tmp_path / "same"), alpha_wordings_path=ok.cfg.detector_wordings_path)
     with pytest.raises(ValueError, match="the detector's"):
-        Pipeline(cfg).unseen_wordings(cfg.alpha_wordings_path, ["cube_in_toolbox"])
+        unseen_wordings(Pipeline(cfg), cfg.alpha_wordings_path, ["cube_in_toolbox"])
     assert PipelineConfig(output_dir=str(tmp_path / "no"), detector_wordings_path="none").detector_wordings_path == ""
     mw = Pipeline(PipelineConfig(output_dir=str(tmp_path / "mw"), suite="metaworld"))
     assert mw.cfg.detector_wordings_path == str(SUITES["metaworld"].detector_wordings)
     # LeRobot's Meta-World env fixes its instruction: the reworded rollouts tell it theirs (--reworded_tasks)
-    (own, *reworded), roots = mw.detector_collections()
+    (own, *reworded), roots = detector.collections(mw)
     reworded, others = reworded[:4], reworded[4:]
     assert not any(a.startswith("--reworded_tasks") for a in own) and len(set(roots)) == len(roots) == 8
     tables = [SUITES["metaworld"].rephrases] * 2 + [SUITES["metaworld"].detector_wordings] * 2  # one run per task
@@ -323,7 +326,7 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
         assert not any(a.startswith("--reworded_tasks") for a in argv)
     mw.s = replace(mw.s, detector_other_tasks=[*mw.s.detector_other_tasks, mw.s.ood[0]])
     with pytest.raises(ValueError, match=r"\['button-press-wall-v3'\] are trained or evaluated on"):
-        mw.detector_collections()
+        detector.collections(mw)
     # an other task whose instruction is a test-time rephrase of an evaluated one is refused too
     table = yaml.safe_load(SUITES["metaworld"].rephrases.read_text())
     table["Press a button"] = [*table["Press a button"], mw.instruction("coffee-button-v3").lower()]
@@ -331,7 +334,7 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     cfg = PipelineConfig(output_dir=str(tmp_path / "mw2"), suite="metaworld",
                          rephrases_path=str(tmp_path / "mw_rephrases.yaml"))  # fmt: skip
     with pytest.raises(ValueError, match="Push a button on the coffee machine"):
-        Pipeline(cfg).detector_collections()
+        detector.collections(Pipeline(cfg))
     # a rephrase of an OOD prompt (what `rephrase` mode samples at test time), in another case and spacing
     ood = get_task("cube_in_toolbox_ood_prompt").instruction
     leaked = phrasings(load_rephrases(SUITES["piperx"].rephrases), ood)[2]
@@ -339,16 +342,17 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     (tmp_path / "leaky.yaml").write_text(yaml.safe_dump(table))
     cfg = PipelineConfig(output_dir=str(tmp_path / "leaky"), detector_wordings_path=str(tmp_path / "leaky.yaml"))
     with pytest.raises(ValueError, match="are not unseen wordings") as e:
-        Pipeline(cfg).unseen_wordings(cfg.detector_wordings_path, ["cube_in_toolbox"])
+        unseen_wordings(Pipeline(cfg), cfg.detector_wordings_path, ["cube_in_toolbox"])
     assert leaked.upper() in str(e.value) and "wrenches" not in str(e.value)
 
 
 def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_once_it_is_asked_for(tmp_path):
-    from lerobot_rl2.pipeline import ALPHA_SKIPPED_NO_ADAPTIVE, Pipeline, PipelineConfig
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+    from lerobot_rl2.pipeline.runner import ALPHA_SKIPPED_NO_ADAPTIVE
 
     out = str(tmp_path / "run")
     without = Pipeline(PipelineConfig(output_dir=out, modes=["vanilla", "rephrase"]))
-    skipped = without.stage_alpha()
+    skipped = alpha.alpha(without)
     assert skipped == {"alpha": None, "skipped": ALPHA_SKIPPED_NO_ADAPTIVE}
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", **skipped}))
     assert not without._stale("alpha")  # still not asked for: nothing to sweep
@@ -407,7 +411,7 @@ def test_rephrase_fallback_collects_the_detectors_rollouts_in_rephrase_mode_with
     from lerobot_rl2.sim.tasks import load_task_file
 
     p = Pipeline(PipelineConfig(scale="smoke", adaptive_fallback="rephrase", output_dir=str(tmp_path)))
-    collect, _ = p.detector_collections()
+    collect, _ = detector.collections(p)
     assert all("--policy.mode=rephrase" in argv for argv in collect) and len(collect) == 3
     for argv in collect:  # the instructions, their rephrases, unseen wordings: each has rephrases of its own
         opts = dict(a.split("=", 1) for a in argv[1:] if "=" in a)
@@ -415,5 +419,5 @@ def test_rephrase_fallback_collects_the_detectors_rollouts_in_rephrase_mode_with
         for spec in load_task_file(opts["--env.task_file"]).values():
             assert len(prompts_for(table, spec.instruction, spec.instruction, p.s.num_prompts)) == p.s.num_prompts
     assert f"--policy.rephrases_path={p.cfg.rephrases_path} " in shlex.join(collect[0])  # the deployment's table
-    vanilla = Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path / "v"))).detector_collections()[0]
+    vanilla = detector.collections(Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path / "v"))))[0]
     assert all("--policy.mode=vanilla" in argv for argv in vanilla)

@@ -287,3 +287,15 @@ def weights_fingerprint(base_dir: Path) -> str:
                 fh.seek(k * max(size - 4096, 0) // max(FINGERPRINT_BLOCKS - 1, 1))
                 h.update(fh.read(4096))
     return h.hexdigest()[:16]
+
+
+def safetensors_parts(path: Path) -> dict[str, tuple[bytes, memoryview]]:
+    """Each tensor of a safetensors file: its dtype and shape (JSON) and its raw bytes, read without a framework (the
+    format: an 8-byte little-endian header size, a JSON header of data offsets, the data)."""
+    raw = memoryview(path.read_bytes())
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(bytes(raw[8 : 8 + n]))
+    header.pop("__metadata__", None)
+    data = raw[8 + n :]
+    return {name: (json.dumps([t["dtype"], t["shape"]]).encode(), data[t["data_offsets"][0] : t["data_offsets"][1]])
+            for name, t in header.items()}  # fmt: skip

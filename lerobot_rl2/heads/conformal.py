@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 COMBINED_BAND = "*"  # key of the band calibrated on every task together (used for unseen / OOD instructions)
+COMBINED_GROUP = "combined"  # the alpha sweep's instructions without a band of their own: they share one α
 DEFAULT_ALPHAS = tuple(round(a, 2) for a in np.arange(0.05, 0.501, 0.05))
 
 
@@ -163,3 +165,38 @@ def select_swept_alpha(ranked: list[float], success: dict[float, float], steerin
     if steering_beats_base is None or len(tied) == 1:
         return tied[0]
     return max(tied) if steering_beats_base else min(tied)
+
+
+def alpha_groups(tasks: dict[str, str | None], det: dict[str, Any], band_tasks: list[str]
+                 ) -> tuple[dict[str, str], dict[str, list[float]]]:  # fmt: skip
+    """Which α each task of an α sweep chooses, and from which candidates. ``tasks``: task → its instruction when
+    it is an in-domain task, else None; ``det``: the detector report (``top_alphas``, ``top_alphas_per_task``,
+    ``top_alphas_unseen``); ``band_tasks``: the instructions with a band of their own. An in-domain task with a band
+    of its own chooses that band's α on its own runs (the group is the task; candidates: its top-k by balanced
+    accuracy on its own validation rollouts, the pooled ranking where those lack an outcome); every other
+    instruction runs the combined band, and they choose its α together (group :data:`COMBINED_GROUP`: the unseen
+    wordings, and in-domain tasks without a band of their own). → (task → group, group → candidate α)."""
+    top = [float(a) for a in det["top_alphas"]]
+    per_task = det.get("top_alphas_per_task", {})
+    group, ranked = {}, {}
+    for task, instruction in tasks.items():
+        if instruction is not None and instruction in band_tasks:
+            group[task] = task
+            ranked[task] = [float(a) for a in per_task.get(instruction, top)]
+        else:
+            group[task] = COMBINED_GROUP
+            ranked[COMBINED_GROUP] = [float(a) for a in det.get("top_alphas_unseen", top)]
+    return group, ranked
+
+
+def choose_swept_alphas(ranked: dict[str, list[float]], success: dict[str, dict[str, float]]
+                        ) -> tuple[dict[str, float], dict[str, bool | None]]:  # fmt: skip
+    """Each group's α from its sweep (:func:`select_swept_alpha`: the best success, a tie broken by whether
+    ``compose_always`` beat ``vanilla`` on the group's runs). ``success``: group → label (``alpha<α>``, ``vanilla``,
+    ``compose_always``) → mean success. → (chosen α per group, whether the steering beat the base per group)."""
+    chosen, beats = {}, {}
+    for g, m in success.items():
+        gain = m["compose_always"] - m["vanilla"]
+        beats[g] = None if gain == 0 else bool(gain > 0)
+        chosen[g] = select_swept_alpha(ranked[g], {a: m[f"alpha{a}"] for a in ranked[g]}, beats[g])
+    return chosen, beats

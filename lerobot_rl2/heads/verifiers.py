@@ -183,7 +183,8 @@ class RemoteVerifier(Verifier):
 
 class ContrastiveVerifier(Verifier):
     """cos(image + instruction, executed history + candidate) of a trained
-    :class:`~lerobot_rl2.heads.contrastive.ContrastiveVerifierModel`. Every candidate of an observation is scored against
+    :class:`~lerobot_rl2.heads.contrastive.ContrastiveVerifierModel`. Every candidate of an observation is scored
+    against
     one reference text, the observation's current instruction (``prompts[i][0]``), as CoVer's selection embeds one
     text per observation: scored against its own rephrase, a prompt group whose *text* embeds closer to the
     actions would win the group mean whatever its actions are."""

@@ -1,4 +1,5 @@
-"""Running many ``lerobot-eval`` commands, several at a time: the pipeline's eval and alpha stages.
+"""The pipeline's one job runner: commands several at a time (:func:`run_commands`), and ``lerobot-eval`` runs in
+worker processes that import LeRobot once (:func:`run_lerobot_evals`: the eval and alpha stages).
 
 On CPU one evaluation keeps about one core busy (most of it is MuJoCo's software rendering of both cameras), so
 ``jobs`` worker processes finish a stage in about ``1 / jobs`` of the time (two evaluations side by side on 2 cores:
@@ -106,3 +107,34 @@ def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: st
             yield i
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_commands(argvs: Sequence[list[str]], jobs: int, log: Path, env: dict[str, str], what: str) -> None:
+    """Run commands (executables with their arguments) ``jobs`` at a time in subprocesses with ``env``; their outputs
+    are appended to ``log`` command by command, in the order given. The first failure is raised with its command and
+    the last lines of its output (``what`` names the caller)."""
+    import subprocess
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = min(jobs, len(argvs))
+    parts = [log if jobs == 1 else log.with_name(f"{log.stem}.part{i}.log") for i in range(len(argvs))]
+
+    def run(i: int) -> int:
+        with parts[i].open("a") as f:
+            f.write(f"\n$ {shlex.join([Path(argvs[i][0]).name, *argvs[i][1:]])}\n")
+            f.flush()
+            return subprocess.run(argvs[i], stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+
+    with ThreadPoolExecutor(max(1, jobs)) as pool:
+        codes = list(pool.map(run, range(len(argvs))))
+    failed = next((i for i, code in enumerate(codes) if code != 0), None)
+    tail = parts[failed].read_text().splitlines()[-25:] if failed is not None else []
+    if jobs > 1:
+        with log.open("a") as f:
+            for part in parts:
+                f.write(part.read_text())
+                part.unlink()
+    if failed is not None:
+        cmd = shlex.join([Path(argvs[failed][0]).name, *argvs[failed][1:]])
+        raise RuntimeError(f"{what} failed: `{cmd}` exited {codes[failed]}; last lines of its output (in {log}):\n"
+                           + "\n".join(tail))  # fmt: skip

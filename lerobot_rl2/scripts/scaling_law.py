@@ -1,5 +1,6 @@
 """``rl2-scaling-law``: mean NRMSE vs number of samples (oracle verifier) per steering method, on failure and
-success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section IV; :mod:`lerobot_rl2.evidence.scaling_law`)::
+success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section IV;
+:mod:`lerobot_rl2.evidence.scaling_law`)::
 
     rl2-scaling-law --policy_path=<rl2 checkpoint> --repo_id=<id> --root=<dataset dir> \\
         --rephrases_path=rl2:rephrases_piperx.yaml --tuples=256 --k=64 --output_dir=outputs/scaling_law

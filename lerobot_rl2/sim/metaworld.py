@@ -4,7 +4,8 @@
   0.6.1 pins ``metaworld==3.0.0``, which writes 11 weld parameters into MuJoCo's ``eq_data`` rows; since MuJoCo 4 they
   are ``mujoco.mjNEQDATA`` (12) wide and every Meta-World env fails at reset. The fix writes the same 11 values and
   zeros after them. It is installed lazily, the first time a Meta-World env is created through LeRobot's env config,
-  and LeRobot's ``MetaworldEnv`` is swapped for its subclass in :mod:`lerobot_rl2.sim.metaworld_env`, so that the fix also
+  and LeRobot's ``MetaworldEnv`` is swapped for its subclass in :mod:`lerobot_rl2.sim.metaworld_env`, so that the fix
+  also
   reaches ``--eval.use_async_envs=true`` workers (they unpickle the env factories and so import that module). Nothing
   else about the env changes.
 - :func:`record_demos` (``rl2-make-demos --env=metaworld``): Meta-World's own scripted expert policy for each task,

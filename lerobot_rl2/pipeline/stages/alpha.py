@@ -1,0 +1,106 @@
+"""The ``alpha`` stage: the paper's α heuristic, second half, on validation seeds. Which α each task chooses from
+and how a sweep picks one are :func:`lerobot_rl2.heads.conformal.alpha_groups` and
+:func:`~lerobot_rl2.heads.conformal.choose_swept_alphas`; this stage runs the sweep and writes the choice into the
+checkpoint's ``rl2_state.json``."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from lerobot_rl2.heads.calibration import RL2State
+from lerobot_rl2.heads.conformal import COMBINED_GROUP, alpha_groups, choose_swept_alphas
+from lerobot_rl2.pipeline.fingerprints import finished_overall
+from lerobot_rl2.pipeline.runner import ALPHA_SKIPPED_NO_ADAPTIVE, Pipeline
+from lerobot_rl2.pipeline.wordings import unseen_wordings, wording_rephrases
+
+logger = logging.getLogger(__name__)
+ALPHA_SWEEP_REFERENCE_MODES = ("vanilla", "compose_always")  # the base alone, the steering alone: the tie-break
+
+
+def alpha(pipe: Pipeline) -> dict[str, Any]:
+    """The paper's α heuristic, second half: per task for the in-domain tasks (their own bands,
+    ``rl2_state.json``'s ``detector.task_alphas``), pooled for instructions without a band (the combined band,
+    ``detector.unseen_alpha``), as :func:`~lerobot_rl2.heads.conformal.alpha_groups` says. Each candidate α runs
+    ``compose_adaptive`` on its
+    group's tasks from the validation seed block, and so do ``vanilla`` and ``compose_always`` (the base alone,
+    the steering alone). The best mean success wins, a tie broken as
+    :func:`~lerobot_rl2.heads.conformal.select_swept_alpha` says. The choices go into ``alpha/pretrained_model``, the
+    checkpoint the eval stage then uses."""
+    import shutil
+
+    report = pipe.out / "detector" / "detector_report.json"
+    if "compose_adaptive" not in pipe.cfg.modes:  # run again once it is (:meth:`_stale`)
+        return {"alpha": None, "skipped": ALPHA_SKIPPED_NO_ADAPTIVE}
+    if pipe.detector_problem or not report.is_file():
+        return {"alpha": None}
+    runs = sweep_tasks(pipe)
+    det = json.loads(report.read_text())
+    if not runs or len(det["top_alphas"]) < 2:
+        return {"alpha": None, "alphas": det["top_alphas"]}
+    src = pipe.detector_ckpt
+    state = RL2State.load(src)
+    tasks = {task: pipe.instruction(task) if split == "in_domain" else None for split, task, _, _ in runs}
+    group, ranked = alpha_groups(tasks, det, state.detector.instructions)
+    success = sweep(pipe, runs, group, ranked, src)
+    chosen, beats = choose_swept_alphas(ranked, success)
+    task_alphas = {pipe.instruction(g): a for g, a in chosen.items() if g != COMBINED_GROUP}
+    unseen = chosen.get(COMBINED_GROUP, det.get("chosen_unseen_alpha", det["chosen_alpha"]))
+    final = pipe.out / "alpha" / "pretrained_model"
+    shutil.rmtree(final, ignore_errors=True)
+    shutil.copytree(src, final)
+    state.detector.task_alphas, state.detector.unseen_alpha = task_alphas, unseen
+    state.detector.__post_init__()  # validates the choices against the stored bands
+    state.save(final)
+    logger.info("alpha sweep: %s -> task alphas %s, unseen_alpha %s", success, task_alphas, unseen)
+    return {"alpha": state.detector.alpha, "task_alphas": task_alphas, "unseen_alpha": unseen,
+            "chosen": chosen, "ranked": ranked, "success": success, "steering_beats_base": beats,
+            "seed": pipe.blocks.validation_start()}  # fmt: skip
+
+
+def sweep_tasks(pipe: Pipeline) -> list[tuple[str, str, str | None, int]]:
+    """(split, task, task file, episodes) of the alpha stage's runs: the in-domain tasks and their unseen
+    wordings from ``--alpha_wordings_path`` (held out from the detector's rollouts). Never the evaluated OOD
+    prompts: α is not tuned on the test."""
+    s = pipe.s
+    runs = [("in_domain", t, None, s.alpha_sweep_episodes) for t in s.in_domain if s.alpha_sweep_episodes]
+    if s.alpha_sweep_wording_episodes and pipe.cfg.alpha_wordings_path:
+        from lerobot_rl2.sim.tasks import rephrased_tasks, save_task_file
+
+        wordings = unseen_wordings(pipe, pipe.cfg.alpha_wordings_path, s.in_domain)
+        variants = rephrased_tasks(s.in_domain, wordings, suffix="sweep_wording")
+        path = save_task_file(variants, pipe.out / "alpha" / "sweep_wording_tasks.yaml")
+        runs += [("unseen_wording", t, str(path), s.alpha_sweep_wording_episodes) for t in variants]
+    return runs
+
+
+def sweep(pipe: Pipeline, runs: list[tuple[str, str, str | None, int]], group: dict[str, str],
+                 ranked: dict[str, list[float]], src: Path) -> dict[str, dict[str, float]]:  # fmt: skip
+    """Run the alpha stage's validation runs of ``src`` (kept when finished) → group → label (``alpha<α>``,
+    ``vanilla``, ``compose_always``) → mean success (%) over the group's tasks."""
+    import numpy as np
+
+    fingerprint, start = pipe.ckpt_fingerprint(src), pipe.blocks.validation_start()
+    tables = [pipe.cfg.alpha_wordings_path] if pipe.cfg.alpha_wordings_path else []
+    rephrases = wording_rephrases(pipe, tables, pipe.out / "alpha" / "rephrases.yaml")
+    # (label, mode, extra --policy args, task, task file, episodes); a label's runs live in alpha/<label>/<task>
+    sweep = []
+    for _, task, task_file, episodes in runs:
+        for a in ranked[group[task]]:
+            extra = (f"--policy.detector.alpha={a}", f"--policy.detector.unseen_alpha={a}")
+            sweep.append((f"alpha{a}", "compose_adaptive", extra, task, task_file, episodes))
+        sweep += [(mode, mode, (), task, task_file, episodes) for mode in ALPHA_SWEEP_REFERENCE_MODES]
+    todo = []
+    for label, mode, extra, task, task_file, episodes in sweep:
+        out = pipe.out / "alpha" / label / task
+        if finished_overall(out, fingerprint, start, episodes) is None:
+            argv = pipe.eval_argv(src, mode, task, episodes, start, out, task_file, rephrases, extra)
+            todo.append((argv, out, start, fingerprint))
+    pipe.evaluate_runs("alpha", todo, src, block="validation")
+    rates: dict[str, dict[str, list[float]]] = {}
+    for label, _, _, task, _, episodes in sweep:
+        overall = finished_overall(pipe.out / "alpha" / label / task, fingerprint, start, episodes)
+        rates.setdefault(group[task], {}).setdefault(label, []).append(float(overall["pc_success"]))
+    return {g: {label: float(np.mean(r)) for label, r in per.items()} for g, per in rates.items()}
