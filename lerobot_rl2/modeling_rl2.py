@@ -62,8 +62,9 @@ from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
 from lerobot_rl2.heads.detector import make_detector
 from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
 from lerobot_rl2.heads.verifiers import make_verifier
-from lerobot_rl2.inference.flow import RL2Planner, StepTelemetry
-from lerobot_rl2.inference.gaussian import GaussianSteeringPlanner
+from lerobot_rl2.inference.flow import FlowCandidates
+from lerobot_rl2.inference.gaussian import GaussianCandidates
+from lerobot_rl2.inference.planner import Planner, StepTelemetry
 from lerobot_rl2.inference.telemetry import TelemetryWriter
 
 PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
@@ -128,10 +129,10 @@ class RL2Policy(PreTrainedPolicy):
         verifier = make_verifier(vc, self.steering, config.steering.horizon, config.steering.action_dims,
                                  self._modules.get("contrastive"))  # fmt: skip
         if self.is_autoregressive:
-            planner = GaussianSteeringPlanner(config, self._base, self.steering, verifier, self.detector)
+            generator = GaussianCandidates(config, self._base, self.steering)
         else:
-            planner = RL2Planner(config, extractor.sampler, self.steering, verifier, self.detector)
-        object.__setattr__(self, "_planner", planner)
+            generator = FlowCandidates(config, extractor.sampler, self.steering)
+        object.__setattr__(self, "_planner", Planner(config, generator, verifier, self.detector))
         if dataset_meta is not None and config.latent_source == "dataset":
             self._check_latent_columns(dataset_meta, base_dir)
         self.reset()
@@ -565,7 +566,7 @@ class RL2Policy(PreTrainedPolicy):
         ``batch`` is what the rl2 preprocessor outputs: raw observations plus ``task`` strings. The base's
         own processors normalize and tokenize them. ``vanilla`` runs the base's own sampler (``noise``
         (B, chunk, max_action_dim) fixes its flow noise); every other mode runs Algorithm 1
-        (:class:`~lerobot_rl2.inference.flow.RL2Planner`).
+        (:class:`~lerobot_rl2.inference.planner.Planner`).
         """
         if self.config.mode != "vanilla" or self.record_latents or self.is_autoregressive:
             return self._plan(batch)

@@ -15,7 +15,8 @@ from lerobot_rl2.bases.latents import aggregate_latents
 from lerobot_rl2.configs import bundled
 from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.data.rephrases import RephraseError, load_rephrases
-from lerobot_rl2.inference.flow import composed_velocity, gripper_vote, select
+from lerobot_rl2.inference.flow import composed_velocity
+from lerobot_rl2.inference.planner import gripper_vote, select
 
 REPO = Path(__file__).resolve().parents[1]
 TASK = "pick up the red cube and put it in the toolbox"

@@ -92,7 +92,7 @@ def test_gaussian_perturbation_fits_each_group_binarizes_the_gripper_and_clips()
 
 def test_compose_candidates_are_gaussian_draws_of_an_equal_vla_head_mix(openvla_dir, rephrases_file):
     policy = RL2Policy(_config(openvla_dir, "compose_always", rephrases_file))
-    planner, sc = policy._planner, policy.config.sampling
+    planner, sc = policy._planner.generator, policy.config.sampling
     batch = make_rl2_pre_post_processors(policy.config)[0](_batch())
     prompts = [[TASK, *REPHRASES[TASK]]] * 2
     latents = policy.base.latents(batch, prompts)

@@ -7,8 +7,8 @@ of VLA and steering-head samples (``--policy.sampling.gaussian_initial``, 9 by d
 head), draw M candidates from it (``gaussian_samples``, 32), set the gripper to its bound on the side of
 the mean (RoboMonkey's binarization), and clip every dim to the dataset's action bounds.
 
-:class:`GaussianSteeringPlanner` runs one replanning step for B observations with the same contract as
-:class:`~lerobot_rl2.inference.flow.RL2Planner`. Candidates per mode, P prompts x S samples as for flow bases:
+:class:`GaussianCandidates` is the planner's generator (:mod:`lerobot_rl2.inference.planner`) for such a base.
+Candidates per mode, P prompts x S samples as for flow bases:
 
 - ``vanilla``: greedy decoding (OpenVLA's own ``predict_action``); ``repeated`` / ``rephrase``: samples at
   ``--policy.openvla.temperature``; ``rl``: the steering head alone; ``concat``: half VLA, half head;
@@ -25,6 +25,7 @@ the mean (RoboMonkey's binarization), and clip every dim to the dataset's action
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -32,8 +33,7 @@ from torch import Tensor
 
 from lerobot_rl2.bases.openvla import OpenVLABase
 from lerobot_rl2.configuration_rl2 import RL2Config
-from lerobot_rl2.heads.verifiers import Verifier, VerifierInput
-from lerobot_rl2.inference.flow import StepTelemetry, candidate_shape, choose, falls_back_to_base, spread
+from lerobot_rl2.inference.planner import CandidateGroup, Probe, falls_back_to_base, rows_of
 
 FLOW_ONLY_MODES = ("rbf",)
 
@@ -55,24 +55,10 @@ def gaussian_perturbation(samples: Tensor, m: int, low: Tensor, high: Tensor, gr
     return draws
 
 
-def _rows(batch: dict[str, Any], idx: list[int], b: int) -> dict[str, Any]:
-    """The observations ``idx`` of a batch (tensors and per-observation lists with a leading B)."""
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == b:
-            out[k] = v[idx]
-        elif isinstance(v, (list, tuple)) and len(v) == b:
-            out[k] = [v[i] for i in idx]
-        else:
-            out[k] = v
-    return out
+class GaussianCandidates:
+    """The planner's candidates on an :class:`~lerobot_rl2.bases.openvla.OpenVLABase` (see the module docstring)."""
 
-
-class GaussianSteeringPlanner:
-    """One replanning step of Algorithm 1 on an :class:`~lerobot_rl2.bases.openvla.OpenVLABase`."""
-
-    def __init__(self, config: RL2Config, base: OpenVLABase, steering: Any, verifier: Verifier,
-                 detector: Any = None):  # fmt: skip
+    def __init__(self, config: RL2Config, base: OpenVLABase, steering: Any):
         if config.mode in FLOW_ONLY_MODES:
             raise ValueError(
                 f"--policy.mode={config.mode} guides a flow-matching sampler; the OpenVLA base is autoregressive. "
@@ -81,8 +67,6 @@ class GaussianSteeringPlanner:
         self.cfg = config
         self.base = base
         self.steering = steering
-        self.verifier = verifier
-        self.detector = detector
         sc = config.sampling
         if sc.gripper_dim is not None:
             self.gripper_dim, self.gripper_threshold = sc.gripper_dim, sc.gripper_threshold
@@ -90,7 +74,6 @@ class GaussianSteeringPlanner:
             self.gripper_dim = base.gripper_dim
             g = self.gripper_dim
             self.gripper_threshold = 0.0 if g is None else float((base.low[g] + base.high[g]) / 2)
-        self.last_latents: dict[str, Tensor] | None = None
 
     @property
     def mode(self) -> str:
@@ -131,63 +114,26 @@ class GaussianSteeringPlanner:
         a = self.base.sample(sub, prompts, s, temp)  # repeated / rephrase / compose_adaptive's rephrase fallback
         return a, torch.ones(a.shape[:3])
 
-    @torch.no_grad()
-    def plan(
-        self, batch: dict[str, Any], prompts: list[list[str]], step: int, history: Tensor | None = None,
-        band: Tensor | None = None,
-    ) -> tuple[Tensor, list[int], StepTelemetry]:  # fmt: skip
-        """Returns the chosen action (B, 1, A) in robot units, the winning prompt index per observation, and the
-        telemetry of this step (see :meth:`lerobot_rl2.inference.flow.RL2Planner.plan`)."""
-        p, s = candidate_shape(self.mode, self.cfg.sampling)
-        prompts = [ps[:p] for ps in prompts]
-        b = len(prompts)
-        latents = self.base.latents(batch, prompts).cpu()  # (B, P, D), deterministic
+    def probe(self, batch: dict[str, Any], prompts: list[list[str]], p: int, s: int) -> Probe:
+        """Line 1: the hidden state before the first action token, per prompt (deterministic)."""
+        latents = self.base.latents(batch, prompts).cpu()  # (B, P, D)
         e0 = latents[:, 0]
-        self.last_latents = {"latent": e0, "detector_latent": e0, "per_step": e0.unsqueeze(0)}
+        return Probe({"latent": e0, "detector_latent": e0, "per_step": e0.unsqueeze(0)}, {"latents": latents, "s": s})
 
-        det_scores: list[float | None] = [None] * b
-        band_vals: list[float | None] = [None] * b
-        flagged = torch.full((b,), self.mode == "compose_always")
-        if self.mode == "compose_adaptive":
-            if band is None:
-                raise ValueError("compose_adaptive needs the conformal band values of this step")
-            score = self.detector.step(e0.to(next(self.detector.parameters()).device)).cpu().reshape(b)
-            flagged = score >= band.cpu().reshape(b)
-            det_scores, band_vals = [float(v) for v in score], [float(v) for v in band]
-        branch = [self.mode] * b
-        if self.mode == "compose_adaptive":
-            branch = ["compose" if f else self.cfg.sampling.adaptive_fallback for f in flagged.tolist()]
-
-        gt = batch.get("action") if isinstance(batch.get("action"), Tensor) and batch["action"].dim() == 3 else None
-        chosen = torch.zeros(b, 1, self.base.action_dim)
-        p_idx, s_idx, spreads = [0] * b, [0] * b, [0.0] * b
-        weights: list[Tensor] = [torch.ones(0)] * b
-        cands0 = None
-        for compose in (False, True):  # plain group first: same draws as the plain modes
-            idx = [i for i in range(b) if bool(flagged[i]) == compose]
+    def candidates(self, batch: dict[str, Any], prompts: list[list[str]], probe: Probe, flagged: Tensor
+                   ) -> Iterator[CandidateGroup]:  # fmt: skip
+        """Line 4-14: the observations to compose (flagged, or every one in ``compose_always``) and the others are
+        two groups, the others first (their candidate counts differ), so that a band of +∞ reproduces the fallback
+        mode and −∞ ``compose_always`` draw for draw."""
+        b, latents = len(prompts), probe.state["latents"]
+        compose_rows = flagged | (self.mode == "compose_always")
+        for compose in (False, True):
+            idx = [i for i in range(b) if bool(compose_rows[i]) == compose]
             if not idx:
                 continue
-            sub, sub_prompts = _rows(batch, idx, b), [prompts[i] for i in idx]
-            actions, w = self._candidates(sub, sub_prompts, latents[idx], s, compose)
-            actions = actions.unsqueeze(3)  # (b, p, n, chunk=1, A)
-            if not compose and falls_back_to_base(self.cfg):  # one candidate, nothing to verify
-                scores = torch.zeros(actions.shape[:3])
-            else:
-                scores = self.verifier.score(VerifierInput(
-                    observation=sub, prompts=sub_prompts, actions=actions, actions_norm=self.base.normalize(actions),
-                    latents=latents[idx], history=None if history is None else history[idx],
-                    ground_truth=None if gt is None else gt[idx],
-                ))  # fmt: skip
-            ch, pi, si = choose(scores, actions, self.cfg.sampling.selection, self.gripper_dim, self.gripper_threshold)
-            for j, i in enumerate(idx):
-                chosen[i], p_idx[i], s_idx[i], weights[i] = ch[j], int(pi[j]), int(si[j]), w[j].flatten()
-            for j, v in zip(idx, spread(actions), strict=True):
-                spreads[j] = v
-            if 0 in idx:
-                cands0 = actions[idx.index(0)].flatten(0, 1)
-        telemetry = StepTelemetry(
-            step=step, branch=branch, detector_score=det_scores, band=band_vals,
-            prompt=[prompts[i][p_idx[i]] for i in range(b)], prompt_index=p_idx, sample_index=s_idx, spread=spreads,
-            extra={"prompts": prompts, "weights": weights, "candidates_obs0": cands0},
-        )  # fmt: skip
-        return chosen, p_idx, telemetry
+            sub = rows_of(batch, idx, b)
+            actions, w = self._candidates(sub, [prompts[i] for i in idx], latents[idx], probe.state["s"], compose)
+            actions = actions.unsqueeze(3)  # (n, p, k, chunk=1, A)
+            verify = compose or not falls_back_to_base(self.cfg)  # the base alone: one candidate, nothing to verify
+            norm = self.base.normalize(actions) if verify else None
+            yield CandidateGroup(idx, actions, w.reshape(len(idx), -1), norm, latents[idx], verify)

@@ -27,7 +27,7 @@ class TelemetryWriter:
         self._file = (self.dir / "telemetry.jsonl").open("a")
 
     def write(self, t: Any) -> None:
-        """Append one replanning step (a :class:`~lerobot_rl2.inference.flow.StepTelemetry`)."""
+        """Append one replanning step (a :class:`~lerobot_rl2.inference.planner.StepTelemetry`)."""
         self._steps.append(t)
         for i in range(len(t.branch)):
             self._file.write(json.dumps({
