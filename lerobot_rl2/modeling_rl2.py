@@ -1,10 +1,11 @@
 """``RL2Policy``: a frozen base VLA plus RL² heads, as a LeRobot policy (``name = "rl2"``).
 
-The base VLA is loaded from ``config.base_policy_path`` and kept *outside* the ``nn.Module`` registry, so
-``model.safetensors`` of an rl2 checkpoint holds only the heads, optimizers and DDP never see the base,
-and ``.to(device)`` still reaches it (``_apply`` override). The base's own saved pre/post-processors
-(tokenizer, normalization stats, prompt format) run inside this class: the rl2 pipeline around it is
-pass-through.
+Loading goes base → heads → planner. The base (:func:`lerobot_rl2.bases.vla.load_vla`: pi0 / pi0.5 / SmolVLA or
+OpenVLA, one interface) is kept *outside* the ``nn.Module`` registry, so ``model.safetensors`` of an rl2 checkpoint
+holds only the heads, optimizers and DDP never see the base, and ``.to(device)`` still reaches it (``_apply``
+override). The base's own saved pre/post-processors (tokenizer, normalization stats, prompt format) run inside it:
+the rl2 pipeline around this class is pass-through. Learned state besides the weights (detector bands, α, verifier
+status) is ``rl2_state.json`` (:mod:`lerobot_rl2.heads.calibration`).
 """
 
 from __future__ import annotations
@@ -17,34 +18,22 @@ from typing import Any
 
 import numpy as np
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, DONE, REWARD
+from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
-from lerobot_rl2.bases.loading import (
-    OPENVLA,
-    base_kind,
-    check_safetensors,
-    load_base_policy,
-    load_base_processors,
-    resolve_base_dir,
-    weights_fingerprint,
-)
-from lerobot_rl2.bases.openvla import OpenVLABase, OpenVLAExtractor
+from lerobot_rl2.bases.loading import check_safetensors, resolve_base_dir
+from lerobot_rl2.bases.vla import FrozenVLA, load_vla
 from lerobot_rl2.configuration_rl2 import RL2Config
 from lerobot_rl2.data.extraction import (
     CHUNK_REWARD,
     LATENT,
-    META_FILE,
     NEXT_LATENT,
     NEXT_MASK,
     RL2_PREFIX,
-    LatentExtractor,
-    RewardConvention,
+    check_latent_columns,
     chunked_td,
-    convention_rewards,
-    episode_ends,
+    td_table,
 )
 from lerobot_rl2.data.recording import fault_point
 from lerobot_rl2.data.rephrases import load_rephrases, prompts_for
@@ -55,24 +44,24 @@ from lerobot_rl2.heads.calibration import (
     STATE_FILE,
     CalibrationError,
     RL2State,
+    checkpoint_file_dir,
     make_calibration,
 )
 from lerobot_rl2.heads.conformal import COMBINED_BAND
 from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
 from lerobot_rl2.heads.detector import make_detector
 from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
-from lerobot_rl2.heads.verifiers import make_verifier
-from lerobot_rl2.inference.flow import FlowCandidates
-from lerobot_rl2.inference.gaussian import GaussianCandidates
+from lerobot_rl2.heads.verifiers import Verifier, make_verifier
 from lerobot_rl2.inference.planner import Planner, StepTelemetry
 from lerobot_rl2.inference.telemetry import TelemetryWriter
 
 PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
+LATENT_COLUMNS = (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK)
 
 
 class RL2Policy(PreTrainedPolicy):
     """RL² around a frozen base VLA: pi0 / pi0.5 / SmolVLA (flow) or OpenVLA (autoregressive); see
-    ``configuration_rl2`` for the options and ``calibration`` for the learned state besides the weights."""
+    ``configuration_rl2`` for the options and ``heads.calibration`` for the learned state besides the weights."""
 
     config_class = RL2Config
     name = "rl2"
@@ -86,18 +75,8 @@ class RL2Policy(PreTrainedPolicy):
         from lerobot_rl2.patches import install
 
         install("dataset_query")  # lerobot-train --policy.type=rl2 reads its batches through it (same tensors)
-        # learned state besides the weights (rl2_state.json): detector calibration, contrastive verifier
         object.__setattr__(self, "rl2_state", rl2_state or RL2State())
-        calibration = self.rl2_state.detector
-        if config.mode == "compose_adaptive" and calibration is None:
-            raise ValueError(
-                "--policy.mode=compose_adaptive needs a trained detector with a calibrated conformal band, and this "
-                "checkpoint has none. Train and calibrate one (rl2-train-detector), or pick another mode."
-            )
-        if calibration is not None:
-            for name in ("alpha", "unseen_alpha"):
-                if getattr(config.detector, name) is not None:
-                    calibration.check_alpha(getattr(config.detector, name), f"--policy.detector.{name}")
+        self._check_state()
         self._rephrases = load_rephrases(config.rephrases_path) if config.rephrases_path else None
         if config.mode in PROMPT_MODES and config.sampling.num_prompts > 1 and self._rephrases is None:
             raise ValueError(
@@ -107,98 +86,65 @@ class RL2Policy(PreTrainedPolicy):
             )
         # offline-RL columns (rl2-extract-latents) are data, not observations the policy consumes
         given = config.input_features or {}
-        self._from_stored_latents = config.latent_source == "dataset" and any(k.startswith(RL2_PREFIX) for k in given)
+        stored = config.latent_source == "dataset" and any(k.startswith(RL2_PREFIX) for k in given)
         config.input_features = {k: v for k, v in given.items() if not k.startswith(RL2_PREFIX)}
         base_dir = resolve_base_dir(config.base_policy_path, config.base_policy_revision)
-        object.__setattr__(self, "_base_kind", base_kind(base_dir))
-        if self._base_kind == OPENVLA:
-            extractor, action_dim = self._load_openvla_base(base_dir)
-        else:
-            extractor, action_dim = self._load_lerobot_base()
-        self.steering = make_steering_head(config.steering, obs_dim=extractor.latent_dim)
-        self.detector = make_detector(config.detector, extractor.feature_dim(config.detector_latent))
+        vla = load_vla(config, base_dir, from_stored_latents=stored)
+        object.__setattr__(self, "_vla", vla)  # a plain attribute: the frozen base stays out of state_dict()
+        self.steering = make_steering_head(config.steering, obs_dim=vla.extractor.latent_dim)
+        self.detector = make_detector(config.detector, vla.extractor.feature_dim(config.detector_latent))
         self._warned_tasks: set[str] = set()
-        vc = config.verifier
+        planner = Planner(config, vla.generator(config, self.steering), self._make_verifier(), self.detector)
+        object.__setattr__(self, "_planner", planner)
+        if dataset_meta is not None and config.latent_source == "dataset":
+            check_latent_columns(dataset_meta, config, vla.extractor.latent_dim, base_dir, vla.missing_latents_hint)
+        self.reset()
+
+    def _check_state(self) -> None:
+        """The checkpoint's learned state must hold what the mode and the run-time α overrides need."""
+        config, calibration = self.config, self.rl2_state.detector
+        if config.mode == "compose_adaptive" and calibration is None:
+            raise ValueError(
+                "--policy.mode=compose_adaptive needs a trained detector with a calibrated conformal band, and this "
+                "checkpoint has none. Train and calibrate one (rl2-train-detector), or pick another mode."
+            )
+        if calibration is not None:
+            for name in ("alpha", "unseen_alpha"):
+                if getattr(config.detector, name) is not None:
+                    calibration.check_alpha(getattr(config.detector, name), f"--policy.detector.{name}")
+
+    def _make_verifier(self) -> Verifier:
+        """The verifier of ``--policy.verifier.type`` (the contrastive one's weights are a submodule: saved)."""
+        vc = self.config.verifier
         if vc.type == "contrastive":
             if not self.rl2_state.contrastive_verifier:
                 raise ValueError(
                     "--policy.verifier.type=contrastive needs a trained contrastive verifier in the checkpoint and "
                     "this one has none: train it on demos with rl2-train-verifier --policy.path=<this checkpoint>."
                 )
-            self.contrastive = ContrastiveVerifierModel(vc, action_dim)
-        verifier = make_verifier(vc, self.steering, config.steering.horizon, config.steering.action_dims,
-                                 self._modules.get("contrastive"))  # fmt: skip
-        if self.is_autoregressive:
-            generator = GaussianCandidates(config, self._base, self.steering)
-        else:
-            generator = FlowCandidates(config, extractor.sampler, self.steering)
-        object.__setattr__(self, "_planner", Planner(config, generator, verifier, self.detector))
-        if dataset_meta is not None and config.latent_source == "dataset":
-            self._check_latent_columns(dataset_meta, base_dir)
-        self.reset()
-
-    def _load_lerobot_base(self) -> tuple[LatentExtractor, int]:
-        """A LeRobot flow-matching base (pi0 / pi05 / smolvla) with its own saved processors."""
-        config = self.config
-        base, base_dir = load_base_policy(config.base_policy_path, config.base_policy_revision, device=config.device)
-        base_pre, base_post = load_base_processors(base_dir)
-        # Plain attributes, not submodules: the frozen base must stay out of state_dict() / parameters().
-        object.__setattr__(self, "_base", base)
-        object.__setattr__(self, "_base_dir", base_dir)
-        object.__setattr__(self, "_base_pre", base_pre)
-        object.__setattr__(self, "_base_post", base_post)
-        self._check_features_against_base()
-        extractor = LatentExtractor(base, base_pre, base_post, config.latent)
-        object.__setattr__(self, "_extractor", extractor)
-        self._check_steering_fits_base()
-        return extractor, base.config.output_features[ACTION].shape[0]
-
-    def _load_openvla_base(self, base_dir: Path) -> tuple[OpenVLAExtractor, int]:
-        """An autoregressive OpenVLA-style base: one camera + instruction in, one action per step out. The
-        features come from the dataset / env (OpenVLA's config has no LeRobot feature spec)."""
-        config = self.config
-        cameras = [k for k, ft in config.input_features.items() if ft.type is FeatureType.VISUAL]
-        if not cameras:
-            raise ValueError(
-                f"The OpenVLA base at {str(base_dir)!r} needs a camera, and no visual input feature is known: train / "
-                "evaluate through lerobot-train / lerobot-eval (they pass the dataset's / env's features), or set "
-                "config.input_features."
-            )
-        base = OpenVLABase.load(base_dir, config.openvla, cameras, device=config.device)
-        object.__setattr__(self, "_base", base)
-        object.__setattr__(self, "_base_dir", base_dir)
-        a = base.action_dim
-        act = (config.output_features or {}).get(ACTION)
-        if act is None:
-            config.output_features = {**(config.output_features or {}), ACTION: PolicyFeature(FeatureType.ACTION, (a,))}
-        elif tuple(act.shape) != (a,):
-            raise ValueError(
-                f"Action dim mismatch: the dataset/env has action {tuple(act.shape)}, the OpenVLA base at "
-                f"{str(base_dir)!r} outputs {a} dims (norm_stats {config.openvla.unnorm_key or 'default'!r})."
-            )
-        if config.chunk_size != 1 or config.n_action_steps != 1:
-            raise ValueError("An OpenVLA base predicts one action per step: use --policy.chunk_size=1 "
-                             "--policy.n_action_steps=1 (the defaults for it).")  # fmt: skip
-        sc = config.steering
-        if sc.horizon != 1 or sc.action_dims != a:
-            raise ValueError(
-                f"On an OpenVLA base the steering head proposes whole actions: set --policy.steering.horizon=1 "
-                f"--policy.steering.action_dims={a} (got {sc.horizon} x {sc.action_dims})."
-            )
-        extractor = OpenVLAExtractor(base)
-        object.__setattr__(self, "_extractor", extractor)
-        return extractor, a
+            self.contrastive = ContrastiveVerifierModel(vc, self._vla.action_dim)
+        sc = self.config.steering
+        return make_verifier(vc, self.steering, sc.horizon, sc.action_dims, self._modules.get("contrastive"))
 
     # ------------------------------------------------------------------------------------- base access
     @property
-    def base(self) -> PreTrainedPolicy | OpenVLABase:
-        """The frozen base VLA (not a registered submodule)."""
-        return self._base
+    def vla(self) -> FrozenVLA:
+        """The frozen base behind its common interface (:class:`~lerobot_rl2.bases.vla.FrozenVLA`)."""
+        return self._vla
+
+    @property
+    def base(self) -> Any:
+        """The frozen base model itself (a LeRobot policy or an OpenVLABase; not a registered submodule)."""
+        return self._vla.model
+
+    @property
+    def _extractor(self) -> Any:
+        return self._vla.extractor
 
     @property
     def is_autoregressive(self) -> bool:
         """True for an OpenVLA-style base (Gaussian-perturbation steering), False for flow-matching bases."""
-        return self._base_kind == OPENVLA
+        return self._vla.autoregressive
 
     @property
     def inference_step(self) -> int:
@@ -207,99 +153,19 @@ class RL2Policy(PreTrainedPolicy):
 
     @property
     def base_dir(self) -> Path:
-        return self._base_dir
+        return self._vla.directory
 
-    def _check_features_against_base(self) -> None:
-        """The dataset/env features must be what the base consumes; copy the base's when none are given."""
-        base_cfg = self._base.config
-        if not self.config.input_features:
-            self.config.input_features = dict(base_cfg.input_features)
-        if not self.config.output_features:
-            self.config.output_features = dict(base_cfg.output_features)
-        for key, ft in base_cfg.input_features.items():
-            if key not in self.config.input_features and ft.type is FeatureType.VISUAL and self._from_stored_latents:
-                # a latents dataset written with --keep_images=false: training never reads the cameras; the
-                # checkpoint keeps the base's camera features, which eval / deployment must provide
-                self.config.input_features[key] = ft
-                continue
-            if key not in self.config.input_features:
-                raise ValueError(
-                    f"The base VLA at {str(self._base_dir)!r} needs input {key!r} {tuple(ft.shape)}, which the "
-                    f"dataset/env does not provide (it has {sorted(self.config.input_features)}). Rename cameras "
-                    "with --rename_map / --env.features_map, or use a base trained on these cameras."
-                )
-            given = self.config.input_features[key]
-            if ft.type is not FeatureType.VISUAL and tuple(given.shape) != tuple(ft.shape):
-                raise ValueError(f"Input {key!r} has shape {tuple(given.shape)}, the base expects {tuple(ft.shape)}.")
-        base_act = base_cfg.output_features[ACTION].shape
-        act = self.config.output_features.get(ACTION)
-        if act is None or tuple(act.shape) != tuple(base_act):
-            raise ValueError(
-                f"Action dim mismatch: the dataset/env has action {None if act is None else tuple(act.shape)}, "
-                f"the base VLA at {str(self._base_dir)!r} outputs {tuple(base_act)}."
-            )
-
-    def _check_steering_fits_base(self) -> None:
-        sc, base_cfg = self.config.steering, self._base.config
-        action_dim = base_cfg.output_features[ACTION].shape[0]
-        if sc.action_dims > action_dim or sc.horizon > base_cfg.chunk_size:
-            raise ValueError(
-                f"--policy.steering covers {sc.horizon} steps x {sc.action_dims} dims, but the base VLA produces "
-                f"chunks of {base_cfg.chunk_size} x {action_dim}; lower --policy.steering.horizon / action_dims."
-            )
-
-    def _check_latent_columns(self, dataset_meta: Any, base_dir: Path) -> None:
-        """Training from rl2.* columns: they must exist, come from this base's weights and match this latent /
-        horizon configuration."""
-        import json
-
-        missing = [k for k in (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK) if k not in dataset_meta.features]
-        if missing and self.is_autoregressive:
-            raise ValueError(
-                f"The dataset has no {missing} columns, and rl2-extract-latents writes them for flow-matching bases "
-                "only: with an OpenVLA base train with --policy.latent_source=base (latents computed on the fly)."
-            )
-        if missing:
-            raise ValueError(
-                f"The dataset has no {missing} columns. Write them with `rl2-extract-latents "
-                f"--base_policy_path={self.config.base_policy_path} ...`, or train with --policy.latent_source=base "
-                "(computes latents on the fly, slower)."
-            )
-        meta_file = Path(dataset_meta.root) / "meta" / META_FILE
-        if not meta_file.is_file():
-            return
-        meta = json.loads(meta_file.read_text())
-        want = {"latent": vars(self.config.latent), "horizon": self.config.steering.horizon,
-                "discount": self.config.steering.discount, "latent_dim": self._extractor.latent_dim}  # fmt: skip
-        got = {k: meta.get(k) for k in want}
-        if got != want:
-            raise ValueError(
-                f"The dataset's rl2 latents were extracted with {got}, but this policy is configured for {want}. "
-                "Re-run rl2-extract-latents with matching --latent.* / --horizon / --discount."
-            )
-        made_from = meta.get("identity", {}).get("base_fingerprint")
-        here = weights_fingerprint(base_dir)
-        if made_from is None:
-            raise ValueError(
-                f"The dataset's rl2 latents ({meta_file.parent.parent}) carry no record of the base weights they came "
-                "from (written by an older rl2-extract-latents): extract them again with `rl2-extract-latents "
-                f"--base_policy_path={self.config.base_policy_path}`."
-            )
-        if made_from != here:
-            raise ValueError(
-                f"The dataset's rl2 latents ({meta_file.parent.parent}) were extracted from the base "
-                f"{meta.get('base_policy_path')!r} (weights fingerprint {made_from}), and this policy's base "
-                f"{self.config.base_policy_path!r} has fingerprint {here}: a head trained on them would steer another "
-                f"VLA. Extract latents with `rl2-extract-latents --base_policy_path={self.config.base_policy_path}`, "
-                "or set --policy.base_policy_path to the base they came from."
-            )
+    @property
+    def _device(self) -> torch.device:
+        """Where the heads live."""
+        return next(self.steering.parameters()).device
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: RL2Config | None = None,
                         **kwargs: Any) -> RL2Policy:  # fmt: skip
         """LeRobot's loading, plus the checkpoint's learned state (``rl2_state.json``, validated: a bad file fails
         here with its path and the field)."""
-        where = _checkpoint_file_dir(pretrained_name_or_path, STATE_FILE, kwargs)
+        where = checkpoint_file_dir(pretrained_name_or_path, STATE_FILE, kwargs)
         rl2_state = RL2State() if where is None else RL2State.load(where)
         return super().from_pretrained(pretrained_name_or_path, config=config, rl2_state=rl2_state, **kwargs)
 
@@ -334,59 +200,23 @@ class RL2Policy(PreTrainedPolicy):
             )
         return super()._load_as_safetensor(model, model_file, map_location, strict)
 
-    def generate_model_card(
-        self,
-        dataset_repo_id: str,
-        model_type: str,
-        license: str | None,
-        tags: list[str] | None,
-        cfg: Any = None,
-        dataset_meta: Any = None,
-    ) -> Any:
-        """Model card for the pushed heads: base reference, dataset, algorithm, hyperparameters, how to run."""
-        from dataclasses import asdict
-        from importlib.resources import files
+    def generate_model_card(self, dataset_repo_id: str, model_type: str, license: str | None,
+                            tags: list[str] | None, cfg: Any = None, dataset_meta: Any = None) -> Any:  # fmt: skip
+        """Model card for the pushed heads (:func:`lerobot_rl2.templates.rl2_model_card`)."""
+        from lerobot_rl2.templates import rl2_model_card
 
-        from huggingface_hub import ModelCard, ModelCardData
-
-        base = str(self.config.base_policy_path)
-        is_hub_id = not Path(base).exists() and base.count("/") == 1
-        card_data = ModelCardData(
-            license=license or "apache-2.0",
-            library_name="lerobot",
-            pipeline_tag="robotics",
-            tags=sorted(set(tags or []) | {"robotics", "lerobot", "rl2", self.config.steering.algo}),
-            model_name="rl2",
-            datasets=dataset_repo_id,
-            base_model=base if is_hub_id else None,
-        )
-        template = files("lerobot_rl2.templates").joinpath("rl2_modelcard.md").read_text(encoding="utf-8")
-        return ModelCard.from_template(
-            card_data,
-            template_str=template,
-            base_policy_path=base,
-            base_policy_revision=self.config.base_policy_revision or "unpinned",
-            base_type=OPENVLA if self.is_autoregressive else self._base.config.type,
-            dataset_repo_id=dataset_repo_id,
-            algo=self.config.steering.algo,
-            steering=asdict(self.config.steering),
-            latent=asdict(self.config.latent),
-            latent_dim=self.steering.obs_dim,
-            repo_id=self.config.repo_id or "<repo id>",
-            steps=getattr(cfg, "steps", None),
-            batch_size=getattr(cfg, "batch_size", None),
-        )
+        return rl2_model_card(self, dataset_repo_id, model_type, license, tags, cfg, dataset_meta)
 
     def _apply(self, fn, recurse: bool = True):
         super()._apply(fn, recurse)
-        if "_base" in self.__dict__:
-            self._base._apply(fn, recurse)
+        if "_vla" in self.__dict__:
+            self._vla.apply(fn, recurse)
         return self
 
     def train(self, mode: bool = True) -> RL2Policy:
         super().train(mode)
-        if "_base" in self.__dict__:
-            self._base.eval()  # frozen: no dropout, whatever the wrapper's mode
+        if "_vla" in self.__dict__:
+            self._vla.model.eval()  # frozen: no dropout, whatever the wrapper's mode
         return self
 
     # --------------------------------------------------------------------------------- LeRobot API
@@ -408,15 +238,15 @@ class RL2Policy(PreTrainedPolicy):
         self.telemetry: list[StepTelemetry] = []
         self.last_latents: dict[str, Tensor] | None = None
         self._history: deque[Tensor] = deque(maxlen=max(1, self.config.verifier.contrastive_history))
-        if "_base" in self.__dict__:
-            self._base.reset()
+        if "_vla" in self.__dict__:
+            self._vla.reset()
         if "detector" in self._modules:
             self.detector.reset()
 
     def set_detector(self, detector: nn.Module, step_agg: str | None = None) -> None:
         """Install a trained failure detector (its latent uses ``step_agg`` over denoising steps)."""
         self.config.detector.step_agg = step_agg
-        self.detector = detector.to(self.steering.critic.out.weight.device)
+        self.detector = detector.to(self._device)
         self._planner.detector = self.detector
 
     def set_detector_bands(self, bands: dict[str, dict[float, Any]], alpha: float | None = None,
@@ -439,7 +269,7 @@ class RL2Policy(PreTrainedPolicy):
         from dataclasses import replace
 
         self.config.verifier = replace(cfg, type="contrastive")
-        self.contrastive = model.to(self.steering.critic.out.weight.device)
+        self.contrastive = model.to(self._device)
         self.rl2_state.contrastive_verifier = True
         self._planner.verifier = make_verifier(self.config.verifier, self.steering, self.config.steering.horizon,
                                                self.config.steering.action_dims, self.contrastive)  # fmt: skip
@@ -485,10 +315,7 @@ class RL2Policy(PreTrainedPolicy):
 
     def _normalized_head_actions(self, batch: dict[str, Any]) -> Tensor:
         """The dataset's action chunk in the base's normalized space, first H steps x A dims, flattened."""
-        if self.is_autoregressive:
-            actions = self._base.normalize(batch[ACTION].float())
-        else:
-            actions = self._base_pre(dict(batch))[ACTION]
+        actions = self._vla.normalized_actions(batch)
         if actions.dim() == 2:
             raise ValueError("rl2 training needs action chunks: the dataset must provide action delta indices")
         sc = self.config.steering
@@ -497,7 +324,7 @@ class RL2Policy(PreTrainedPolicy):
     def steering_batch(self, batch: dict[str, Any]) -> SteeringBatch:
         """Latents, normalized action chunk and chunked-TD targets for a training batch."""
         if self.config.latent_source == "dataset":
-            missing = [k for k in (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK) if k not in batch]
+            missing = [k for k in LATENT_COLUMNS if k not in batch]
             if missing:
                 raise KeyError(f"batch lacks {missing}: run rl2-extract-latents, or use --policy.latent_source=base")
             return SteeringBatch(
@@ -514,24 +341,7 @@ class RL2Policy(PreTrainedPolicy):
         pad = batch.get(f"{ACTION}_is_pad")
         if pad is None:
             return None
-        return (~pad[:, self.config.steering.horizon - 1].bool()).float().to(self.steering.critic.out.weight.device)
-
-    @torch.no_grad()
-    def _td_table(self, meta: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per frame of the training dataset (built once): reward and done — the dataset's own ``next.reward`` /
-        ``next.done`` where it has them, else the V-GPS/RL² convention, as rl2-extract-latents decides — and its
-        episode's last frame."""
-        if getattr(self, "_td_cache", None) is None:
-            episode_index = np.empty(int(max(meta.episodes["dataset_to_index"])), dtype=np.int64)
-            for e, (a, b) in enumerate(zip(meta.episodes["dataset_from_index"], meta.episodes["dataset_to_index"],
-                                           strict=True)):  # fmt: skip
-                episode_index[int(a) : int(b)] = e
-            if REWARD in meta.features:
-                reward, done = _reward_columns(Path(meta.root), len(episode_index))
-            else:
-                reward, done = convention_rewards(episode_index, RewardConvention())
-            self._td_cache = (reward, done, episode_ends(episode_index))
-        return self._td_cache
+        return (~pad[:, self.config.steering.horizon - 1].bool()).float().to(self._device)
 
     def _steering_batch_on_the_fly(self, batch: dict[str, Any]) -> SteeringBatch:
         """Same quantities as rl2-extract-latents writes, from frames t and t+H (observation delta indices)."""
@@ -548,12 +358,14 @@ class RL2Policy(PreTrainedPolicy):
         nxt = {k: batch[k][:, 1] for k in obs_keys}
         nxt["task"] = batch["task"]
         index = batch["index"].long().reshape(-1)
-        reward, done, ends = self._td_table(meta)
+        if getattr(self, "_td_cache", None) is None:  # per frame of the training dataset, built once
+            self._td_cache = td_table(meta)
+        reward, done, ends = self._td_cache
         chunk_reward, next_mask, next_index = chunked_td(reward, done, ends, index.numpy(), sc.horizon, sc.discount)
         obs, _ = self._extractor({k: v for k, v in now.items() if k in obs_keys or k == "task"}, index.tolist())
         next_obs, _ = self._extractor(nxt, next_index.tolist())
         reward, mask = torch.from_numpy(chunk_reward), torch.from_numpy(next_mask)
-        dev = self.steering.critic.out.weight.device
+        dev = self._device
         return SteeringBatch(
             obs=obs.to(dev), actions=self._normalized_head_actions(now).to(dev), chunk_reward=reward.to(dev),
             next_obs=next_obs.to(dev), next_mask=mask.to(dev), valid=self._chunk_valid(batch),
@@ -568,16 +380,9 @@ class RL2Policy(PreTrainedPolicy):
         (B, chunk, max_action_dim) fixes its flow noise); every other mode runs Algorithm 1
         (:class:`~lerobot_rl2.inference.planner.Planner`).
         """
-        if self.config.mode != "vanilla" or self.record_latents or self.is_autoregressive:
-            return self._plan(batch)
-        base_batch = self._base_pre(dict(batch))
-        chunk = (
-            self._base.predict_action_chunk(base_batch, noise=noise)
-            if noise is not None
-            else (self._base.predict_action_chunk(base_batch))
-        )
-        device = chunk.device
-        return self._base_post(chunk).to(device)
+        plain = self.config.mode == "vanilla" and not self.record_latents
+        chunk = self._vla.vanilla_chunk(batch, noise) if plain else None
+        return self._plan(batch) if chunk is None else chunk
 
     def _plan(self, batch: dict[str, Any]) -> Tensor:
         tasks = batch.get("task")
@@ -612,37 +417,3 @@ class RL2Policy(PreTrainedPolicy):
         action = self._action_queue.popleft()
         self._history.append(action)
         return action
-
-
-def _reward_columns(root: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``next.reward`` / ``next.done`` of every frame of the dataset at ``root``, by frame index."""
-    import pyarrow.parquet as pq
-
-    files = sorted((root / "data").rglob("*.parquet"))
-    names = set(pq.read_schema(files[0]).names) if files else set()
-    if DONE not in names:
-        raise ValueError(f"{root} has {REWARD} but no {DONE}: chunked-TD targets need both (or neither: then the "
-                         "RL² reward convention is used)")  # fmt: skip
-    reward, done = np.zeros(n, dtype=np.float32), np.zeros(n, dtype=bool)
-    for f in files:
-        t = pq.read_table(f, columns=["index", REWARD, DONE]).to_pydict()
-        idx = np.asarray(t["index"], dtype=np.int64)
-        reward[idx] = np.asarray(t[REWARD], dtype=np.float32).reshape(len(idx), -1)[:, 0]
-        done[idx] = np.asarray(t[DONE], dtype=bool).reshape(len(idx), -1)[:, 0]
-    return reward, done
-
-
-def _checkpoint_file_dir(path: str | Path, filename: str, hub_kwargs: dict[str, Any]) -> Path | None:
-    """The local folder holding ``filename`` of a checkpoint (a folder, or a Hub id whose file is downloaded);
-    None for a Hub checkpoint without it (the file is optional: an untrained checkpoint)."""
-    if Path(path).is_dir():
-        return Path(path)
-    from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import EntryNotFoundError
-
-    keys = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
-    try:
-        return Path(hf_hub_download(repo_id=str(path), filename=filename,
-                                    **{k: hub_kwargs[k] for k in keys if k in hub_kwargs})).parent  # fmt: skip
-    except EntryNotFoundError:
-        return None

@@ -23,10 +23,12 @@ normalized and never expected from an environment:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from lerobot.utils.constants import DONE, REWARD
 from torch import Tensor
 
 from lerobot_rl2.bases.flow import CandidateSampler
@@ -153,3 +155,77 @@ def offline_rl_targets(
     ends = episode_ends(episode_index)
     chunk_reward, next_mask, next_index = chunked_td(reward, done, ends, np.arange(len(reward)), horizon, discount)
     return {NEXT_LATENT: latents[next_index], CHUNK_REWARD: chunk_reward[:, None], NEXT_MASK: next_mask[:, None]}
+
+
+def check_latent_columns(meta: Any, config: Any, latent_dim: int, base_dir: Path, missing_hint: str) -> None:
+    """Training from rl2.* columns (``meta``: the dataset's LeRobot metadata): they must exist, come from the weights
+    at ``base_dir`` and match ``config``'s latent / horizon / discount and ``latent_dim``. ``missing_hint`` says what
+    to do when they are absent (it depends on the base)."""
+    import json
+
+    from lerobot_rl2.bases.loading import weights_fingerprint
+
+    missing = [k for k in (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK) if k not in meta.features]
+    if missing:
+        raise ValueError(f"The dataset has no {missing} columns. {missing_hint}")
+    meta_file = Path(meta.root) / "meta" / META_FILE
+    if not meta_file.is_file():
+        return
+    made = json.loads(meta_file.read_text())
+    want = {"latent": vars(config.latent), "horizon": config.steering.horizon, "discount": config.steering.discount,
+            "latent_dim": latent_dim}  # fmt: skip
+    got = {k: made.get(k) for k in want}
+    if got != want:
+        raise ValueError(
+            f"The dataset's rl2 latents were extracted with {got}, but this policy is configured for {want}. "
+            "Re-run rl2-extract-latents with matching --latent.* / --horizon / --discount."
+        )
+    made_from, here = made.get("identity", {}).get("base_fingerprint"), weights_fingerprint(base_dir)
+    where = meta_file.parent.parent
+    if made_from is None:
+        raise ValueError(
+            f"The dataset's rl2 latents ({where}) carry no record of the base weights they came from (written by an "
+            f"older rl2-extract-latents): extract them again with `rl2-extract-latents "
+            f"--base_policy_path={config.base_policy_path}`."
+        )
+    if made_from != here:
+        raise ValueError(
+            f"The dataset's rl2 latents ({where}) were extracted from the base {made.get('base_policy_path')!r} "
+            f"(weights fingerprint {made_from}), and this policy's base {config.base_policy_path!r} has fingerprint "
+            f"{here}: a head trained on them would steer another VLA. Extract latents with `rl2-extract-latents "
+            f"--base_policy_path={config.base_policy_path}`, or set --policy.base_policy_path to the base they came "
+            "from."
+        )
+
+
+def td_table(meta: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame of a LeRobot dataset (``meta``: its metadata): reward and done — the dataset's own ``next.reward`` /
+    ``next.done`` where it has them, else the V-GPS/RL² convention, as rl2-extract-latents decides — and its
+    episode's last frame: what :func:`chunked_td` reads when latents are computed on the fly."""
+    episode_index = np.empty(int(max(meta.episodes["dataset_to_index"])), dtype=np.int64)
+    for e, (a, b) in enumerate(zip(meta.episodes["dataset_from_index"], meta.episodes["dataset_to_index"],
+                                   strict=True)):  # fmt: skip
+        episode_index[int(a) : int(b)] = e
+    if REWARD in meta.features:
+        reward, done = reward_columns(Path(meta.root), len(episode_index))
+    else:
+        reward, done = convention_rewards(episode_index, RewardConvention())
+    return reward, done, episode_ends(episode_index)
+
+
+def reward_columns(root: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``next.reward`` / ``next.done`` of every frame of the dataset at ``root``, by frame index."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "data").rglob("*.parquet"))
+    names = set(pq.read_schema(files[0]).names) if files else set()
+    if DONE not in names:
+        raise ValueError(f"{root} has {REWARD} but no {DONE}: chunked-TD targets need both (or neither: then the "
+                         "RL² reward convention is used)")  # fmt: skip
+    reward, done = np.zeros(n, dtype=np.float32), np.zeros(n, dtype=bool)
+    for f in files:
+        t = pq.read_table(f, columns=["index", REWARD, DONE]).to_pydict()
+        idx = np.asarray(t["index"], dtype=np.int64)
+        reward[idx] = np.asarray(t[REWARD], dtype=np.float32).reshape(len(idx), -1)[:, 0]
+        done[idx] = np.asarray(t[DONE], dtype=bool).reshape(len(idx), -1)[:, 0]
+    return reward, done

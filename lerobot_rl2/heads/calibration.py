@@ -257,3 +257,19 @@ def convert_legacy_checkpoint(directory: str | Path) -> RL2State | None:
         save_file(weights, str(weights_file), metadata={"format": "pt"})
     config_file.write_text(json.dumps(config, indent=4))
     return state
+
+
+def checkpoint_file_dir(path: str | Path, filename: str, hub_kwargs: dict[str, Any]) -> Path | None:
+    """The local folder holding ``filename`` of a checkpoint (a folder, or a Hub id whose file is downloaded);
+    None for a Hub checkpoint without it (the file is optional: an untrained checkpoint)."""
+    if Path(path).is_dir():
+        return Path(path)
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError
+
+    keys = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
+    try:
+        return Path(hf_hub_download(repo_id=str(path), filename=filename,
+                                    **{k: hub_kwargs[k] for k in keys if k in hub_kwargs})).parent  # fmt: skip
+    except EntryNotFoundError:
+        return None
