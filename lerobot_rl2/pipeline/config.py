@@ -137,7 +137,8 @@ def _scale(values: dict[str, Any], where: str) -> Scale:
     except TypeError as e:
         raise ValueError(f"{where}: {e}") from None
     if scale.detector_task_file:  # rl2:<name> or a path, as everywhere a table is taken
-        scale = replace(scale, detector_task_file=str(resolve_table(scale.detector_task_file, where)))
+        path = resolve_table(scale.detector_task_file, f"{where}.detector_task_file")
+        scale = replace(scale, detector_task_file=str(path))
     return scale
 
 

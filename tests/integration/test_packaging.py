@@ -14,7 +14,7 @@ import pytest
 from lerobot_rl2.configs import TableNotFoundError, bundled, bundled_names, resolve_table
 from lerobot_rl2.data.rephrases import load_rephrases
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 CHECK = """
 import json, sys

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import json
-import shutil
-
 import pytest
 import torch
 from conftest import make_batch
 
 from lerobot_rl2.bases.loading import BaseCheckpointError, load_base_policy, load_base_processors
-from lerobot_rl2.bases.tiny import TINY_SPEC_FILENAME, TinyVLASpec, build_tiny_policy, tiny_pi_sizes
+from lerobot_rl2.bases.tiny import TinyVLASpec, build_tiny_policy, tiny_pi_sizes
 
 KINDS = ["pi0", "pi05", "smolvla"]
 
@@ -71,33 +68,6 @@ def test_patches_do_not_leak():
     assert modeling_pi05.get_gemma_config("gemma_2b").width == 2048
 
 
-def test_wrong_sizes_are_caught_not_silently_random(tiny_base_dirs, tmp_path):
-    """LeRobot's pi0 swallows a shape mismatch and returns random weights; our loader refuses."""
-    bad = tmp_path / "bad_pi0"
-    shutil.copytree(tiny_base_dirs["pi0"], bad)
-    spec = json.loads((bad / TINY_SPEC_FILENAME).read_text())
-    spec["vision"]["hidden_size"] = 48
-    (bad / TINY_SPEC_FILENAME).write_text(json.dumps(spec))
-    with pytest.raises(BaseCheckpointError, match="did not load"):
-        load_base_policy(bad)
-
-
-@pytest.mark.parametrize("missing", ["model.safetensors", "config.json"])
-def test_missing_base_files_name_the_path(tiny_base_dirs, tmp_path, missing, capsys):
-    bad = tmp_path / f"no_{missing}"
-    shutil.copytree(tiny_base_dirs["pi0"], bad)
-    (bad / missing).unlink()
-    with pytest.raises(BaseCheckpointError) as e:
-        load_base_policy(bad)
-    assert str(bad) in str(e.value) and missing in str(e.value)
-    assert "Returning model without loading pretrained weights" not in capsys.readouterr().out
-
-
 def test_nonexistent_base_path(tmp_path):
     with pytest.raises(BaseCheckpointError, match="does not exist"):
         load_base_policy(tmp_path / "nowhere")
-
-
-def test_unreachable_hub_base_is_a_clear_error():
-    with pytest.raises(BaseCheckpointError, match="Could not fetch base VLA 'nobody/no-such-vla'"):
-        load_base_policy("nobody/no-such-vla")

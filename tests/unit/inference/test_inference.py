@@ -18,7 +18,7 @@ from lerobot_rl2.data.rephrases import RephraseError, load_rephrases
 from lerobot_rl2.inference.flow import composed_velocity
 from lerobot_rl2.inference.planner import gripper_vote, select
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 TASK = "pick up the red cube and put it in the toolbox"
 OTHER = "put the carrot on the plate"
 REPHRASES = {
@@ -185,23 +185,6 @@ def test_winning_rephrase_carries_to_the_next_step(pi0, rephrases_file):
         assert policy._current_prompts[i] == t1.prompt[i]
 
 
-def test_user_errors_fail_at_load_time(pi0, rephrases_file, tmp_path):
-    cfg = RL2Config(base_policy_path=str(pi0), mode="compose_adaptive", rephrases_path=rephrases_file,
-                    push_to_hub=False)  # fmt: skip
-    with pytest.raises(ValueError, match="needs a trained detector"):
-        RL2Policy(cfg)
-    with pytest.raises(ValueError, match="rephrases_path"):
-        RL2Policy(RL2Config(base_policy_path=str(pi0), mode="rephrase", push_to_hub=False))
-    bad = tmp_path / "bad.json"
-    bad.write_text("{not json")
-    with pytest.raises(RephraseError, match="not valid JSON"):
-        RL2Policy(RL2Config(base_policy_path=str(pi0), mode="rephrase", rephrases_path=str(bad), push_to_hub=False))
-    policy = _policy(pi0, "rephrase", rephrases_file)
-    pre, _ = make_rl2_pre_post_processors(policy.config)
-    with pytest.raises(RephraseError, match="no rephrases for task 'stack the blocks'"):
-        policy.predict_action_chunk(pre(make_batch(1, task="stack the blocks")))
-
-
 def test_selection_rules():
     scores = torch.tensor([[[0.0, 10.0], [4.0, 5.0]]])  # prompt 0: mean 5, max 10; prompt 1: mean 4.5
     assert [int(v) for v in select(scores, "hierarchical")] == [0, 1]
@@ -280,3 +263,20 @@ def test_shipped_rephrases_cover_every_bundled_task():
     reph = load_rephrases(bundled("rephrases_piperx.yaml"))
     for t in TASKS.values():
         assert len(set(prompts_for(reph, t.instruction, t.instruction, 8))) == 8
+
+
+def test_user_errors_fail_at_load_time(pi0, rephrases_file, tmp_path):
+    cfg = RL2Config(base_policy_path=str(pi0), mode="compose_adaptive", rephrases_path=rephrases_file,
+                    push_to_hub=False)  # fmt: skip
+    with pytest.raises(ValueError, match="needs a trained detector"):
+        RL2Policy(cfg)
+    with pytest.raises(ValueError, match="rephrases_path"):
+        RL2Policy(RL2Config(base_policy_path=str(pi0), mode="rephrase", push_to_hub=False))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(RephraseError, match="not valid JSON"):
+        RL2Policy(RL2Config(base_policy_path=str(pi0), mode="rephrase", rephrases_path=str(bad), push_to_hub=False))
+    policy = _policy(pi0, "rephrase", rephrases_file)
+    pre, _ = make_rl2_pre_post_processors(policy.config)
+    with pytest.raises(RephraseError, match="no rephrases for task 'stack the blocks'"):
+        policy.predict_action_chunk(pre(make_batch(1, task="stack the blocks")))

@@ -14,7 +14,6 @@ from conftest import make_batch
 from safetensors import safe_open
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
-from lerobot_rl2.bases.loading import BaseCheckpointError
 
 HEADS = ("steering.", "detector.")  # all an rl2 checkpoint's weights may hold (learned state: rl2_state.json)
 
@@ -65,85 +64,6 @@ def test_lerobot_train_help_parses():
         assert flag in r.stdout
 
 
-@pytest.mark.parametrize(
-    ("args", "message"),
-    [
-        (["--mode=fancy"], "--policy.mode='fancy' is not valid"),
-        (["--steering.algo=ppo"], "--policy.steering.algo='ppo' is not valid"),
-        (["--latent.token_agg=median"], "--policy.latent.token_agg='median' is not valid"),
-        (["--verifier.type=remote"], "needs --policy.verifier.remote_url"),
-        (["--sampling.compose_weight=1.5"], "compose_weight must be in"),
-    ],
-)
-def test_bad_config_values_fail_clearly(args, message):
-    import re
-
-    import draccus
-    from draccus.utils import DecodingError
-
-    from lerobot_rl2.configuration_rl2 import RL2ConfigError
-
-    # sub-config errors arrive wrapped in draccus' DecodingError, which keeps our message
-    with pytest.raises((RL2ConfigError, DecodingError), match=re.escape(message)):
-        draccus.parse(RL2Config, args=[*args, "--push_to_hub=false"])
-
-
-def test_cli_shows_the_reason():
-    r = _run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=rl2",
-            "--policy.mode=fancy",
-            "--dataset.repo_id=x/y",
-            "--policy.push_to_hub=false",
-        ]
-    )
-    assert r.returncode != 0 and "--policy.mode='fancy' is not valid; choose one of: vanilla" in r.stderr
-
-
-def test_unknown_field_in_saved_config_fails(tmp_path, tiny_base_dirs):
-    from lerobot.configs.policies import PreTrainedConfig
-
-    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False)
-    cfg._save_pretrained(tmp_path)
-    data = json.loads((tmp_path / "config.json").read_text())
-    data["steering"]["not_a_field"] = 3
-    (tmp_path / "config.json").write_text(json.dumps(data))
-    with pytest.raises(Exception, match="not_a_field"):
-        PreTrainedConfig.from_pretrained(tmp_path)
-
-
-def test_cli_unknown_flag_fails():
-    r = _run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=rl2",
-            "--policy.steering.not_a_flag=1",
-            "--dataset.repo_id=x/y",
-            "--policy.push_to_hub=false",
-        ]
-    )
-    assert r.returncode != 0
-    assert "not_a_flag" in r.stderr
-
-
-def test_missing_base_is_a_clear_error():
-    from lerobot_rl2.configuration_rl2 import RL2ConfigError
-
-    with pytest.raises(RL2ConfigError, match=r"set --policy\.base_policy_path"):
-        RL2Policy(RL2Config(push_to_hub=False))
-
-
-def test_missing_base_weights_name_the_path(tiny_base_dirs, tmp_path):
-    import shutil
-
-    bad = tmp_path / "base_without_weights"
-    shutil.copytree(tiny_base_dirs["smolvla"], bad)
-    (bad / "model.safetensors").unlink()
-    with pytest.raises(BaseCheckpointError, match=str(bad)):
-        RL2Policy(RL2Config(base_policy_path=str(bad), push_to_hub=False))
-
-
 def test_config_mirrors_base_chunking(tiny_base_dirs):
     cfg = RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), push_to_hub=False)
     assert cfg.chunk_size == 10 and cfg.n_action_steps == 10
@@ -152,15 +72,6 @@ def test_config_mirrors_base_chunking(tiny_base_dirs):
 
     with pytest.raises(RL2ConfigError, match="exceeds"):
         RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), n_action_steps=20, push_to_hub=False)
-
-
-def test_action_dim_mismatch_is_caught(tiny_base_dirs):
-    from lerobot.configs.types import FeatureType, PolicyFeature
-
-    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False)
-    cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(6,))}
-    with pytest.raises(ValueError, match="Action dim mismatch"):
-        RL2Policy(cfg)
 
 
 @pytest.mark.parametrize("kind", ["pi0", "pi05", "smolvla"])

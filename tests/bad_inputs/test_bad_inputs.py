@@ -12,10 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_rl2.data.extraction import RewardConvention, convention_rewards
+from lerobot_rl2.data.extraction import RewardConvention, convention_rewards, td_table
 from lerobot_rl2.data.inputs import open_dataset
 from lerobot_rl2.data.recording import RecordingError
-from lerobot_rl2.modeling_rl2 import RL2Policy
 
 
 def test_a_local_dataset_root_that_does_not_exist_is_named_not_sent_to_the_hub(tmp_path):
@@ -54,21 +53,19 @@ def _write_rewards(root, reward, done=None) -> None:
 
 
 def test_on_the_fly_targets_use_the_datasets_rewards_or_the_convention(tmp_path):
-    reward, done, ends = RL2Policy._td_table(types.SimpleNamespace(), _meta([3, 4]))
+    reward, done, ends = td_table(_meta([3, 4]))
     want_reward, want_done = convention_rewards(np.array([0, 0, 0, 1, 1, 1, 1]), RewardConvention())
     np.testing.assert_array_equal(reward, want_reward)
     np.testing.assert_array_equal(done, want_done)
     np.testing.assert_array_equal(ends, [2, 2, 2, 6, 6, 6, 6])
     own = [0.5, 1.0, 2.0, 0.0, 0.0, 3.0, 1.0]
     _write_rewards(tmp_path / "own", own, [0, 0, 1, 0, 0, 0, 1])
-    reward, done, _ = RL2Policy._td_table(
-        types.SimpleNamespace(), _meta([3, 4], tmp_path / "own", **{"next.reward": {}})
-    )
+    reward, done, _ = td_table(_meta([3, 4], tmp_path / "own", **{"next.reward": {}}))
     np.testing.assert_array_equal(reward, own)
     np.testing.assert_array_equal(done, [0, 0, 1, 0, 0, 0, 1])
     _write_rewards(tmp_path / "half", own)
     with pytest.raises(ValueError, match=r"half has next.reward but no next.done: chunked-TD targets need both"):
-        RL2Policy._td_table(types.SimpleNamespace(), _meta([3, 4], tmp_path / "half", **{"next.reward": {}}))
+        td_table(_meta([3, 4], tmp_path / "half", **{"next.reward": {}}))
 
 
 BIN = Path(sys.executable).parent
@@ -76,8 +73,7 @@ BIN = Path(sys.executable).parent
 
 def _cases(tmp: Path) -> list[tuple[str, list[str], str]]:
     """(command, arguments, what the last line says) for bad inputs caught before any work."""
-    a_file = tmp / "a_file"
-    a_file.write_text("not a folder")
+    a_file = tmp / "a_file"  # a file where a folder is expected (the test writes it)
     missing = tmp / "missing"
     return [
         ("rl2-pipeline", ["--scale=smal"], r"rl2-pipeline: error: --scale='smal': choose one of \['paper', 'small'"),
@@ -128,31 +124,33 @@ def _entry_point(command: str):
     import importlib
     import tomllib
 
-    target = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"][command]
+    target = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["project"]["scripts"][command]
     module, func = target.split(":")
     return getattr(importlib.import_module(module), func)
 
 
-def test_bad_command_lines_are_refused_with_a_clear_message(tmp_path, monkeypatch, capsys):
-    """Every case fails before any work with a deliberate error (the rl2-* commands print it as their one last line,
+CASE_IDS = [f"{i}-{c}" for i, (c, _, _) in enumerate(_cases(Path("tmp")))]
+
+
+@pytest.mark.parametrize("case", range(len(CASE_IDS)), ids=CASE_IDS)
+def test_bad_command_lines_are_refused_with_a_clear_message(case, tmp_path, monkeypatch, capsys):
+    """Each case fails before any work with a deliberate error (the rl2-* commands print it as their one last line,
     see the next test); run in this process, through each command's entry point."""
     from lerobot_rl2.scripts import user_error
 
-    failures = []
-    for command, args, message in _cases(tmp_path):
-        monkeypatch.setattr(sys, "argv", [command, *args])
-        try:
-            out = _entry_point(command)()
-        except SystemExit as e:  # the commands that print their own one-line error
-            got = str(e.code) if not isinstance(e.code, int) else capsys.readouterr().err.strip().splitlines()[-1]
-        except BaseException as e:
-            error = user_error(e)
-            got = f"{command}: error: {error}" if error is not None else f"NOT A USER ERROR: {e!r}"
-        else:
-            got = f"no error (returned {out!r})"
-        if not re.search(message, got):
-            failures.append(f"{command} {args}: {got!r}")
-    assert not failures, "\n".join(failures)
+    (tmp_path / "a_file").write_text("not a folder")
+    command, args, message = _cases(tmp_path)[case]
+    monkeypatch.setattr(sys, "argv", [command, *args])
+    try:
+        out = _entry_point(command)()
+    except SystemExit as e:  # the commands that print their own one-line error
+        got = str(e.code) if not isinstance(e.code, int) else capsys.readouterr().err.strip().splitlines()[-1]
+    except BaseException as e:
+        error = user_error(e)
+        got = f"{command}: error: {error}" if error is not None else f"NOT A USER ERROR: {e!r}"
+    else:
+        got = f"no error (returned {out!r})"
+    assert re.search(message, got), f"{command} {args}: {got!r}"
     assert not (tmp_path / "d").exists()  # refused before anything was written
 
 
