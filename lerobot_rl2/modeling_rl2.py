@@ -22,7 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
-from lerobot_rl2.bases.loading import check_safetensors, resolve_base_dir
+from lerobot_rl2.bases.loading import resolve_base_dir
 from lerobot_rl2.bases.vla import FrozenVLA, load_vla
 from lerobot_rl2.configuration_rl2 import RL2Config
 from lerobot_rl2.data.extraction import (
@@ -39,15 +39,13 @@ from lerobot_rl2.data.recording import fault_point
 from lerobot_rl2.data.rephrases import load_rephrases, prompts_for
 from lerobot_rl2.heads import make_steering_head
 from lerobot_rl2.heads.calibration import (
-    CONVERT_HINT,
-    LEGACY_BANDS,
     STATE_FILE,
-    CalibrationError,
     RL2State,
+    check_heads_file,
     checkpoint_file_dir,
     make_calibration,
 )
-from lerobot_rl2.heads.conformal import COMBINED_BAND
+from lerobot_rl2.heads.conformal import COMBINED_BAND, band_at_env_step
 from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
 from lerobot_rl2.heads.detector import make_detector
 from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
@@ -175,29 +173,11 @@ class RL2Policy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model: RL2Policy, model_file: str, map_location: str, strict: bool) -> RL2Policy:
-        """Load the heads, first checking that the saved shapes fit this base / latent / action configuration
-        (torch would only report a size mismatch)."""
-        from safetensors import safe_open
-
-        check_safetensors(model_file, "The rl2 heads' weights")
-        state = model.state_dict()
-        bad = []
-        with safe_open(model_file, framework="pt") as f:
-            if LEGACY_BANDS in f.keys():  # noqa: SIM118
-                raise CalibrationError(f"{model_file} holds detector bands in its weights, the layout before "
-                                       f"rl2_state.json: {CONVERT_HINT}")  # fmt: skip
-            for key in f.keys():  # noqa: SIM118 - safe_open handles are not iterable
-                if key in state and tuple(f.get_slice(key).get_shape()) != tuple(state[key].shape):
-                    bad.append(f"{key}: saved {tuple(f.get_slice(key).get_shape())}, here {tuple(state[key].shape)}")
-        if bad:
-            cfg = model.config
-            raise ValueError(
-                f"The rl2 heads in {model_file} do not fit this configuration: {'; '.join(bad[:3])}. The steering "
-                f"head sees {model.steering.obs_dim}-d latents (base {cfg.base_policy_path!r}, --policy.latent "
-                f"{vars(cfg.latent)}) and {cfg.steering.horizon}x{cfg.steering.action_dims} action blocks here. "
-                "Use the base and --policy.latent.* / --policy.steering.* the heads were trained with, or retrain "
-                "them (lerobot-train --policy.type=rl2 ...)."
-            )
+        """Load the heads, first checking the file (:func:`~lerobot_rl2.heads.calibration.check_heads_file`)."""
+        cfg, sc = model.config, model.config.steering
+        here = (f"The steering head sees {model.steering.obs_dim}-d latents (base {cfg.base_policy_path!r}, "
+                f"--policy.latent {vars(cfg.latent)}) and {sc.horizon}x{sc.action_dims} action blocks.")  # fmt: skip
+        check_heads_file(model_file, model.state_dict(), here)
         return super()._load_as_safetensor(model, model_file, map_location, strict)
 
     def generate_model_card(self, dataset_repo_id: str, model_type: str, license: str | None,
@@ -286,13 +266,8 @@ class RL2Policy(PreTrainedPolicy):
                 self._warned_tasks.add(t)
                 logging.getLogger(__name__).warning("no calibrated band for task %r: using the combined band", t)
             rows.append(cal.band(t, per_task=per_task, alpha=dc.alpha, unseen_alpha=dc.unseen_alpha))
-        band = torch.from_numpy(np.stack(rows))  # (B, L)
-        length = band.shape[1]
-        pos = step * self.config.n_action_steps / cal.replan_steps
-        lo = min(int(pos), length - 1)
-        hi = min(lo + 1, length - 1)
-        frac = min(pos - int(pos), 1.0) if hi > lo else 0.0
-        return band[:, lo] * (1 - frac) + band[:, hi] * frac if frac else band[:, lo]
+        values = band_at_env_step(np.stack(rows), step * self.config.n_action_steps, cal.replan_steps)
+        return torch.from_numpy(np.ascontiguousarray(values))
 
     def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict]:
         """One QAM / BC update's losses on a lerobot-train batch (``reduction`` other than mean unsupported)."""

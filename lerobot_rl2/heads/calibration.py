@@ -273,3 +273,29 @@ def checkpoint_file_dir(path: str | Path, filename: str, hub_kwargs: dict[str, A
                                     **{k: hub_kwargs[k] for k in keys if k in hub_kwargs})).parent  # fmt: skip
     except EntryNotFoundError:
         return None
+
+
+def check_heads_file(model_file: str, state: dict[str, Any], here: str) -> None:
+    """Before the heads load: ``model_file`` is whole, is not of the layout before ``rl2_state.json``, and its
+    tensors have the shapes of ``state`` (the policy's state dict; ``here`` describes its configuration for the
+    error: torch would only report a size mismatch)."""
+    from safetensors import safe_open
+
+    from lerobot_rl2.bases.loading import check_safetensors
+
+    check_safetensors(model_file, "The rl2 heads' weights")
+    bad = []
+    with safe_open(model_file, framework="pt") as f:
+        if LEGACY_BANDS in f.keys():  # noqa: SIM118
+            raise CalibrationError(f"{model_file} holds detector bands in its weights, the layout before "
+                                   f"rl2_state.json: {CONVERT_HINT}")  # fmt: skip
+        for key in f.keys():  # noqa: SIM118 - safe_open handles are not iterable
+            saved = tuple(f.get_slice(key).get_shape())
+            if key in state and saved != tuple(state[key].shape):
+                bad.append(f"{key}: saved {saved}, here {tuple(state[key].shape)}")
+    if bad:
+        raise ValueError(
+            f"The rl2 heads in {model_file} do not fit this configuration: {'; '.join(bad[:3])}. {here} Use the base "
+            "and --policy.latent.* / --policy.steering.* the heads were trained with, or retrain them (lerobot-train "
+            "--policy.type=rl2 ...)."
+        )

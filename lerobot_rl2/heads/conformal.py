@@ -8,9 +8,9 @@ is at most the k-th smallest (all of D1 when k > |D1|). The bandwidth is the (1 
 max_t (s_j(t) − μ_t)/h_t over D2, and the band is μ_t + bw·h_t: a fresh successful curve stays under it
 everywhere with probability ≈ 1 − α. A rollout is flagged at the first t with s(t) ≥ band(t).
 
-Bands are defined on inference (replanning) steps; :func:`band_on_env_steps` stretches one to env steps
-when the policy replans every ``n_action_steps`` (``np.interp``, as RL2-VLA does). Past its end a band
-holds its last value.
+Bands are defined on inference (replanning) steps; :func:`band_at_env_step` reads one at env steps when the
+policy replans every ``n_action_steps`` (linear, as RL2-VLA's ``np.interp``). Past its end a band holds its last
+value.
 """
 
 from __future__ import annotations
@@ -92,13 +92,27 @@ def calibrate_band(
     return ConformalBand(alpha=alpha, upper=mu + bw * h, mean=mu, modulation=h, bandwidth=bw)
 
 
+def band_at_env_step(values: np.ndarray, t_env: np.ndarray | float, replan_steps: int) -> np.ndarray:
+    """Band values ``(..., L)`` on replanning steps (env steps 0, ``replan_steps``, 2·``replan_steps``, ...) read at env
+    step(s) ``t_env``: linear between two replanning steps, the last value past the end. The one place a band moves
+    between time scales: inference at another replanning rate (``RL2Policy.band_limits``), plots on env steps."""
+    values = np.asarray(values)
+    length = values.shape[-1]
+    pos = np.asarray(t_env, dtype=np.float64) / replan_steps
+    lo = np.minimum(np.floor(pos).astype(np.int64), length - 1)
+    hi = np.minimum(lo + 1, length - 1)
+    frac = np.where(hi > lo, np.minimum(pos - np.floor(pos), 1.0), 0.0).astype(values.dtype)
+    with np.errstate(invalid="ignore"):  # an infinite band: inf * 0 where frac is 0, replaced below
+        mixed = values[..., lo] * (1 - frac) + values[..., hi] * frac
+    return np.where(frac == 0, values[..., lo], mixed)
+
+
 def band_on_env_steps(band: ConformalBand, n_action_steps: int, episode_length: int | None = None) -> ConformalBand:
-    """Stretch a band on inference steps to env steps (replanning every ``n_action_steps``)."""
-    t_inf = np.arange(len(band.upper)) * n_action_steps
+    """A band on inference steps stretched to every env step (replanning every ``n_action_steps``)."""
     t_env = np.arange(episode_length or len(band.upper) * n_action_steps)
 
     def stretch(x: np.ndarray) -> np.ndarray:
-        return np.interp(t_env, t_inf, x)
+        return band_at_env_step(x, t_env, n_action_steps)
 
     return ConformalBand(alpha=band.alpha, upper=stretch(band.upper), mean=stretch(band.mean),
                          modulation=stretch(band.modulation), bandwidth=band.bandwidth)  # fmt: skip

@@ -5,7 +5,8 @@ LeRobot 0.6.1 fetches a key's neighbouring frames (``delta_timestamps``, e.g. a 
 column of those rows to answer it, images included: a 10-step action chunk on our two-camera demos decodes 20 PNGs
 it throws away, and ``lerobot-train`` spends ~85 % of a step of the pipeline's base in its dataloader. This module
 answers the same query on a view of the dataset holding that one column (``select_columns``, same format), cached
-per reader. The tensors are the same (``tests/test_dataset_query.py``); on the pipeline's demos an item with a
+per reader. The tensors are the same (``tests/unit/patches/test_dataset_query.py``); on the pipeline's demos an item
+with a
 10-step action chunk costs 1.2 ms instead of 8.3 ms (``scripts/bench_dataset_query.py``).
 """
 

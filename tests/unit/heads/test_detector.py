@@ -164,3 +164,14 @@ def test_band_stretched_to_env_steps():
     assert env.upper.shape == (40,)
     np.testing.assert_allclose(env.upper[::4], band.upper)
     assert ConformalBand.from_dict(band.to_dict()).upper.tolist() == band.upper.tolist()
+
+
+def test_band_read_at_env_steps_is_linear_clamped_and_keeps_an_infinite_band():
+    from lerobot_rl2.heads.conformal import band_at_env_step
+
+    values = np.array([[0.0, 10.0, 20.0], [np.inf, np.inf, np.inf]], dtype=np.float32)
+    np.testing.assert_array_equal(band_at_env_step(values, 7, 5), [14.0, np.inf])  # 2/5 of the way from 10 to 20
+    np.testing.assert_array_equal(band_at_env_step(values, 10, 5), [20.0, np.inf])
+    np.testing.assert_array_equal(band_at_env_step(values, 100, 5), [20.0, np.inf])  # past the end: the last value
+    t = np.arange(15)
+    np.testing.assert_allclose(band_at_env_step(values[0], t, 5), np.interp(t, [0, 5, 10], values[0]), rtol=1e-6)
