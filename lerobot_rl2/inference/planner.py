@@ -1,36 +1,25 @@
 """Algorithm 1 of the RL² paper, one replanning step for any base: gate, candidates, verify, choose, telemetry.
 
-The candidates come from a :class:`CandidateGenerator`: :class:`~lerobot_rl2.inference.flow.FlowCandidates` composes the
-steering head's velocity with a flow base's (pi0, pi0.5, SmolVLA),
-:class:`~lerobot_rl2.inference.gaussian.GaussianCandidates`
-perturbs an autoregressive base's samples (OpenVLA). Everything else is here, once.
-
-One replanning step (:meth:`Planner.plan`), for B observations:
+The candidates come from a :class:`CandidateGenerator`: :class:`~lerobot_rl2.inference.flow.FlowCandidates`
+composes the steering head's velocity with a flow base's (pi0, pi0.5, SmolVLA),
+:class:`~lerobot_rl2.inference.gaussian.GaussianCandidates` perturbs an autoregressive base's samples (OpenVLA).
+Everything else is here, once. One replanning step (:meth:`Planner.plan`), for B observations:
 
 1. prompts: the current instruction plus rephrases (P of them; 1 for ``vanilla`` / ``repeated`` / ``rl`` /
-   ``concat``), each prefix encoded **once** and shared by its S candidates;
-2. a *probe*: one plain sample per prompt, with that prompt's first candidate noise, gives the per-prompt
-   latent e (RL2-VLA takes the head's observation per prompt this way); the detector reads the latent of
-   prompt 0;
-3. candidates: plain (``vanilla``, ``repeated``, ``rephrase``), repulsive (``rbf``), composed with w = 0
-   (``rl``), half/half (``concat``), composed (``compose_always``), or — ``compose_adaptive`` — composed only
-   for the observations whose detector score reaches the conformal band at this step; the others get the
-   probe of the current instruction itself (the default ``--policy.sampling.adaptive_fallback=vanilla``: the
-   base acting alone, no candidates, no verifier) or, with ``adaptive_fallback=rephrase``, ``rephrase``'s
-   candidates;
-4. the verifier scores all candidates; selection picks the best prompt by mean score then its best sample
-   (``hierarchical``, CoVer-style) or the flat argmax; the gripper is set by majority vote inside the chosen
-   prompt group; the winning prompt becomes the instruction of the next step.
+   ``concat``, see :func:`candidate_shape`);
+2. the generator's *probe* gives the latents: the steering head's observation per prompt and the detector's
+   (prompt 0) (line 1);
+3. the gate (:meth:`Planner.gate`, lines 2-3): in ``compose_adaptive`` the detector's score against the conformal
+   band at this step, per observation;
+4. the generator's candidates (lines 4-14): the mode's, composed where the gate flags; an unflagged observation
+   gets its fallback (``--policy.sampling.adaptive_fallback``: ``vanilla``, the base acting alone with no
+   candidates and no verifier, or ``rephrase``'s candidates);
+5. the verifier scores the candidates (line 16); selection picks the best prompt by mean score then its best sample
+   (``hierarchical``, CoVer-style) or the flat argmax; the gripper is set by majority vote inside the chosen prompt
+   group (:func:`choose`, line 17); the winning prompt becomes the instruction of the next step.
 
-**Noise** (:func:`candidate_noise`): candidate 0 of each observation takes torch's global RNG — the B draws per
-step that the base's own sampler makes in ``vanilla`` — and every other draw of the step (the other candidates'
-noise, the composition weights) comes from a generator seeded from the global RNG's state, which it does not
-advance. So every mode advances the global RNG exactly as ``vanilla`` does, and an observation that
-``compose_adaptive`` leaves to the base (``adaptive_fallback=vanilla``) acts as in ``vanilla`` at every step: an
-episode the detector never flags *is* the ``vanilla`` episode of the same seed (to float rounding), and the two
-modes differ only where it flags. Modes that do the same computations draw the same numbers:
-``compose_adaptive`` with an infinite band reproduces ``rephrase`` (fallback ``rephrase``) or ``vanilla``
-(fallback ``vanilla``), with −∞ it reproduces ``compose_always``.
+**Noise**: every mode advances torch's global RNG exactly as ``vanilla`` does, so an episode the detector never
+flags is the ``vanilla`` episode of the same seed (see :mod:`lerobot_rl2.inference.flow`).
 """
 
 from __future__ import annotations
