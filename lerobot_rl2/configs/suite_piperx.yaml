@@ -26,6 +26,7 @@ scales:
     base_batch: 4
     base_lr: 1.0e-3
     chunk_size: 10
+    steering_horizon: 4
     steering_steps: 4
     steering_batch: 8
     head_hidden: 32
@@ -61,6 +62,7 @@ scales:
     base_batch: 32
     base_lr: 1.0e-3
     chunk_size: 10
+    steering_horizon: 4
     steering_steps: 1000
     steering_batch: 128
     head_hidden: 256
@@ -91,6 +93,7 @@ scales:
     base_batch: 32
     base_lr: 1.0e-4
     chunk_size: 50
+    steering_horizon: 4
     steering_steps: 100000
     steering_batch: 256
     head_hidden: 512

@@ -55,6 +55,7 @@ class Scale:
     base_batch: int
     base_lr: float  # peak; cosine decay to 1 % of it over base_steps after a short warm-up
     chunk_size: int
+    steering_horizon: int  # H: the steering head's action steps (rl2-extract-latents --horizon, chunked TD)
     steering_steps: int
     steering_batch: int
     head_hidden: int

@@ -264,7 +264,8 @@ class Pipeline:
         s = self.s
         action_dim = next(iter(self.demo_features()[1].values())).shape[0]  # the head covers the whole action
         return [f"--policy.steering.hidden_dim={s.head_hidden}", f"--policy.steering.num_critics={s.head_critics}",
-                "--policy.steering.horizon=4", f"--policy.steering.action_dims={action_dim}"]  # fmt: skip
+                f"--policy.steering.horizon={s.steering_horizon}",
+                f"--policy.steering.action_dims={action_dim}"]  # fmt: skip
 
     def eval_argv(self, ckpt: Path, mode: str, task: str, episodes: int, seed: int, out: Path,
                    task_file: str | None = None, rephrases: Path | None = None, extra: tuple[str, ...] = ()

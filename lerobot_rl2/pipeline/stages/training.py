@@ -45,8 +45,8 @@ def base(pipe: Pipeline) -> None:
 
 def latents(pipe: Pipeline) -> None:
     pipe.sh("latents", "rl2-extract-latents", f"--repo_id={DEMOS_REPO}", f"--root={pipe.demos}",
-            f"--base_policy_path={pipe.base_ckpt}", f"--output_dir={pipe.out / 'latents'}", "--horizon=4",
-            "--keep_images=false", f"--device={pipe.cfg.device}")  # fmt: skip
+            f"--base_policy_path={pipe.base_ckpt}", f"--output_dir={pipe.out / 'latents'}",
+            f"--horizon={pipe.s.steering_horizon}", "--keep_images=false", f"--device={pipe.cfg.device}")  # fmt: skip
 
 
 def steering(pipe: Pipeline) -> None:
