@@ -42,6 +42,7 @@ from lerobot_rl2.heads.calibration import (
     STATE_FILE,
     RL2State,
     check_heads_file,
+    check_provenance,
     checkpoint_file_dir,
     make_calibration,
 )
@@ -89,6 +90,8 @@ class RL2Policy(PreTrainedPolicy):
         base_dir = resolve_base_dir(config.base_policy_path, config.base_policy_revision)
         vla = load_vla(config, base_dir, from_stored_latents=stored)
         object.__setattr__(self, "_vla", vla)  # a plain attribute: the frozen base stays out of state_dict()
+        check_provenance(self.rl2_state, vla.directory, config.base_policy_path,
+                         None if dataset_meta is None else Path(dataset_meta.root))  # fmt: skip
         self.steering = make_steering_head(config.steering, obs_dim=vla.extractor.latent_dim)
         self.detector = make_detector(config.detector, vla.extractor.feature_dim(config.detector_latent))
         self._warned_tasks: set[str] = set()

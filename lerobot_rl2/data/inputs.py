@@ -37,3 +37,14 @@ def check_writable(path: str | Path, flag: str) -> None:
         raise ValueError(f"{flag}={path} cannot be created: {ancestor} is a file, not a folder")
     if not os.access(ancestor, os.W_OK | os.X_OK):
         raise ValueError(f"{flag}={path} is not writable (no write permission on {ancestor}): choose another")
+
+
+def dataset_fingerprint(root: Path) -> str:
+    """A short fingerprint of a LeRobotDataset on disk: its info.json and the names and sizes of its data and
+    episode-index files."""
+    import hashlib
+
+    h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
+    for f in sorted([*(root / "data").rglob("*.parquet"), *(root / "meta" / "episodes").rglob("*.parquet")]):
+        h.update(f"{f.relative_to(root).as_posix()}:{f.stat().st_size}".encode())
+    return h.hexdigest()[:16]

@@ -175,16 +175,19 @@ def make_calibration(bands: dict[str, dict[float, Any]], replan_steps: int, alph
 
 @dataclass
 class RL2State:
-    """``rl2_state.json``: the detector's calibration (None until ``rl2-train-detector``) and whether the
-    checkpoint holds a trained contrastive verifier (``rl2-train-verifier``)."""
+    """``rl2_state.json``: the detector's calibration (None until ``rl2-train-detector``), whether the checkpoint
+    holds a trained contrastive verifier (``rl2-train-verifier``), and the provenance of its heads: fingerprints of
+    what made them (``base_weights``: the base VLA the heads were trained with; ``steering_data``: the steering
+    head's training dataset; ``detector_rollouts``: rollout dataset → fingerprint)."""
 
     detector: DetectorCalibration | None = None
     contrastive_verifier: bool = False
+    provenance: dict[str, Any] = field(default_factory=dict)
 
     def save(self, directory: Path) -> Path:
         path = Path(directory) / STATE_FILE
         data = {"format": FORMAT, "detector": None if self.detector is None else self.detector.to_json(),
-                "contrastive_verifier": self.contrastive_verifier}  # fmt: skip
+                "contrastive_verifier": self.contrastive_verifier, "provenance": self.provenance}  # fmt: skip
         path.write_text(json.dumps(data, indent=2) + "\n")
         return path
 
@@ -205,8 +208,11 @@ class RL2State:
         flag = data.get("contrastive_verifier", False)
         if not isinstance(flag, bool):
             raise CalibrationError(f"{path}: contrastive_verifier must be true or false, got {flag!r}")
+        provenance = data.get("provenance", {})
+        if not isinstance(provenance, dict):
+            raise CalibrationError(f"{path}: provenance must be an object, got {type(provenance).__name__}")
         return cls(detector=None if det is None else DetectorCalibration.from_json(det, str(path)),
-                   contrastive_verifier=flag)  # fmt: skip
+                   contrastive_verifier=flag, provenance=provenance)  # fmt: skip
 
 
 # the config fields that held learned state before rl2_state.json (section -> fields)
@@ -299,3 +305,27 @@ def check_heads_file(model_file: str, state: dict[str, Any], here: str) -> None:
             "and --policy.latent.* / --policy.steering.* the heads were trained with, or retrain them (lerobot-train "
             "--policy.type=rl2 ...)."
         )
+
+
+def check_provenance(state: RL2State, base_dir: Path, base_path: str, training_data: Path | None = None) -> None:
+    """Heads steer the latents of the base they were trained with: ``state`` whose ``base_weights`` fingerprint is
+    not the base's at ``base_dir`` (``base_path``: how the user named it) is refused. Records this base, and the
+    steering head's ``training_data`` (a LeRobotDataset root) when given, for the next save."""
+    from lerobot_rl2.bases.loading import BaseCheckpointError, weights_fingerprint
+    from lerobot_rl2.data.inputs import dataset_fingerprint
+
+    try:
+        here = weights_fingerprint(base_dir)
+    except BaseCheckpointError:  # weights in another format: nothing to compare
+        return
+    made = state.provenance.get("base_weights")
+    if made is not None and made != here:
+        raise ValueError(
+            f"These rl2 heads were trained with a base whose weights fingerprint is {made}, and "
+            f"--policy.base_policy_path={base_path} has {here}: heads steer the latents of the base they were trained "
+            "with. Set --policy.base_policy_path to that base, or train heads for this one (rl2-extract-latents, then "
+            "lerobot-train --policy.type=rl2)."
+        )
+    state.provenance["base_weights"] = here
+    if training_data is not None and (training_data / "meta" / "info.json").is_file():
+        state.provenance["steering_data"] = dataset_fingerprint(training_data)

@@ -30,6 +30,8 @@ def checkpoint_fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | N
         detects = mode is None or mode == "compose_adaptive"
         c = {k: v for k, v in config.items() if detects or k != "detector"}
         learned = {k: v for k, v in state.items() if detects or k != "detector"}  # rl2_state.json: bands, α
+        if not detects and "provenance" in learned:  # the detector's rollouts are the detector's
+            learned["provenance"] = {k: v for k, v in learned["provenance"].items() if k != "detector_rollouts"}
         h = hashlib.sha256(json.dumps([c, learned], sort_keys=True).encode())
         for name in sorted(tensors):
             if detects or not name.startswith(DETECTOR_WEIGHTS):

@@ -108,3 +108,32 @@ def test_action_dim_mismatch_is_caught(tiny_base_dirs):
     cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(6,))}
     with pytest.raises(ValueError, match="Action dim mismatch"):
         RL2Policy(cfg)
+
+
+def test_heads_loaded_over_another_base_are_refused_naming_both_fingerprints(tiny_base_dirs, tmp_path):
+    """Same architecture, other weights (a fine-tune): the heads would steer latents they never saw."""
+    from lerobot_rl2.bases.loading import weights_fingerprint
+    from lerobot_rl2.bases.tiny import make_tiny_base
+    from lerobot_rl2.heads.calibration import RL2State
+
+    base = tiny_base_dirs["pi0"]
+    RL2Policy(RL2Config(base_policy_path=str(base), push_to_hub=False)).save_pretrained(tmp_path / "rl2")
+    assert RL2State.load(tmp_path / "rl2").provenance["base_weights"] == weights_fingerprint(base)
+    other = make_tiny_base("pi0", tmp_path / "other", seed=2)
+    with pytest.raises(
+        ValueError,
+        match=rf"trained with a base whose weights fingerprint is {weights_fingerprint(base)}"
+        rf", and --policy.base_policy_path={other} has {weights_fingerprint(other)}",
+    ):
+        RL2Policy.from_pretrained(tmp_path / "rl2", config=RL2Config(base_policy_path=str(other), push_to_hub=False))
+    RL2Policy.from_pretrained(tmp_path / "rl2")  # its own base still loads
+
+
+def test_a_provenance_that_is_not_an_object_names_the_file(tmp_path):
+    from lerobot_rl2.heads.calibration import CalibrationError, RL2State
+
+    RL2State().save(tmp_path)
+    data = json.loads((tmp_path / "rl2_state.json").read_text())
+    (tmp_path / "rl2_state.json").write_text(json.dumps({**data, "provenance": [1]}))
+    with pytest.raises(CalibrationError, match=r"rl2_state.json: provenance must be an object, got list"):
+        RL2State.load(tmp_path)
