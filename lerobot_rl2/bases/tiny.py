@@ -3,8 +3,9 @@
 Tests, benchmarks and the demo need real base VLAs but cannot download anything. This module builds
 LeRobot 0.6.1's *own* classes at small sizes, with no network:
 
-* **Tokenizer** — a byte-level BPE trained in code on robot-instruction text (``build_tokenizer``); every
-  string tokenizes (no unknown tokens), ids stay below the tiny vocabulary.
+* **Tokenizer** — a byte-level BPE trained in code on robot-instruction text (``build_tokenizer``, in
+  :mod:`lerobot_rl2.bases.tiny_vlm` with the other ``transformers``-level parts); every string tokenizes (no
+  unknown tokens), ids stay below the tiny vocabulary.
 * **pi0 / pi0.5** — their Gemma / SigLIP sizes are hard-coded in LeRobot (``get_gemma_config`` and
   ``PaliGemmaWithExpertModel``). :func:`tiny_pi_sizes` is a context manager that swaps those module
   globals for the duration of construction only (nothing leaks after the ``with`` block). The sizes are
@@ -36,20 +37,12 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from lerobot_rl2.bases.tiny_vlm import build_tiny_llava, build_tokenizer, write_smolvlm_dir
+
 TINY_SPEC_FILENAME = "rl2_tiny_vla.json"
 TOKENIZER_SUBDIR = "tokenizer"
 VLM_SUBDIR = "vlm"
 SUPPORTED_KINDS = ("pi0", "pi05", "smolvla")
-
-# Words used to train the tiny BPE tokenizer: the vocabulary of tabletop manipulation instructions.
-_CORPUS = """
-pick up the red cube and put it in the toolbox. place the carrot on the plate. put the tape in the toolbox.
-put the screwdriver into the toolbox. move the towel to the basket. grasp the green block and drop it in
-the basket. lift the object, move it over the container and release it. open the gripper, close the
-gripper, rotate the wrist, go left, go right, move up, move down, forward, backward. the yellow, blue,
-orange, purple, white, black, small, large, round, square object. task: state: action: robot arm.
-Place it carefully next to the bowl, on top of the box, inside the bin, near the edge of the table.
-"""
 
 _PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
@@ -132,50 +125,6 @@ def pi0_proportioned_spec(kind: str = "pi0", depth: int = 2) -> TinyVLASpec:
     )
 
 
-# ---------------------------------------------------------------------------------------- tokenizer
-def build_tokenizer(save_dir: str | Path, vocab_size: int = 1024, extra_special_tokens: dict[str, str] | None = None):
-    """Train a byte-level BPE tokenizer in code and save it (``tokenizer.json`` + config) to ``save_dir``.
-
-    Byte-level means any instruction, including unseen rephrases, tokenizes without unknown tokens.
-    Returns the ``PreTrainedTokenizerFast``; ``AutoTokenizer.from_pretrained(save_dir)`` reloads it.
-    """
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
-    from transformers import PreTrainedTokenizerFast
-
-    specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
-    extra = dict(extra_special_tokens or {})
-    all_specials = specials + [t for t in extra.values() if t not in specials]
-    tok = Tokenizer(models.BPE(unk_token="<unk>"))
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(
-        vocab_size=vocab_size,
-        special_tokens=all_specials,
-        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
-        show_progress=False,
-    )
-    tok.train_from_iterator([line for line in _CORPUS.splitlines() if line.strip()] * 4, trainer=trainer)
-    bos_id = tok.token_to_id("<bos>")
-    tok.post_processor = processors.TemplateProcessing(
-        single="<bos> $A", pair="<bos> $A $B", special_tokens=[("<bos>", bos_id)]
-    )
-    if tok.get_vocab_size() > vocab_size:
-        raise RuntimeError(f"tokenizer has {tok.get_vocab_size()} tokens, more than vocab_size={vocab_size}")
-    hf_tok = PreTrainedTokenizerFast(
-        tokenizer_object=tok,
-        bos_token="<bos>",
-        eos_token="<eos>",
-        pad_token="<pad>",
-        unk_token="<unk>",
-        model_max_length=512,
-        extra_special_tokens=extra or None,
-    )
-    save_dir = Path(save_dir)
-    save_dir.mkdir(parents=True, exist_ok=True)
-    hf_tok.save_pretrained(save_dir)
-    return hf_tok
-
-
 # ------------------------------------------------------------------------------ pi0 / pi05 patching
 def _pi_modules():
     from lerobot.policies.pi0 import modeling_pi0, processor_pi0
@@ -241,63 +190,6 @@ def tiny_pi_sizes(spec: TinyVLASpec, tokenizer_dir: str | Path | None = None) ->
             setattr(module, name, value)
 
 
-# ------------------------------------------------------------------------------------ SmolVLM dir
-_SMOLVLM_SPECIALS = {
-    "fake_image_token": "<fake_token_around_image>",
-    "image_token": "<image>",
-    "global_image_token": "<global-img>",
-    "end_of_utterance_token": "<end_of_utterance>",
-}
-
-
-def write_smolvlm_dir(save_dir: str | Path, spec: TinyVLASpec, image_size: int) -> Path:
-    """Write a local SmolVLM-style model directory (config + processor + tokenizer), as SmolVLA's
-    ``vlm_model_name`` expects, with no weights (SmolVLA builds the VLM from its config)."""
-    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
-
-    save_dir = Path(save_dir)
-    tokenizer = build_tokenizer(save_dir, spec.vocab_size, extra_special_tokens=_SMOLVLM_SPECIALS)
-    v = spec.vision
-    t = spec.vlm
-    config = SmolVLMConfig(
-        text_config={
-            "model_type": "llama",
-            "hidden_size": t.width,
-            "intermediate_size": t.mlp_dim,
-            "num_hidden_layers": t.depth,
-            "num_attention_heads": t.num_heads,
-            "num_key_value_heads": t.num_kv_heads,
-            "head_dim": t.head_dim,
-            "vocab_size": spec.vocab_size,
-            "pad_token_id": tokenizer.pad_token_id,
-        },
-        vision_config={
-            "hidden_size": v.hidden_size,
-            "intermediate_size": v.intermediate_size,
-            "num_hidden_layers": v.num_hidden_layers,
-            "num_attention_heads": v.num_attention_heads,
-            "image_size": image_size,
-            "patch_size": v.patch_size,
-        },
-        scale_factor=2,
-        image_token_id=tokenizer.convert_tokens_to_ids("<image>"),
-        vocab_size=spec.vocab_size,
-    )
-    config.save_pretrained(save_dir)
-    seq_len = int(((image_size // v.patch_size) ** 2) / 4)
-    image_processor = SmolVLMImageProcessor(
-        do_resize=False, do_image_splitting=False, max_image_size={"longest_edge": image_size}
-    )
-    processor = SmolVLMProcessor(
-        image_processor=image_processor,
-        tokenizer=tokenizer,
-        video_processor=SmolVLMVideoProcessor(),
-        image_seq_len=seq_len,
-    )
-    processor.save_pretrained(save_dir)
-    return save_dir
-
-
 # ----------------------------------------------------------------------------------------- builder
 def default_features(
     state_dim: int = 7, action_dim: int = 7, cameras: tuple[str, ...] = ("front", "wrist"), image_hw=(32, 32)
@@ -335,6 +227,63 @@ def default_spec(kind: str) -> TinyVLASpec:
     return TinyVLASpec(kind=kind)
 
 
+def _features_or_default(
+    input_features: dict[str, PolicyFeature] | None, output_features: dict[str, PolicyFeature] | None
+) -> tuple[dict[str, PolicyFeature], dict[str, PolicyFeature]]:
+    """The given features, each empty or missing one replaced by :func:`default_features`' (when either is None)."""
+    if input_features is None or output_features is None:
+        inputs, outputs = default_features()
+        input_features = input_features or inputs
+        output_features = output_features or outputs
+    return input_features, output_features
+
+
+def _image_hw_and_max_dim(
+    input_features: dict[str, PolicyFeature], output_features: dict[str, PolicyFeature]
+) -> tuple[tuple[int, ...], int]:
+    """The cameras' common (H, W) (default 32 x 32 without cameras) and the padded state / action dim (>= 8)."""
+    image_shapes = {ft.shape for ft in input_features.values() if ft.type is FeatureType.VISUAL}
+    if len(image_shapes) > 1:
+        raise ValueError(f"all cameras must share one image shape, got {image_shapes}")
+    image_hw = next(iter(image_shapes))[1:] if image_shapes else (32, 32)
+    state_dim = input_features[OBS_STATE].shape[0] if OBS_STATE in input_features else 0
+    action_dim = output_features[ACTION].shape[0]
+    return image_hw, max(8, state_dim, action_dim)
+
+
+def _build_smolvla(spec: TinyVLASpec, work_dir: Path, image_hw: tuple[int, ...], num_steps: int, fields: dict):
+    """A ``SmolVLAPolicy`` over a SmolVLM dir written to ``work_dir``; ``fields``: the rest of its config."""
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    vlm_dir = write_smolvlm_dir(work_dir / VLM_SUBDIR, spec, image_size=image_hw[0])
+    cfg = SmolVLAConfig(
+        vlm_model_name=str(vlm_dir.resolve()),
+        load_vlm_weights=False,
+        resize_imgs_with_padding=tuple(image_hw),
+        num_steps=num_steps,
+        freeze_vision_encoder=False,
+        train_expert_only=False,
+        **fields,
+    )
+    return SmolVLAPolicy(cfg)
+
+
+def _build_pi(spec: TinyVLASpec, work_dir: Path, image_hw: tuple[int, ...], num_steps: int, fields: dict):
+    """A ``PI0Policy`` / ``PI05Policy`` (``spec.kind``) at ``spec``'s sizes, its tokenizer written to ``work_dir``;
+    ``fields``: the rest of its config."""
+    build_tokenizer(work_dir / TOKENIZER_SUBDIR, spec.vocab_size)
+    if spec.kind == "pi0":
+        from lerobot.policies.pi0.configuration_pi0 import PI0Config as Cfg
+        from lerobot.policies.pi0.modeling_pi0 import PI0Policy as Policy
+    else:
+        from lerobot.policies.pi05.configuration_pi05 import PI05Config as Cfg
+        from lerobot.policies.pi05.modeling_pi05 import PI05Policy as Policy
+    cfg = Cfg(image_resolution=tuple(image_hw), num_inference_steps=num_steps, **fields)
+    with tiny_pi_sizes(spec):
+        return Policy(cfg)
+
+
 def build_tiny_policy(
     kind: str,
     work_dir: str | Path,
@@ -357,17 +306,8 @@ def build_tiny_policy(
     spec = spec or default_spec(kind)
     if spec.kind != kind:
         raise ValueError(f"spec.kind={spec.kind!r} does not match kind={kind!r}")
-    if input_features is None or output_features is None:
-        inputs, outputs = default_features()
-        input_features = input_features or inputs
-        output_features = output_features or outputs
-    image_shapes = {ft.shape for ft in input_features.values() if ft.type is FeatureType.VISUAL}
-    if len(image_shapes) > 1:
-        raise ValueError(f"all cameras must share one image shape, got {image_shapes}")
-    image_hw = next(iter(image_shapes))[1:] if image_shapes else (32, 32)
-    state_dim = input_features[OBS_STATE].shape[0] if OBS_STATE in input_features else 0
-    action_dim = output_features[ACTION].shape[0]
-    max_dim = max(8, state_dim, action_dim)
+    input_features, output_features = _features_or_default(input_features, output_features)
+    image_hw, max_dim = _image_hw_and_max_dim(input_features, output_features)
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     common = dict(
@@ -382,33 +322,8 @@ def build_tiny_policy(
         push_to_hub=False,
     )
     torch.manual_seed(seed)
-    if kind == "smolvla":
-        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-
-        vlm_dir = write_smolvlm_dir(work_dir / VLM_SUBDIR, spec, image_size=image_hw[0])
-        cfg = SmolVLAConfig(
-            vlm_model_name=str(vlm_dir.resolve()),
-            load_vlm_weights=False,
-            resize_imgs_with_padding=tuple(image_hw),
-            num_steps=num_steps,
-            freeze_vision_encoder=False,
-            train_expert_only=False,
-            **{**common, **config_overrides},
-        )
-        return SmolVLAPolicy(cfg), spec
-
-    build_tokenizer(work_dir / TOKENIZER_SUBDIR, spec.vocab_size)
-    if kind == "pi0":
-        from lerobot.policies.pi0.configuration_pi0 import PI0Config as Cfg
-        from lerobot.policies.pi0.modeling_pi0 import PI0Policy as Policy
-    else:
-        from lerobot.policies.pi05.configuration_pi05 import PI05Config as Cfg
-        from lerobot.policies.pi05.modeling_pi05 import PI05Policy as Policy
-    cfg = Cfg(image_resolution=tuple(image_hw), num_inference_steps=num_steps, **{**common, **config_overrides})
-    with tiny_pi_sizes(spec):
-        policy = Policy(cfg)
-    return policy, spec
+    build = _build_smolvla if kind == "smolvla" else _build_pi
+    return build(spec, work_dir, image_hw, num_steps, {**common, **config_overrides}), spec
 
 
 def make_tiny_base(
@@ -438,47 +353,7 @@ def make_tiny_base(
     return save_dir
 
 
-# ------------------------------------------------------------------------- tiny OpenVLA-style VLM
-def build_tiny_llava(save_dir: str | Path | None = None, vocab_size: int = 1024, image_size: int = 32, seed: int = 0):
-    """A tiny, random ``transformers``-native Llava (tiny CLIP vision tower + tiny Llama) with our BPE
-    tokenizer — the offline stand-in for OpenVLA's autoregressive action-token interface (the last 256
-    vocabulary ids are action bins, as in OpenVLA). Returns ``(model, processor)``; saved if ``save_dir``."""
-    import tempfile
-
-    from transformers import CLIPImageProcessor, LlavaConfig, LlavaForConditionalGeneration, LlavaProcessor
-
-    tok_dir = Path(save_dir) if save_dir is not None else Path(tempfile.mkdtemp())
-    tokenizer = build_tokenizer(tok_dir, vocab_size, extra_special_tokens={"image_token": "<image>"})
-    image_token_id = tokenizer.convert_tokens_to_ids("<image>")
-    config = LlavaConfig(
-        vision_config={
-            "model_type": "clip_vision_model", "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1,
-            "num_attention_heads": 2, "image_size": image_size, "patch_size": 8, "projection_dim": 32,
-        },
-        text_config={
-            "model_type": "llama", "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
-            "num_attention_heads": 4, "num_key_value_heads": 2, "vocab_size": vocab_size,
-            "max_position_embeddings": 256, "pad_token_id": tokenizer.pad_token_id,
-        },
-        image_token_index=image_token_id,
-        vision_feature_select_strategy="default",
-        vision_feature_layer=-1,
-    )  # fmt: skip
-    torch.manual_seed(seed)
-    model = LlavaForConditionalGeneration(config).eval()
-    image_processor = CLIPImageProcessor(
-        size={"shortest_edge": image_size}, crop_size={"height": image_size, "width": image_size}
-    )
-    processor = LlavaProcessor(
-        image_processor=image_processor, tokenizer=tokenizer, patch_size=8, vision_feature_select_strategy="default",
-        num_additional_image_tokens=1,
-    )  # fmt: skip
-    if save_dir is not None:
-        model.save_pretrained(save_dir)
-        processor.save_pretrained(save_dir)
-    return model, processor
-
-
+# ------------------------------------------------------------------------ tiny OpenVLA-style base
 def piperx_action_stats(variant: str = "piper") -> dict[str, list]:
     """OpenVLA-style action ``norm_stats`` for our sim's arm: the joint limits and the gripper opening (0 … stroke,
     m) as q01/q99 = min/max. Every dim is normalized: OpenVLA leaves its 0/1 gripper raw, but a 7 cm stroke would

@@ -116,31 +116,19 @@ def _check_success_key(info: dict, env_name: str) -> None:
         )
 
 
-def collect_rollouts(
-    policy: Any, env_cfg: Any, env_tasks: list[str], root: Path, episodes_per_seed: int, seeds: list[int],
-    batch_size: int = 10, repo_id: str = "local/rl2_rollouts", preprocessor: Any = None, postprocessor: Any = None,
-    reworded: dict[str, tuple[str, str]] | None = None,
-) -> Any:  # fmt: skip
-    """Run ``policy`` on every (task, seed, episode) not yet in ``root`` and record it (see the module doc).
-    ``reworded``: ``{name: (env task, instruction)}``: an ``env_tasks`` entry named there runs that env task with
-    that instruction in place of the env's own (for envs, like LeRobot's Meta-World, that fix their instruction)."""
-    reworded = reworded or {}
-    from lerobot.envs.factory import make_env, make_env_pre_post_processors
-
-    from lerobot_rl2.processor_rl2 import make_rl2_pre_post_processors
-
-    root = Path(root)
-    if preprocessor is None:
-        preprocessor, postprocessor = make_rl2_pre_post_processors(policy.config)
-    env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
-    meta_file = root / "meta" / META
-    static = {
-        "env_type": env_cfg.type, "env_tasks": list(env_tasks), "mode": policy.config.mode,
-        "base_policy_path": str(policy.config.base_policy_path), "latent": dataclasses.asdict(policy.config.latent),
-        "n_action_steps": policy.config.n_action_steps, "per_step_shape": None,
+def _static_meta(config: Any, env_cfg: Any, env_tasks: list[str], reworded: dict[str, tuple[str, str]]) -> dict:
+    """The settings a collection is written with (``meta/rl2_rollouts.json``); ``per_step_shape`` still unset."""
+    return {
+        "env_type": env_cfg.type, "env_tasks": list(env_tasks), "mode": config.mode,
+        "base_policy_path": str(config.base_policy_path), "latent": dataclasses.asdict(config.latent),
+        "n_action_steps": config.n_action_steps, "per_step_shape": None,
         **({"reworded": {k: list(v) for k, v in reworded.items() if k in env_tasks}} if reworded else {}),
     }  # fmt: skip
-    rec = CrashSafeRecorder(root, repo_id, fps=getattr(env_cfg, "fps", 10), use_videos=False)
+
+
+def _check_root(root: Path, rec: Any, meta_file: Path, static: dict) -> None:
+    """Raise unless ``root`` is empty or holds rollouts collected with ``static``'s settings; on a resume, copy the
+    stored ``per_step_shape`` into ``static``."""
     if meta_file.is_file():
         old = json.loads(meta_file.read_text())
         diff = {k: (old.get(k), v) for k, v in static.items() if k != "per_step_shape" and old.get(k) != v}
@@ -152,6 +140,63 @@ def collect_rollouts(
         static["per_step_shape"] = old["per_step_shape"]
     elif rec.exists or (root.exists() and any(root.iterdir())):
         raise RolloutError(f"{root} exists and is not an rl2 rollout dataset; choose an empty --root.")
+
+
+def _roll_group(
+    policy: Any, cfg: Any, instruction: str | None, ti: int, group: list[tuple[int, int, int]], procs: tuple
+) -> list[dict]:
+    """Run the episodes ``group`` of env task ``ti`` in one vectorised env made from ``cfg`` (told ``instruction``
+    when not None), seeded as the module doc says; the episodes as :func:`_run_group` returns them."""
+    from lerobot.envs.factory import make_env
+
+    vec = _one_vec_env(make_env(cfg, n_envs=len(group)))
+    if instruction is not None:
+        _set_instruction(vec, instruction)
+    torch.manual_seed(env_seed(group[0][1], group[0][2]) + 7919 * ti)
+    episodes = _run_group(policy, vec, [env_seed(s, e) for _, s, e in group], procs, cfg.type)
+    vec.close()
+    return episodes
+
+
+def _record_group(
+    rec: Any, meta_file: Path, static: dict, ti: int, group: list[tuple[int, int, int]], episodes: list[dict]
+) -> None:
+    """Write ``episodes`` (those of ``group``, env task ``ti``) as one unit of ``rec``; the metadata with the first."""
+    first = episodes[0]
+    feats = {k: len(first["frames"][0][k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
+    with rec.unit(features=_features(*feats.values())) as ds:  # one group: one unit of the recording
+        if not meta_file.is_file():
+            static["per_step_shape"] = list(first["per_step_shape"])
+            meta_file.write_text(json.dumps(static, indent=2))
+        for (_, s, e), ep in zip(group, episodes, strict=True):
+            for fr in ep["frames"]:
+                ds.add_frame({**fr, EPISODE_SUCCESS: np.array([ep["success"]]), SEED: np.array([s]),
+                              EPISODE: np.array([e]), ENV_TASK: np.array([ti])})  # fmt: skip
+                fault_point("frame")
+            ds.save_episode()
+
+
+def collect_rollouts(
+    policy: Any, env_cfg: Any, env_tasks: list[str], root: Path, episodes_per_seed: int, seeds: list[int],
+    batch_size: int = 10, repo_id: str = "local/rl2_rollouts", preprocessor: Any = None, postprocessor: Any = None,
+    reworded: dict[str, tuple[str, str]] | None = None,
+) -> Any:  # fmt: skip
+    """Run ``policy`` on every (task, seed, episode) not yet in ``root`` and record it (see the module doc).
+    ``reworded``: ``{name: (env task, instruction)}``: an ``env_tasks`` entry named there runs that env task with
+    that instruction in place of the env's own (for envs, like LeRobot's Meta-World, that fix their instruction)."""
+    reworded = reworded or {}
+    from lerobot.envs.factory import make_env_pre_post_processors
+
+    from lerobot_rl2.processor_rl2 import make_rl2_pre_post_processors
+
+    root = Path(root)
+    if preprocessor is None:
+        preprocessor, postprocessor = make_rl2_pre_post_processors(policy.config)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
+    meta_file = root / "meta" / META
+    static = _static_meta(policy.config, env_cfg, env_tasks, reworded)
+    rec = CrashSafeRecorder(root, repo_id, fps=getattr(env_cfg, "fps", 10), use_videos=False)
+    _check_root(root, rec, meta_file, static)
     done = episodes_done(root) if rec.exists else set()
     plan = [(ti, s, e) for ti in range(len(env_tasks)) for s in seeds for e in range(episodes_per_seed)]
     todo = [k for k in plan if k not in done]
@@ -161,6 +206,7 @@ def collect_rollouts(
         logger.info("%s already holds all %d episodes", root, len(plan))
         return rec.read()
     bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="rollouts", unit="ep")
+    procs = (preprocessor, postprocessor, env_pre, env_post)
     policy.record_latents = True
     try:
         for ti in range(len(env_tasks)):
@@ -169,25 +215,8 @@ def collect_rollouts(
             cfg = dataclasses.replace(env_cfg, task=env_task) if hasattr(env_cfg, "task") else env_cfg
             for start in range(0, len(mine), batch_size):
                 group = mine[start : start + batch_size]
-                vec = _one_vec_env(make_env(cfg, n_envs=len(group)))
-                if instruction is not None:
-                    _set_instruction(vec, instruction)
-                torch.manual_seed(env_seed(group[0][1], group[0][2]) + 7919 * ti)
-                procs = (preprocessor, postprocessor, env_pre, env_post)
-                episodes = _run_group(policy, vec, [env_seed(s, e) for _, s, e in group], procs, cfg.type)
-                vec.close()
-                first = episodes[0]
-                feats = {k: len(first["frames"][0][k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
-                with rec.unit(features=_features(*feats.values())) as ds:  # one group: one unit of the recording
-                    if not meta_file.is_file():
-                        static["per_step_shape"] = list(first["per_step_shape"])
-                        meta_file.write_text(json.dumps(static, indent=2))
-                    for (_, s, e), ep in zip(group, episodes, strict=True):
-                        for fr in ep["frames"]:
-                            ds.add_frame({**fr, EPISODE_SUCCESS: np.array([ep["success"]]), SEED: np.array([s]),
-                                          EPISODE: np.array([e]), ENV_TASK: np.array([ti])})  # fmt: skip
-                            fault_point("frame")
-                        ds.save_episode()
+                episodes = _roll_group(policy, cfg, instruction, ti, group, procs)
+                _record_group(rec, meta_file, static, ti, group, episodes)
                 bar.update(len(group))
     finally:
         policy.record_latents = False

@@ -15,17 +15,16 @@ import numpy as np
 from lerobot_rl2.heads.conformal import COMBINED_BAND
 
 
-def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = None) -> list[Path]:
-    """``scores_and_bands.png``, ``alpha_selection.png``, ``roc.png`` for a
-    :class:`~lerobot_rl2.heads.detector_training.DetectorTrainingResult`. Returns the written paths."""
-    from sklearn.metrics import roc_curve
+def _save(fig: Any, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (tight layout, 110 dpi) and close it."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    unit = replan_steps or 1
-    xlabel = "env step" if replan_steps else "inference step"
 
+def _plot_scores_and_bands(result: Any, path: Path, unit: int, xlabel: str) -> Path:
+    """Validation score curves (green: success, red: failure) under the chosen band, one panel per task + combined."""
     tasks = [t for t in result.bands if t != COMBINED_BAND] + [COMBINED_BAND]
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
@@ -41,11 +40,11 @@ def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = N
     axes[0][0].plot([], [], color="tab:green", label="success")
     axes[0][0].plot([], [], color="tab:red", label="failure")
     axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "scores_and_bands.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    return _save(fig, path)
 
+
+def _plot_alpha_selection(result: Any, path: Path) -> Path:
+    """Balanced accuracy (per task and combined), TPR, TNR and detection time vs α; the top and chosen α marked."""
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     for mode, style in (("per_task", "-"), ("combined", "--")):
         ms = result.metrics[mode]
@@ -61,10 +60,12 @@ def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = N
     ax.set_xlabel("α")
     ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out / "alpha_selection.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    return _save(fig, path)
+
+
+def _plot_roc(result: Any, path: Path) -> Path:
+    """ROC of the validation rollouts' max score as a failure predictor."""
+    from sklearn.metrics import roc_curve
 
     fig, ax = plt.subplots(figsize=(4, 4))
     failed = [int(not r.success) for r in result.val]
@@ -75,11 +76,21 @@ def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = N
     ax.set_ylabel("true positive rate")
     ax.set_title("validation rollouts (max score)", fontsize=9)
     ax.legend()
-    fig.tight_layout()
-    paths.append(out / "roc.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-    return paths
+    return _save(fig, path)
+
+
+def plot_detector(result: Any, out_dir: str | Path, replan_steps: int | None = None) -> list[Path]:
+    """``scores_and_bands.png``, ``alpha_selection.png``, ``roc.png`` for a
+    :class:`~lerobot_rl2.heads.detector_training.DetectorTrainingResult`. Returns the written paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    unit = replan_steps or 1
+    xlabel = "env step" if replan_steps else "inference step"
+    return [
+        _plot_scores_and_bands(result, out / "scores_and_bands.png", unit, xlabel),
+        _plot_alpha_selection(result, out / "alpha_selection.png"),
+        _plot_roc(result, out / "roc.png"),
+    ]
 
 
 def plot_telemetry(steps: list[Any], path: str | Path, n_action_steps: int = 1, env: int = 0) -> Path:

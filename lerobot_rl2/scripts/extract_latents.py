@@ -46,6 +46,7 @@ from lerobot_rl2.data.extraction import (
     convention_rewards,
     offline_rl_targets,
 )
+from lerobot_rl2.data.inputs import dataset_fingerprint
 
 logger = logging.getLogger(__name__)
 
@@ -80,17 +81,6 @@ class ExtractionError(ValueError):
 IDENTITY_FILE = "rl2_identity.json"  # in the work dir: what its batches were computed from
 # settings that change a batch's boundaries but not a finished dataset's values
 BATCHING = ("batch_size",)
-
-
-def dataset_fingerprint(root: Path) -> str:
-    """A short fingerprint of a LeRobotDataset on disk: its info.json and the names and sizes of its data and
-    episode-index files."""
-    import hashlib
-
-    h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
-    for f in sorted([*(root / "data").rglob("*.parquet"), *(root / "meta" / "episodes").rglob("*.parquet")]):
-        h.update(f"{f.relative_to(root).as_posix()}:{f.stat().st_size}".encode())
-    return h.hexdigest()[:16]
 
 
 def extraction_identity(cfg: ExtractLatentsConfig, dataset_root: Path, base_dir: Path) -> dict:
@@ -172,12 +162,9 @@ def compute_batches(cfg: ExtractLatentsConfig, dataset, extractor: LatentExtract
     state.wait_for_everyone()
 
 
-def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, out: Path, identity: dict) -> Path:
-    """Gather all batches (each frame exactly once) and write the derived dataset with recomputed stats."""
-    from lerobot.datasets.dataset_tools import modify_features, recompute_stats
-    from lerobot.utils.constants import DONE, REWARD
-
-    n = len(dataset)
+def _gather_batches(work: Path, n: int, latent_dim: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Latents (n, latent_dim) and base action chunks (n, ...) of all batch files in ``work``; RuntimeError unless
+    each of the ``n`` frames is in exactly one batch."""
     latents = np.full((n, latent_dim), np.nan, dtype=np.float32)
     chunk = None
     seen = np.zeros(n, dtype=np.int64)
@@ -192,24 +179,31 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
     if (seen != 1).any():
         bad = np.flatnonzero(seen != 1)
         raise RuntimeError(f"{len(bad)} frames missing or duplicated in {work} (e.g. {bad[:5].tolist()}); re-run.")
+    return latents, chunk
 
-    hf = dataset.hf_dataset
-    episode_index = np.asarray(hf["episode_index"]).reshape(-1)
-    features = dataset.meta.features
+
+def _rewards(cfg: ExtractLatentsConfig, dataset, episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, dict]:
+    """Per-frame reward and done: the dataset's own columns when it has both, else ``cfg.rewards``' convention.
+    Also where they came from, and the columns to add (the convention's, or none)."""
+    from lerobot.utils.constants import DONE, REWARD
+
+    hf, features = dataset.hf_dataset, dataset.meta.features
     if REWARD in features and DONE in features:
         reward = np.asarray(hf[REWARD], dtype=np.float32).reshape(-1)
         done = np.asarray(hf[DONE]).reshape(-1).astype(bool)
-        source = "dataset"
-        extra = {}
-    else:
-        reward, done = convention_rewards(episode_index, cfg.rewards)
-        source = f"convention {asdict(cfg.rewards)}"
-        extra = {
-            REWARD: (reward.reshape(-1, 1), {"dtype": "float32", "shape": [1], "names": None}),
-            DONE: (done.reshape(-1, 1), {"dtype": "bool", "shape": [1], "names": None}),
-        }
-    targets = offline_rl_targets(latents, reward, done, episode_index, cfg.horizon, cfg.discount)
-    new_features = {
+        return reward, done, "dataset", {}
+    reward, done = convention_rewards(episode_index, cfg.rewards)
+    extra = {
+        REWARD: (reward.reshape(-1, 1), {"dtype": "float32", "shape": [1], "names": None}),
+        DONE: (done.reshape(-1, 1), {"dtype": "bool", "shape": [1], "names": None}),
+    }
+    return reward, done, f"convention {asdict(cfg.rewards)}", extra
+
+
+def _rl2_features(latents: np.ndarray, chunk: np.ndarray, targets: dict, latent_dim: int) -> dict:
+    """The ``rl2.*`` columns to add, as ``modify_features`` takes them: ``{name: (values, feature)}``."""
+    n = len(latents)
+    return {
         LATENT: (latents, {"dtype": "float32", "shape": [latent_dim], "names": None}),
         NEXT_LATENT: (targets[NEXT_LATENT], {"dtype": "float32", "shape": [latent_dim], "names": None}),
         CHUNK_REWARD: (targets[CHUNK_REWARD], {"dtype": "float32", "shape": [1], "names": None}),
@@ -219,10 +213,20 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
             chunk.reshape(n, -1),
             {"dtype": "float32", "shape": [int(np.prod(chunk.shape[1:]))], "names": None},
         ),
-        **extra,
     }
+
+
+def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, out: Path, identity: dict) -> Path:
+    """Gather all batches (each frame exactly once) and write the derived dataset with recomputed stats."""
+    from lerobot.datasets.dataset_tools import modify_features, recompute_stats
+
+    latents, chunk = _gather_batches(work, len(dataset), latent_dim)
+    episode_index = np.asarray(dataset.hf_dataset["episode_index"]).reshape(-1)
+    reward, done, source, extra = _rewards(cfg, dataset, episode_index)
+    targets = offline_rl_targets(latents, reward, done, episode_index, cfg.horizon, cfg.discount)
+    new_features = {**_rl2_features(latents, chunk, targets, latent_dim), **extra}
     repo_id = cfg.output_repo_id or f"{cfg.repo_id}_rl2_latents"
-    cameras = [k for k, ft in features.items() if ft.get("dtype") in ("image", "video")]
+    cameras = [k for k, ft in dataset.meta.features.items() if ft.get("dtype") in ("image", "video")]
     dropped = [] if cfg.keep_images else cameras
     new_ds = modify_features(dataset, add_features=new_features, remove_features=dropped or None, output_dir=out,
                              repo_id=repo_id)  # fmt: skip

@@ -81,29 +81,11 @@ def _spaced(ex, n: int):
     return ex.take(np.unique(np.linspace(0, len(ex) - 1, min(n, len(ex))).round().astype(int)))
 
 
-def run(cfg: TrainVerifierConfig) -> dict:
-    import matplotlib
-
-    from lerobot_rl2.data.inputs import check_writable
-
-    check_writable(cfg.output_dir, "--output_dir")
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import torch
-
-    from lerobot_rl2 import make_rl2_pre_post_processors
+def _examples(cfg: TrainVerifierConfig):
+    """The demo dataset, its verifier examples and their train / held-out split; ValueError for a dataset the
+    verifier cannot learn from."""
     from lerobot_rl2.data.inputs import open_dataset
-    from lerobot_rl2.data.rephrases import load_rephrases
-    from lerobot_rl2.heads.contrastive import (
-        ContrastiveVerifierModel,
-        candidate_ranking,
-        examples_from_dataset,
-        sample_base_candidates,
-        top1_accuracy,
-        train_verifier,
-    )
-    from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
+    from lerobot_rl2.heads.contrastive import examples_from_dataset
 
     vc = cfg.verifier
     ds = open_dataset(cfg.dataset_repo_id, cfg.dataset_root, "--dataset_root")
@@ -117,44 +99,100 @@ def run(cfg: TrainVerifierConfig) -> dict:
                          "record more episodes per instruction")  # fmt: skip
     if len(set(ex.instructions)) < 2:
         raise ValueError("the verifier learns which actions fit which instruction: give demos of at least two tasks")
+    return ds, ex, train, val
+
+
+def _load_policy(cfg: TrainVerifierConfig):
+    """The rl2 policy of ``--policy.path`` (eval mode), under a weightless verifier of the ``--verifier.*`` sizes."""
+    import torch
+
+    from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
+
     pcfg = rl2_config_from_path(cfg._policy_path, [*cfg._policy_overrides, f"--device={cfg.device}"])
     # the contrastive model is installed once trained (install_contrastive_verifier); until then the candidates are
     # sampled with the --verifier.* sizes under a verifier that needs no weights
-    pcfg.verifier = VerifierConfig(**{**asdict(vc), "type": "random"})
+    pcfg.verifier = VerifierConfig(**{**asdict(cfg.verifier), "type": "random"})
     torch.manual_seed(cfg.seed)  # heads that a base-only --policy.path leaves untrained start from the same weights
-    policy = load_rl2_policy(pcfg).eval()
+    return load_rl2_policy(pcfg).eval()
+
+
+def _sample_candidates(cfg: TrainVerifierConfig, policy, ds, train, val) -> tuple:
+    """The policy's own ranked candidates at training frames and at held-out frames (None where 0 are asked)."""
+    from lerobot_rl2.heads.contrastive import sample_base_candidates
+
     ranked = val_ranked = None
     if cfg.candidate_frames > 0:
         ranked = sample_base_candidates(policy, ds, _spaced(train, cfg.candidate_frames), seed=cfg.seed)
     if cfg.ranking_val_frames > 0:
         val_ranked = sample_base_candidates(policy, ds, _spaced(val, cfg.ranking_val_frames), seed=cfg.seed + 1)
+    return ranked, val_ranked
+
+
+def _train(cfg: TrainVerifierConfig, ex, train, val, ranked, val_ranked) -> tuple:
+    """Train the contrastive verifier; the model, its per-step losses and its held-out metrics."""
+    import torch
+
+    from lerobot_rl2.data.rephrases import load_rephrases
+    from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel, candidate_ranking, top1_accuracy, train_verifier
+
     torch.manual_seed(cfg.seed)  # the initialisation too: a re-run trains the same verifier
-    model = ContrastiveVerifierModel(vc, ex.chunks.shape[-1])
+    model = ContrastiveVerifierModel(cfg.verifier, ex.chunks.shape[-1])
     rephrases = load_rephrases(cfg.rephrases_path) if cfg.rephrases_path else None
     losses = train_verifier(model, train, cfg.steps, cfg.batch_size, cfg.lr, rephrases, cfg.seed, ranked,
                             cfg.rank_weight, cfg.rank_batch_size)  # fmt: skip
     metrics = top1_accuracy(model, val, seed=cfg.seed)
     if val_ranked is not None:
         metrics |= candidate_ranking(model, val_ranked)
+    return model, losses, metrics
 
-    policy.install_contrastive_verifier(model, vc)
-    out = Path(cfg.output_dir)
-    ckpt = out / "pretrained_model"
+
+def _save_checkpoint(policy, ckpt: Path) -> None:
+    """Write ``policy`` and its rl2 pre/post-processors to ``ckpt``."""
+    from lerobot_rl2 import make_rl2_pre_post_processors
+
     policy.save_pretrained(ckpt)
     for proc in make_rl2_pre_post_processors(policy.config):
         proc.save_pretrained(ckpt)
-    (out / "plots").mkdir(parents=True, exist_ok=True)
+
+
+def _plot_losses(losses: list, metrics: dict, ranking: bool, ranked_val: bool, path: Path) -> None:
+    """The training loss curve, titled with the held-out metrics (``ranking``: the loss includes the ranking term;
+    ``ranked_val``: the metrics include the candidate ranking)."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(5, 3))
     ax.plot(losses, lw=0.8)
     ax.set_xlabel("step")
-    ax.set_ylabel("InfoNCE loss" + (" + ranking loss" if ranked is not None else ""))
+    ax.set_ylabel("InfoNCE loss" + (" + ranking loss" if ranking else ""))
     title = f"held-out top-1 {metrics['top1_all']:.2f} (chance {metrics['chance_all']:.2f})"
-    if val_ranked is not None:
+    if ranked_val:
         title += f"; base candidates: Spearman {metrics['rank_spearman']:.2f}, regret {metrics['rank_pick_regret']:.2f}"
     ax.set_title(title, fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "plots" / "verifier_loss.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def run(cfg: TrainVerifierConfig) -> dict:
+    import matplotlib
+
+    from lerobot_rl2.data.inputs import check_writable
+
+    check_writable(cfg.output_dir, "--output_dir")
+
+    matplotlib.use("Agg")
+
+    ds, ex, train, val = _examples(cfg)
+    policy = _load_policy(cfg)
+    ranked, val_ranked = _sample_candidates(cfg, policy, ds, train, val)
+    model, losses, metrics = _train(cfg, ex, train, val, ranked, val_ranked)
+
+    policy.install_contrastive_verifier(model, cfg.verifier)
+    out = Path(cfg.output_dir)
+    ckpt = out / "pretrained_model"
+    _save_checkpoint(policy, ckpt)
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    _plot_losses(losses, metrics, ranked is not None, val_ranked is not None, out / "plots" / "verifier_loss.png")
     report = {"checkpoint": str(ckpt), "n_train": len(train), "n_val": len(val), "final_loss": losses[-1],
               "n_ranked": 0 if ranked is None else len(ranked), **metrics}  # fmt: skip
     (out / "verifier_report.json").write_text(json.dumps(report, indent=2))
