@@ -14,9 +14,7 @@ frozen base sees.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
 
-import draccus
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
@@ -352,25 +350,3 @@ class NetworkClippedAdamConfig(AdamConfig):
         if max_norm > 0:
             optimizer.register_step_pre_hook(lambda opt, args, kw: clip_each_group(opt, max_norm))
         return optimizer
-
-
-def _refusing_legacy_fields(cls: type, section: str):
-    """A draccus decoder for ``cls`` that names the layout before ``rl2_state.json`` (learned state in config.json)
-    and how to convert it, where draccus would only say the fields are unknown (``lerobot-eval --policy.path``)."""
-    from draccus.parsers.decoding import decode_dataclass
-    from draccus.utils import DecodingError
-
-    def decode(raw: Any, path: Any) -> Any:
-        from lerobot_rl2.heads.calibration import CONVERT_HINT, LEGACY_FIELDS
-
-        old = [f"{section}.{k}" for k in LEGACY_FIELDS[section] if isinstance(raw, dict) and k in raw]
-        if old:
-            raise DecodingError(path, f"this checkpoint holds learned state in its config.json ({', '.join(old)}), "
-                                      f"the layout before rl2_state.json: {CONVERT_HINT}")  # fmt: skip
-        return decode_dataclass(cls, raw, path)
-
-    return decode
-
-
-draccus.decode.register(DetectorConfig, _refusing_legacy_fields(DetectorConfig, "detector"))
-draccus.decode.register(VerifierConfig, _refusing_legacy_fields(VerifierConfig, "verifier"))

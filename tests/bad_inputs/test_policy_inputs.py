@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -138,25 +137,3 @@ def test_a_provenance_that_is_not_an_object_names_the_file(tmp_path):
     (tmp_path / "rl2_state.json").write_text(json.dumps({**data, "provenance": [1]}))
     with pytest.raises(CalibrationError, match=r"rl2_state.json: provenance must be an object, got list"):
         RL2State.load(tmp_path)
-
-
-@pytest.mark.parametrize("section", ["detector", "verifier"])
-def test_a_checkpoint_of_the_earlier_layout_names_the_converter_under_lerobot_eval(section, tiny_base_dirs, tmp_path):
-    """lerobot-eval parses config.json with draccus before any rl2 code runs: the earlier layout's fields still
-    get the message that says how to convert, as the last line a user sees."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    ckpt = tmp_path / "ckpt"
-    RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False)).save_pretrained(ckpt)
-    config = json.loads((ckpt / "config.json").read_text())
-    old = {"detector": "band_tasks", "verifier": "contrastive_trained"}[section]
-    config[section][old] = ["*"] if section == "detector" else False
-    (ckpt / "config.json").write_text(json.dumps(config))
-    message = rf"holds learned state in its config.json \({section}.{old}\), the layout before rl2_state.json: " \
-              r"convert it once with `rl2-convert-checkpoint"  # fmt: skip
-    with pytest.raises(Exception, match=message):
-        PreTrainedConfig.from_pretrained(ckpt)
-    if section == "detector":  # as a user runs it
-        r = _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=piperx", "--eval.n_episodes=1",
-                  "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}"])  # fmt: skip
-        assert r.returncode != 0 and re.search(message, r.stderr.strip().splitlines()[-1])
