@@ -4,14 +4,13 @@ Everything else in the plugin (steering head, detector, inference loop, latent e
 :class:`FlowVLAAdapter`:
 
 * :meth:`FlowVLAAdapter.encode` — the *context* (image + language prefix, VLM KV cache) for a batch of
-  (observation, prompt) rows, computed **once per prompt**;
-* :meth:`FlowVLAAdapter.expand` — share each row's context across ``n`` candidates (cache
-  ``batch_repeat_interleave``, no recomputation);
+  (observation, prompt) rows, computed **once per prompt**; :meth:`FlowVLAAdapter.expand` shares each row's
+  context across ``n`` candidates (cache ``batch_repeat_interleave``, no recomputation);
 * :meth:`FlowVLAAdapter.velocity` — the base's velocity at any ``(x, s)`` for a batch of candidates, plus
   the action-expert latent: the input of ``action_out_proj`` (hidden states right before the velocity
   projection);
-* :meth:`FlowVLAAdapter.sample` — Euler integration with an optional velocity override (composition
-  happens in the inference module, through that hook), returning the final chunk and per-step latents.
+* :meth:`FlowVLAAdapter.sample` — Euler integration with an optional velocity override (composition happens in
+  :mod:`lerobot_rl2.inference.flow`, through that hook), returning the final chunk and per-step latents.
 
 **Time convention (the whole plugin uses it): RL² time ``s``**, QAM's: ``s = 0`` is noise, ``s = 1`` is
 data, ``x_s = (1 − s)·ε + s·a`` and the velocity ``u = dx/ds ≈ a − ε``; Euler steps ``s_k = k/K``,
@@ -19,9 +18,8 @@ data, ``x_s = (1 − s)·ε + s·a`` and the velocity ``u = dx/ds ≈ a − ε``
 converts (``τ = 1 − s``, ``u = −v``) so callers never see LeRobot's direction; with ``u = −v`` the Euler
 updates are bit-identical to LeRobot's own sampler.
 
-Actions inside the adapter are in the base's *normalized* space, padded to ``max_action_dim``.
-:class:`CandidateSampler` adds the base's processors: raw observations + prompt lists in, normalized and
-unnormalized candidate chunks out.
+Actions inside the adapter are in the base's *normalized* space, padded to ``max_action_dim``. :class:`CandidateSampler`
+adds the base's processors: raw observations + prompt lists in, normalized and unnormalized candidate chunks out.
 """
 
 from __future__ import annotations
@@ -35,8 +33,8 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 
+# an override ``(x, s, ctx, u_base, latent) -> u`` applied at every Euler step (RL² time)
 VelocityFn = Callable[[Tensor, float, "FlowContext", Tensor, Tensor], Tensor]
-"""Override ``(x, s, ctx, u_base, latent) -> u`` applied at every Euler step (RL² time)."""
 
 
 @dataclass
@@ -315,8 +313,7 @@ _ADAPTERS: dict[str, type[FlowVLAAdapter]] = {"pi0": Pi0Adapter, "pi05": Pi05Ada
 
 
 def make_adapter(policy: Any, keep_state_token: bool = False) -> FlowVLAAdapter:
-    """The adapter for a loaded LeRobot base policy (by its registered type). ``keep_state_token``
-    (pi0 only; a no-op for bases without a state token in the suffix) keeps it in the latent."""
+    """The adapter for a loaded LeRobot base policy (by its registered type); ``keep_state_token`` (pi0 only)."""
     kind = policy.config.type
     if kind not in _ADAPTERS:
         raise ValueError(

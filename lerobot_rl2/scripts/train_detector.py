@@ -64,6 +64,7 @@ def run(cfg: TrainDetectorConfig) -> dict:
     from lerobot_rl2.data.inputs import check_writable
 
     check_writable(cfg.output_dir, "--output_dir")
+    from lerobot_rl2.data.inputs import dataset_fingerprint
     from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
     from lerobot_rl2.evidence.plotting import plot_detector
     from lerobot_rl2.heads.detector_training import train_and_calibrate
@@ -108,8 +109,6 @@ def run(cfg: TrainDetectorConfig) -> dict:
                               unseen_alpha=result.unseen_alpha if cfg.band == "per_task" else None)  # fmt: skip
     out = Path(cfg.output_dir)
     ckpt = out / "pretrained_model"
-    from lerobot_rl2.data.inputs import dataset_fingerprint
-
     policy.rl2_state.provenance["detector_rollouts"] = {str(r): dataset_fingerprint(Path(r)) for r in cfg.rollouts}
     policy.save_pretrained(ckpt)
     for proc in make_rl2_pre_post_processors(policy.config):
