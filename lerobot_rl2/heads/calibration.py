@@ -178,7 +178,8 @@ class RL2State:
     """``rl2_state.json``: the detector's calibration (None until ``rl2-train-detector``), whether the checkpoint
     holds a trained contrastive verifier (``rl2-train-verifier``), and the provenance of its heads: fingerprints of
     what made them (``base_weights``: the base VLA the heads were trained with; ``steering_data``: the steering
-    head's training dataset; ``detector_rollouts``: rollout dataset → fingerprint)."""
+    head's training dataset; ``detector_rollouts``: its rollout datasets', in order). Each is of content, not of
+    where it lies: a moved run keeps them."""
 
     detector: DetectorCalibration | None = None
     contrastive_verifier: bool = False

@@ -21,8 +21,8 @@ import draccus
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_rl2.configs import bundled
 from lerobot_rl2.evidence.scaling_law import METHOD_MODES
-from lerobot_rl2.pipeline import DEFAULT_REPHRASES
 
 
 @dataclass
@@ -30,7 +30,7 @@ class ScalingLawConfig:
     policy_path: str = ""  # an rl2 checkpoint (base + steering head)
     repo_id: str = ""
     root: str | None = None
-    rephrases_path: str = str(DEFAULT_REPHRASES)
+    rephrases_path: str = str(bundled("rephrases_piperx.yaml"))
     tuples: int = 256  # T dataset frames, evenly spaced
     k: int = 64  # failure / success set size
     samples: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64])

@@ -109,7 +109,7 @@ def run(cfg: TrainDetectorConfig) -> dict:
                               unseen_alpha=result.unseen_alpha if cfg.band == "per_task" else None)  # fmt: skip
     out = Path(cfg.output_dir)
     ckpt = out / "pretrained_model"
-    policy.rl2_state.provenance["detector_rollouts"] = {str(r): dataset_fingerprint(Path(r)) for r in cfg.rollouts}
+    policy.rl2_state.provenance["detector_rollouts"] = [dataset_fingerprint(Path(r)) for r in cfg.rollouts]
     policy.save_pretrained(ckpt)
     for proc in make_rl2_pre_post_processors(policy.config):
         proc.save_pretrained(ckpt)
