@@ -116,12 +116,17 @@ def _check_success_key(info: dict, env_name: str) -> None:
         )
 
 
-def _static_meta(config: Any, env_cfg: Any, env_tasks: list[str], reworded: dict[str, tuple[str, str]]) -> dict:
-    """The settings a collection is written with (``meta/rl2_rollouts.json``); ``per_step_shape`` still unset."""
+def _static_meta(policy: Any, env_cfg: Any, env_tasks: list[str], reworded: dict[str, tuple[str, str]]) -> dict:
+    """The settings a collection is written with (``meta/rl2_rollouts.json``), its provenance among them (the base's
+    weights fingerprint, :func:`~lerobot_rl2.heads.calibration.heads_fingerprint`); ``per_step_shape`` still unset."""
+    from lerobot_rl2.heads.calibration import heads_fingerprint
+
+    config = policy.config
     return {
         "env_type": env_cfg.type, "env_tasks": list(env_tasks), "mode": config.mode,
         "base_policy_path": str(config.base_policy_path), "latent": dataclasses.asdict(config.latent),
         "n_action_steps": config.n_action_steps, "per_step_shape": None,
+        "base_weights": policy.rl2_state.provenance.get("base_weights"), "heads": heads_fingerprint(policy),
         **({"reworded": {k: list(v) for k, v in reworded.items() if k in env_tasks}} if reworded else {}),
     }  # fmt: skip
 
@@ -134,8 +139,9 @@ def _check_root(root: Path, rec: Any, meta_file: Path, static: dict) -> None:
         diff = {k: (old.get(k), v) for k, v in static.items() if k != "per_step_shape" and old.get(k) != v}
         if diff:
             raise RolloutError(
-                f"{root} holds rollouts collected with other settings ({diff}: stored vs now). Use another --root, "
-                "or the same policy, mode and tasks to resume."
+                f"{root} holds rollouts collected with other settings ({diff}: stored vs now; base_weights / heads "
+                "are fingerprints of the base's and the heads' weights). Use another --root, or the same policy, "
+                "mode and tasks to resume."
             )
         static["per_step_shape"] = old["per_step_shape"]
     elif rec.exists or (root.exists() and any(root.iterdir())):
@@ -194,7 +200,7 @@ def collect_rollouts(
         preprocessor, postprocessor = make_rl2_pre_post_processors(policy.config)
     env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
     meta_file = root / "meta" / META
-    static = _static_meta(policy.config, env_cfg, env_tasks, reworded)
+    static = _static_meta(policy, env_cfg, env_tasks, reworded)
     rec = CrashSafeRecorder(root, repo_id, fps=getattr(env_cfg, "fps", 10), use_videos=False)
     _check_root(root, rec, meta_file, static)
     done = episodes_done(root) if rec.exists else set()

@@ -330,3 +330,27 @@ def check_provenance(state: RL2State, base_dir: Path, base_path: str, training_d
     state.provenance["base_weights"] = here
     if training_data is not None and (training_data / "meta" / "info.json").is_file():
         state.provenance["steering_data"] = dataset_fingerprint(training_data)
+
+
+def heads_fingerprint(policy: Any) -> str | None:
+    """What an rl2 policy's actions depend on besides its base, for provenance of what it records: its mode, sampling
+    and verifier settings and its heads' weights (less the detector, which only ``compose_adaptive`` reads). None
+    in ``vanilla`` mode, where the base acts alone (its rollouts stay valid when the heads are retrained)."""
+    import dataclasses
+    import hashlib
+
+    import torch
+
+    config = policy.config
+    if config.mode == "vanilla":
+        return None
+    settings = {"mode": config.mode, "sampling": dataclasses.asdict(config.sampling),
+                "verifier": dataclasses.asdict(config.verifier)}  # fmt: skip
+    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+    for name, tensor in sorted(policy.state_dict().items()):
+        if config.mode != "compose_adaptive" and name.startswith("detector."):
+            continue
+        t = tensor.detach().to("cpu").contiguous()
+        h.update(json.dumps([name, str(t.dtype), list(t.shape)]).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]

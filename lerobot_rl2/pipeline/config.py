@@ -29,7 +29,9 @@ DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on task
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
 STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
                  "steering": ["steering"],
-                 "detector": ["rollouts", *(f"rollouts_{name}" for name in DETECTOR_VARIANT_TASKS),
+                 "detector": ["rollouts", "rollouts.made_by.json",
+                              *(f"rollouts_{name}{suffix}" for name in DETECTOR_VARIANT_TASKS
+                                for suffix in ("", ".made_by.json")),
                               *DETECTOR_VARIANT_TASKS.values(), DETECTOR_REPHRASES, DETECTOR_OTHER_TASKS,
                               "detector"],
                  "verifier": ["verifier"], "alpha": ["alpha"], "eval": ["eval"],

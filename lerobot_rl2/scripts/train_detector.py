@@ -59,6 +59,30 @@ def _same_base(a: str, b: str) -> bool:
     return pa.resolve() == pb.resolve() if pa.exists() and pb.exists() else a == b
 
 
+def _check_rollouts_base(pcfg, meta: dict) -> None:
+    """The rollouts' base (its path and weights fingerprint, recorded by rl2-collect-rollouts) must be the policy's:
+    a fine-tune at the same path has other latents."""
+    from lerobot_rl2.bases.loading import BaseCheckpointError, resolve_base_dir, weights_fingerprint
+    from lerobot_rl2.data.rollouts import RolloutError
+
+    if not _same_base(str(pcfg.base_policy_path), meta["base_policy_path"]):
+        raise RolloutError(
+            f"the rollouts hold latents of the base {meta['base_policy_path']!r}, the policy wraps "
+            f"{pcfg.base_policy_path!r}: a detector only reads the latents of the base it was trained on."
+        )
+    made = meta.get("base_weights")
+    try:
+        here = weights_fingerprint(resolve_base_dir(pcfg.base_policy_path, pcfg.base_policy_revision))
+    except BaseCheckpointError:  # weights in another format: nothing to compare
+        return
+    if made is not None and made != here:
+        raise RolloutError(
+            f"the rollouts were collected with a base whose weights fingerprint is {made}, and "
+            f"{pcfg.base_policy_path} now has {here}: a detector reads the latents of the base that made its "
+            "rollouts. Collect them again with this base (rl2-collect-rollouts --root=<a new root>)."
+        )
+
+
 def run(cfg: TrainDetectorConfig) -> dict:
     from lerobot_rl2 import make_rl2_pre_post_processors
     from lerobot_rl2.data.inputs import check_writable
@@ -82,11 +106,7 @@ def run(cfg: TrainDetectorConfig) -> dict:
     meta = metas[0]
     path = cfg._policy_path or meta["base_policy_path"]
     pcfg = rl2_config_from_path(path, [*cfg._policy_overrides, f"--device={cfg.device}"])
-    if not _same_base(str(pcfg.base_policy_path), meta["base_policy_path"]):
-        raise RolloutError(
-            f"the rollouts hold latents of the base {meta['base_policy_path']!r}, the policy wraps "
-            f"{pcfg.base_policy_path!r}: a detector only reads the latents of the base it was trained on."
-        )
+    _check_rollouts_base(pcfg, meta)
     lat = pcfg.latent
     if (lat.token_agg, lat.drop_state_token) != (meta["latent"]["token_agg"], meta["latent"]["drop_state_token"]):
         raise RolloutError(

@@ -68,6 +68,53 @@ def test_collect_rollouts_refuses_a_different_policy_setup_on_resume(rollouts_ro
                    f"--env.task_file={TASK_FILE}", f"--tasks=[{','.join(TASKS)}]", f"--root={root}")  # fmt: skip
 
 
+def _collect_one(policy: Path, root: Path, *extra: str) -> None:
+    run_script("collect_rollouts", f"--policy.path={policy}", "--policy.n_action_steps=5", "--env.type=piperx",
+               f"--env.task_file={TASK_FILE}", "--env.episode_length=10", "--env.image_size=32",
+               f"--tasks=[{TASKS[0]}]",
+               "--episodes_per_seed=1", "--seeds=[0]", "--batch_size=1", f"--root={root}", *extra)  # fmt: skip
+
+
+def test_a_resume_with_other_base_weights_at_the_same_path_is_refused_and_so_is_the_detector(tmp_path):
+    """A fine-tune written over the base's folder: the path is the same, the latents are not."""
+    from lerobot_rl2.bases.loading import weights_fingerprint
+    from lerobot_rl2.bases.tiny import make_tiny_base
+
+    base, root = tmp_path / "base", tmp_path / "ds"
+    make_tiny_base("smolvla", base, seed=1)
+    before = weights_fingerprint(base)
+    _collect_one(base, root)
+    assert load_rollouts(root)[1]["base_weights"] == before
+    make_tiny_base("smolvla", base, seed=2)
+    after = weights_fingerprint(base)
+    with pytest.raises(RolloutError, match=rf"'base_weights': \('{before}', '{after}'\).*Use another --root"):
+        _collect_one(base, root, "--episodes_per_seed=2")
+    with pytest.raises(RolloutError, match=rf"weights fingerprint is {before}, and {base} now has {after}"):
+        run_script("train_detector", f"--rollouts=[{root}]", f"--output_dir={tmp_path / 'det'}")
+
+
+def test_a_resume_with_other_heads_is_refused_and_vanilla_rollouts_ignore_the_heads(tiny_base_dirs, tmp_path):
+    """Rollouts in a mode that uses the heads (here ``repeated``: the critic verifier picks) depend on their
+    weights; the base alone (``vanilla``) does not, so its rollouts record no heads."""
+    from lerobot_rl2 import RL2Config, RL2Policy
+
+    ckpts = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        cfg = RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), n_action_steps=5, push_to_hub=False)
+        RL2Policy(cfg).save_pretrained(tmp_path / f"rl2_{seed}")
+        ckpts.append(tmp_path / f"rl2_{seed}")
+    _collect_one(ckpts[0], tmp_path / "repeated", "--policy.mode=repeated")
+    made = load_rollouts(tmp_path / "repeated")[1]["heads"]
+    assert made is not None
+    with pytest.raises(RolloutError, match=rf"'heads': \('{made}', '[0-9a-f]{{16}}'\)"):
+        _collect_one(ckpts[1], tmp_path / "repeated", "--policy.mode=repeated", "--episodes_per_seed=2")
+    _collect_one(ckpts[0], tmp_path / "vanilla")
+    assert load_rollouts(tmp_path / "vanilla")[1]["heads"] is None
+    _collect_one(ckpts[1], tmp_path / "vanilla", "--episodes_per_seed=2")  # the base alone: the same rollouts
+    assert len(load_rollouts(tmp_path / "vanilla")[0]) == 2
+
+
 def test_reworded_tasks_tell_the_env_another_instruction_and_nothing_else(rollouts_root, tiny_base_dirs, tmp_path):
     """``--reworded_tasks`` (how rollouts run Meta-World under other wordings): told its own instruction, a task
     gives the first collection's episodes bit for bit; told another, the same episodes record it and its latents."""
@@ -322,6 +369,11 @@ def test_a_checkpoint_of_the_earlier_layout_is_named_and_converts_exactly(tiny_b
     )
     with pytest.raises(CalibrationError, match=msg):
         rl2_config_from_path(str(ckpt))
+    from draccus.utils import DecodingError
+    from lerobot.configs.policies import PreTrainedConfig
+
+    with pytest.raises(DecodingError, match=r"The fields `band_tasks`.* are not valid for DetectorConfig"):
+        PreTrainedConfig.from_pretrained(ckpt)  # lerobot-eval's parse: draccus's words (docs/detector.md)
     assert "converted" in run(ConvertCheckpointConfig(path=str(ckpt)))
     back = RL2Policy.from_pretrained(ckpt)
     torch.testing.assert_close(back.band_limits(1, ["seen task", "new task"]), want)

@@ -4,6 +4,7 @@ SAFE detector and its conformal bands (``rl2-train-detector``)."""
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
     s = pipe.s
     collect, roots = collections(pipe)
     fallback = {"adaptive_fallback": pipe.cfg.adaptive_fallback}
+    claim_rollout_roots(pipe, roots)
     pipe.sh_many("detector", collect, threads=RUN_THREADS)  # ``--jobs`` at a time, like the evaluations
     from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
     from lerobot_rl2.heads.detector_training import check_trainable
@@ -38,6 +40,28 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
             f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
             f"--detect_by={s.detector_detect_by}", f"--device={pipe.cfg.device}")  # fmt: skip
     return fallback
+
+
+MADE_BY = ".made_by.json"  # beside each rollout root (``rollouts.made_by.json``): the checkpoint collecting it
+
+
+def claim_rollout_roots(pipe: Pipeline, roots: list[Path]) -> None:
+    """Mark each rollout root with the checkpoint about to collect it (the verified one, in the fallback's mode),
+    before collecting: a root an interrupted run of the same checkpoint left resumes; a root another checkpoint (a
+    retrained base, head or verifier) or an older pipeline collected is removed and collected again, as its
+    episodes would otherwise be mixed with this checkpoint's."""
+    import shutil
+
+    fingerprint = pipe.ckpt_fingerprint(pipe.verified_ckpt, mode=pipe.cfg.adaptive_fallback)
+    for root in roots:
+        marker = root.with_name(root.name + MADE_BY)
+        made = json.loads(marker.read_text()).get("fingerprint") if marker.is_file() else None
+        if root.exists() and made != fingerprint:
+            logger.warning("%s holds rollouts of another checkpoint (%s, now %s): collecting them again",
+                           root, made, fingerprint)  # fmt: skip
+            shutil.rmtree(root)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"path": str(pipe.verified_ckpt), "fingerprint": fingerprint}))
 
 
 def collections(pipe: Pipeline) -> tuple[list[list[str]], list[Path]]:
