@@ -118,5 +118,4 @@ class CQLSteeringHead(nn.Module):
 
     @torch.no_grad()
     def update_targets(self) -> None:
-        for p, tp in zip(self.critic.parameters(), self.target_critic.parameters(), strict=True):
-            tp.lerp_(p, self.cfg.target_tau)
+        torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), self.cfg.target_tau)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -75,18 +76,40 @@ class EnsembleMLP(nn.Module):
         return self.out(x)
 
 
+def _time_column(s: Tensor | float, x: Tensor) -> Tensor:
+    """The flow time as one column per row of ``x``."""
+    if not torch.is_tensor(s):
+        return torch.full((x.shape[0], 1), float(s), device=x.device, dtype=x.dtype)
+    return s.reshape(x.shape[0], 1).to(x.dtype)
+
+
 class VelocityField(nn.Module):
     """u(e, x, s): a flow-matching velocity on flattened action chunks, conditioned on the latent e."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int):
         super().__init__()
+        self.obs_dim = obs_dim
         self.mlp = MLP(obs_dim + act_dim + 1, act_dim, hidden_dim, num_layers)
 
     def forward(self, obs: Tensor, x: Tensor, s: Tensor | float) -> Tensor:
-        if not torch.is_tensor(s):
-            s = torch.full((x.shape[0], 1), float(s), device=x.device, dtype=x.dtype)
-        s = s.reshape(x.shape[0], 1).to(x.dtype)
-        return self.mlp(torch.cat([obs, x, s], dim=-1))
+        return self.mlp(torch.cat([obs, x, _time_column(s, x)], dim=-1))
+
+    def conditioned(self, obs: Tensor, repeats: int = 1) -> Callable[[Tensor, Tensor | float], Tensor]:
+        """u(e, ·, ·) at fixed latents ``obs`` (B, d): ``f(x, s)`` for x of ``repeats``·B rows (``repeats`` stacked
+        copies of the batch, e.g. every flow step at once). The first layer's latent part, most of the input (1024
+        of 1053 columns at the paper's sizes), is computed once for all the (x, s) it is called with, in the
+        forward and in the weights' gradient; equal to :meth:`forward` up to float rounding."""
+        first, rest = self.mlp.net[0], self.mlp.net[1:]
+        d = self.obs_dim
+        h_obs = F.linear(obs, first.weight[:, :d].contiguous(), first.bias)
+        if repeats > 1:
+            h_obs = h_obs.repeat(repeats, 1)
+        w_xs = first.weight[:, d:].contiguous()
+
+        def field(x: Tensor, s: Tensor | float) -> Tensor:
+            return rest(h_obs + F.linear(torch.cat([x, _time_column(s, x)], dim=-1), w_xs))
+
+        return field
 
 
 # ------------------------------------------------------------------------------------- the method

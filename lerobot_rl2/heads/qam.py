@@ -89,9 +89,9 @@ class SteeringHead(nn.Module):
         """Euler-integrate the deployed field from noise (s = 0) to an action chunk (s = 1). (B, H·A)"""
         k = self.cfg.flow_steps
         x = torch.randn(obs.shape[0], self.act_dim, device=obs.device) if noise is None else noise
-        field = field or self.deployed
+        u = (field or self.deployed).conditioned(obs)
         for i in range(k):
-            x = x + field(obs, x, i / k) / k
+            x = x + u(x, i / k) / k
         if self.cfg.action_clip is not None:
             x = x.clamp(-self.cfg.action_clip, self.cfg.action_clip)
         return x
@@ -125,14 +125,15 @@ class SteeringHead(nn.Module):
         h = 1.0 / k
         xs, x = [], x0
         with torch.no_grad():
+            actor, base = self.actor.conditioned(obs), self.target_prior.conditioned(obs)
             for i in range(k):
                 s = i * h
                 xs.append(x)
                 if i < k - 1:
-                    drift = 2 * self.actor(obs, x, s) - x / (s + h)
+                    drift = 2 * actor(x, s) - x / (s + h)
                     x = x + h * drift + math.sqrt(h) * sigma_schedule(s, h) * torch.randn_like(x)
                 else:
-                    x = x + h * self.target_prior(obs, x, s)
+                    x = x + h * base(x, s)
         return xs, x
 
     def terminal_adjoint(self, obs: Tensor, x_final: Tensor) -> Tensor:
@@ -151,11 +152,13 @@ class SteeringHead(nn.Module):
         h = 1.0 / k
         adj = terminal
         adjs: list[Tensor] = [terminal] * k
+        with torch.no_grad():
+            base = self.target_prior.conditioned(obs)
         for i in reversed(range(k)):
             s_next = i * h + h
             with torch.enable_grad():
                 x = xs[i].detach().requires_grad_(True)
-                drift = 2 * self.target_prior(obs, x, s_next) - x / s_next
+                drift = 2 * base(x, s_next) - x / s_next
                 (vjp,) = torch.autograd.grad(drift, x, grad_outputs=adj)
             adj = (adj + h * vjp).detach()
             adjs[i] = adj
@@ -170,12 +173,11 @@ class SteeringHead(nn.Module):
         adjs = self.lean_adjoint(obs, xs, self.terminal_adjoint(obs, x_final))
         x_all = torch.cat(xs)  # (K·B, D): one batched forward per network
         s_all = torch.cat([torch.full((x.shape[0], 1), i * h, device=x.device) for i, x in enumerate(xs)])
-        obs_all = obs.repeat(k, 1)
         sig = torch.tensor([sigma_schedule(i * h, h) for i in range(k)], device=obs.device)
         sig = sig.repeat_interleave(obs.shape[0]).unsqueeze(-1)
         with torch.no_grad():
-            base = self.target_prior(obs_all, x_all, s_all)
-        diff = self.actor(obs_all, x_all, s_all) - base
+            base = self.target_prior.conditioned(obs, k)(x_all, s_all)
+        diff = self.actor.conditioned(obs, k)(x_all, s_all) - base
         residual = 2 * diff / sig + sig * torch.cat(adjs)
         loss = (residual**2).sum(-1).reshape(k, -1).sum(0).mean()
         return loss, {"adjoint_loss": loss.item(), "adjoint_norm": adjs[-1].norm(dim=-1).mean().item()}
@@ -195,7 +197,6 @@ class SteeringHead(nn.Module):
     @torch.no_grad()
     def update_targets(self) -> None:
         """EMA: target ← (1 − τ)·target + τ·online, for the critic and the prior."""
-        tau = self.cfg.target_tau
-        for online, target in ((self.critic, self.target_critic), (self.prior, self.target_prior)):
-            for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                tp.lerp_(p, tau)
+        online = [*self.critic.parameters(), *self.prior.parameters()]
+        target = [*self.target_critic.parameters(), *self.target_prior.parameters()]
+        torch._foreach_lerp_(target, online, self.cfg.target_tau)  # one fused op, each tensor as lerp_ would

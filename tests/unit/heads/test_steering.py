@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.heads.networks import EnsembleMLP, SteeringBatch
+from lerobot_rl2.heads.networks import EnsembleMLP, SteeringBatch, VelocityField
 from lerobot_rl2.heads.qam import SteeringHead, ensemble_std
 
 
@@ -92,6 +92,9 @@ class _Linear(nn.Module):
 
     def forward(self, obs, x, s):
         return x @ self.w.T + self.c * float(s)
+
+    def conditioned(self, obs, repeats=1):
+        return lambda x, s: self(obs, x, s)
 
 
 def test_lean_adjoint_equals_autograd_through_the_rollout():
@@ -221,3 +224,63 @@ def test_chunks_past_the_episode_end_are_left_out_of_the_critic_and_bc_losses(lo
     assert value(a) == pytest.approx(value(other), rel=1e-6)
     full = value(batch(0, None))
     assert full == pytest.approx(value(batch(0, torch.ones(4))), rel=1e-6) and full != pytest.approx(value(a))
+
+
+def _plain_conditioned(self, obs, repeats=1):
+    """The flow network evaluated by its plain forward at every call (the latent part recomputed each time)."""
+    return lambda x, s: self(obs.repeat(repeats, 1), x, s)
+
+
+def test_the_fused_flow_evaluation_gives_the_plain_losses_and_gradients(monkeypatch):
+    """:meth:`VelocityField.conditioned` (the first layer's latent part once per training step) against the plain
+    forward at every flow step: the same losses, logged values and gradients of every parameter, on fixed inputs
+    and noise."""
+    torch.manual_seed(0)
+    cfg = SteeringConfig(hidden_dim=32, num_layers=3, num_critics=3, flow_steps=5, inv_temperature=0.5)
+    head = SteeringHead(cfg, obs_dim=48)
+    d = head.act_dim
+    b = SteeringBatch(torch.randn(16, 48), torch.randn(16, d).clamp(-1, 1), -torch.rand(16), torch.randn(16, 48),
+                      torch.ones(16), (torch.rand(16) > 0.2).float())  # fmt: skip
+
+    def losses_and_grads():
+        torch.manual_seed(1)
+        head.zero_grad()
+        loss, info = head.compute_losses(b)
+        loss.backward()
+        return loss.detach(), info, {n: p.grad.clone() for n, p in head.named_parameters() if p.grad is not None}
+
+    fast = losses_and_grads()
+    monkeypatch.setattr(VelocityField, "conditioned", _plain_conditioned)
+    plain = losses_and_grads()
+    torch.testing.assert_close(fast[0], plain[0], rtol=1e-5, atol=1e-6)
+    assert fast[1].keys() == plain[1].keys() and "adjoint_loss" in fast[1]
+    for key in fast[1]:
+        assert fast[1][key] == pytest.approx(plain[1][key], rel=1e-4, abs=1e-6), key
+    assert fast[2].keys() == plain[2].keys()
+    assert {n.split(".")[0] for n in fast[2]} == {"critic", "prior", "actor"}
+    for name in fast[2]:
+        torch.testing.assert_close(fast[2][name], plain[2][name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_conditioned_field_stacks_repeats_of_the_batch():
+    torch.manual_seed(0)
+    field = VelocityField(obs_dim=6, act_dim=4, hidden_dim=16, num_layers=2)
+    obs, x, s = torch.randn(3, 6), torch.randn(2 * 3, 4), torch.rand(2 * 3, 1)
+    torch.testing.assert_close(field.conditioned(obs, 2)(x, s), field(obs.repeat(2, 1), x, s), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(field.conditioned(obs)(x[:3], 0.3), field(obs, x[:3], 0.3), rtol=1e-5, atol=1e-6)
+
+
+def test_target_update_is_the_per_tensor_ema_bit_for_bit():
+    torch.manual_seed(0)
+    head = SteeringHead(SteeringConfig(hidden_dim=16, num_layers=2, num_critics=2), obs_dim=8)
+    for p in [*head.critic.parameters(), *head.prior.parameters()]:
+        p.data.add_(torch.randn_like(p))
+    pairs = [(head.critic, head.target_critic), (head.prior, head.target_prior)]
+    want = [
+        tp.detach().clone().lerp_(p.detach(), head.cfg.target_tau)
+        for online, target in pairs
+        for p, tp in zip(online.parameters(), target.parameters(), strict=True)
+    ]
+    head.update_targets()
+    got = [tp for _, target in pairs for tp in target.parameters()]
+    assert len(got) == len(want) and all(torch.equal(a, b) for a, b in zip(got, want, strict=True))

@@ -163,7 +163,7 @@ def test_contrastive_verifier_round_trips_in_the_checkpoint(trained_contrastive,
 
 @pytest.fixture
 def remote_server():
-    from test_remote_verifier import _Handler
+    from verifier_server import _Handler
 
     srv = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
