@@ -35,6 +35,7 @@ DETECTOR_TYPES = ("lstm", "mlp")
 VERIFIER_TYPES = ("critic", "oracle", "random", "contrastive", "remote")
 SELECTION_RULES = ("hierarchical", "argmax")
 ADAPTIVE_FALLBACKS = ("rephrase", "vanilla")
+BASE_DTYPES = ("auto", "float32", "bfloat16")
 
 
 class RL2ConfigError(Exception):
@@ -226,6 +227,10 @@ class RL2Config(PreTrainedConfig):
     # The frozen base VLA: a local directory or a Hub repo id (pin a revision for reproducibility).
     base_policy_path: str | None = None
     base_policy_revision: str | None = None
+    # The frozen flow base's precision: "auto" as its config.json says; "bfloat16" as LeRobot runs pi0 / pi0.5
+    # (their dtype=bfloat16: selected params in bf16) and a SmolVLA loaded from its VLM (the VLM in bf16, the expert
+    # in fp32); the heads stay fp32. OpenVLA: --policy.openvla.dtype.
+    base_dtype: str = "auto"
 
     mode: str = "vanilla"
     rephrases_path: str | None = None  # YAML/JSON: instruction -> list of rephrases
@@ -261,6 +266,7 @@ class RL2Config(PreTrainedConfig):
         super().__post_init__()
         _choice("mode", self.mode, MODES)
         _choice("latent_source", self.latent_source, ("dataset", "base"))
+        _choice("base_dtype", self.base_dtype, BASE_DTYPES)
         if self.base_policy_path and (self.chunk_size is None or self.n_action_steps is None):
             self._fill_from_base()
         if self.chunk_size is not None and self.n_action_steps is not None and self.n_action_steps > self.chunk_size:

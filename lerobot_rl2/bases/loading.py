@@ -211,20 +211,25 @@ def load_base_config(path_or_repo: str | Path, revision: str | None = None) -> t
 
 
 def load_base_policy(
-    path_or_repo: str | Path, revision: str | None = None, device: str | None = None
+    path_or_repo: str | Path, revision: str | None = None, device: str | None = None, dtype: str = "auto"
 ) -> tuple[PreTrainedPolicy, Path]:
     """Load the frozen base VLA. Returns ``(policy, local_dir)``; the policy is in eval mode with
-    ``requires_grad=False`` everywhere and its weights verified against the checkpoint file."""
+    ``requires_grad=False`` everywhere and its weights verified against the checkpoint file. ``dtype``: see
+    ``RL2Config.base_dtype``."""
     from lerobot.policies.factory import get_policy_class
 
     cfg, base_dir = load_base_config(path_or_repo, revision)
     if device is not None:
         cfg.device = device
+    if dtype != "auto" and hasattr(cfg, "dtype"):  # pi0 / pi0.5: LeRobot converts its selected params itself
+        cfg.dtype = dtype
     policy_cls = get_policy_class(cfg.type)
     check_safetensors(base_dir / SAFETENSORS_SINGLE_FILE, "Base VLA weights")
     with _sizes_context(base_dir):
         policy = policy_cls.from_pretrained(str(base_dir), config=cfg)
     verify_weights_loaded(policy, base_dir / SAFETENSORS_SINGLE_FILE)
+    if dtype != "auto" and not hasattr(cfg, "dtype"):  # SmolVLA: its VLM, as LeRobot loads one; the expert fp32
+        policy.model.vlm_with_expert.vlm.to(torch.bfloat16 if dtype == "bfloat16" else torch.float32)
     policy.requires_grad_(False)
     policy.eval()
     return policy, base_dir

@@ -61,7 +61,7 @@ class FlowVLA(FrozenVLA):
         from lerobot_rl2.data.extraction import LatentExtractor
 
         self.model, self.directory = load_base_policy(config.base_policy_path, config.base_policy_revision,
-                                                      device=config.device)  # fmt: skip
+                                                      device=config.device, dtype=config.base_dtype)  # fmt: skip
         self.pre, self.post = load_base_processors(self.directory)
         self.kind = self.model.config.type
         self.action_dim = self.model.config.output_features[ACTION].shape[0]
@@ -140,6 +140,9 @@ class AutoregressiveVLA(FrozenVLA):
     def __init__(self, config: RL2Config, directory: Path):
         from lerobot_rl2.bases.openvla import OpenVLABase, OpenVLAExtractor
 
+        if config.base_dtype != "auto":
+            raise ValueError(f"--policy.base_dtype={config.base_dtype} sets a flow base's precision; an OpenVLA base "
+                             f"takes --policy.openvla.dtype={config.base_dtype}")  # fmt: skip
         self.directory = directory
         cameras = [k for k, ft in config.input_features.items() if ft.type is FeatureType.VISUAL]
         if not cameras:

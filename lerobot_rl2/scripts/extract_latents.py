@@ -57,6 +57,7 @@ class ExtractLatentsConfig:
     root: str | None = None
     base_policy_path: str = ""
     base_policy_revision: str | None = None
+    base_dtype: str = "auto"  # the base's precision, as --policy.base_dtype (auto / float32 / bfloat16)
     output_dir: str = ""
     output_repo_id: str | None = None  # default: <repo_id>_rl2_latents
     work_dir: str | None = None  # default: <output_dir>.parts
@@ -92,7 +93,8 @@ def extraction_identity(cfg: ExtractLatentsConfig, dataset_root: Path, base_dir:
             "base_policy_path": cfg.base_policy_path, "base_policy_revision": cfg.base_policy_revision,
             "base_fingerprint": weights_fingerprint(base_dir), "latent": asdict(cfg.latent), "horizon": cfg.horizon,
             "discount": cfg.discount, "rewards": asdict(cfg.rewards), "seed": cfg.seed, "keep_images": cfg.keep_images,
-            "batch_size": cfg.batch_size}  # fmt: skip
+            "batch_size": cfg.batch_size,
+            **({"base_dtype": cfg.base_dtype} if cfg.base_dtype != "auto" else {})}  # fmt: skip
 
 
 def check_identity(stored: dict, now: dict, where: Path, what: str, ignore: tuple[str, ...] = ()) -> None:
@@ -253,11 +255,14 @@ def run(cfg: ExtractLatentsConfig) -> Path:
     from accelerate import PartialState
 
     from lerobot_rl2.bases.loading import load_base_config, load_base_policy, load_base_processors
+    from lerobot_rl2.configuration_rl2 import BASE_DTYPES
     from lerobot_rl2.data.inputs import check_writable, open_dataset
 
     for name in ("repo_id", "base_policy_path", "output_dir"):
         if not getattr(cfg, name):
             raise SystemExit(f"rl2-extract-latents: --{name} is required")
+    if cfg.base_dtype not in BASE_DTYPES:
+        raise SystemExit(f"rl2-extract-latents: --base_dtype={cfg.base_dtype!r}: choose one of {list(BASE_DTYPES)}")
     check_writable(cfg.output_dir, "--output_dir")
     out = Path(cfg.output_dir)
     if out.exists() and any(out.iterdir()) and not (out / "meta" / META_FILE).is_file():
@@ -273,7 +278,8 @@ def run(cfg: ExtractLatentsConfig) -> Path:
         return out
     check_compatibility(dataset.meta.features, base_cfg)
     device = cfg.device or str(state.device)
-    policy, base_dir = load_base_policy(cfg.base_policy_path, cfg.base_policy_revision, device=device)
+    policy, base_dir = load_base_policy(cfg.base_policy_path, cfg.base_policy_revision, device=device,
+                                        dtype=cfg.base_dtype)  # fmt: skip
     pre, post = load_base_processors(base_dir)
     extractor = LatentExtractor(policy, pre, post, cfg.latent, seed=cfg.seed)
     work = Path(cfg.work_dir or f"{out}.parts")
