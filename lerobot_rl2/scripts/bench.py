@@ -35,6 +35,7 @@ class BenchConfig:
     batch_sizes: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128])
     repeats: int = 5
     device: str = "auto"  # auto: cuda when present, else cpu
+    base_dtype: str = "auto"  # the base's precision (--policy.base_dtype): auto / float32 / bfloat16
     output: str | None = None  # markdown file (also printed)
 
 
@@ -101,7 +102,8 @@ def _table(cfg: BenchConfig, policy: Any, device: str, rows: dict[str, list[floa
     n_base = sum(p.numel() for p in policy.base.parameters())
     name = torch.cuda.get_device_name() if device.startswith("cuda") else f"CPU ({os.cpu_count()} cores visible)"
     lines = [f"# rl2-bench — latency (ms, median of {cfg.repeats}) vs batch size B", "",
-             f"Device: {name}. Base: {cfg.base} ({n_base / 1e6:.1f} M parameters, {adapter.num_steps} denoising steps, "
+             f"Device: {name}. Base: {cfg.base} ({n_base / 1e6:.1f} M parameters, {cfg.base_dtype} precision, "
+             f"{adapter.num_steps} denoising steps, "
              f"chunk {adapter.chunk_size}); heads at the paper's sizes (latent {policy.steering.obs_dim}, "
              f"{st.num_critics} critics of {st.num_layers}x{st.hidden_dim}, {st.flow_steps} flow steps).", "",
              "| component | " + " | ".join(f"B={b}" for b in cfg.batch_sizes) + " |",
@@ -117,7 +119,8 @@ def run(cfg: BenchConfig) -> str:
 
     device = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     base, size = _make_base(cfg, Path(tempfile.mkdtemp()))
-    rcfg = RL2Config(base_policy_path=str(base), push_to_hub=False, device=device)  # paper-sized heads (defaults)
+    rcfg = RL2Config(base_policy_path=str(base), push_to_hub=False, device=device,
+                     base_dtype=cfg.base_dtype)  # paper-sized heads (defaults)  # fmt: skip
     policy = RL2Policy(rcfg).eval().to(device)
     pre, _ = make_rl2_pre_post_processors(policy.config)
     cams = [k for k in policy.config.input_features if k.startswith("observation.images.")]
