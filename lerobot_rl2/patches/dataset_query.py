@@ -8,6 +8,11 @@ answers the same query on a view of the dataset holding that one column (``selec
 per reader. The tensors are the same (``tests/unit/patches/test_dataset_query.py``); on the pipeline's demos an item
 with a
 10-step action chunk costs 1.2 ms instead of 8.3 ms (``scripts/bench_dataset_query.py``).
+
+A dataset without cameras whose columns are all fixed-size numbers (the latents ``rl2-extract-latents
+--keep_images=false`` writes, which the steering head trains on) and that fits in :data:`PRELOAD_MAX_BYTES` is
+read into memory once per reader, one tensor per column (:class:`PreloadedRows`), and its items are answered from
+there: the same tensors as the datasets' format gives (dtypes included), without an Arrow decode per item.
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ def column_query(self: Any, query_indices: dict[str, list[int]]) -> dict:
             continue
         rel = q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[i] for i in q_idx]
         hf = self.hf_dataset
+        if isinstance(hf, PreloadedRows):  # read from memory (see preloaded_get_item)
+            result[key] = hf.columns[key][rel]
+            continue
         view = views.get(key)
         if view is None or view[0] is not hf:  # a reloaded dataset gets a new view
             try:
@@ -38,6 +46,91 @@ def column_query(self: Any, query_indices: dict[str, list[int]]) -> dict:
                 continue
         result[key] = torch.stack(view[1][rel][key])
     return result
+
+
+PRELOAD_MAX_BYTES = 4 * 2**30  # a dataset larger than this (its Arrow data) is read from disk as LeRobot does
+
+
+class PreloadedRows:
+    """A dataset's rows as one tensor per column, giving what the ``hf_transform_to_torch`` format gives: an int
+    row is a dict of each column's tensor (a copy, never a view of the column), a column name its whole tensor."""
+
+    def __init__(self, columns: dict[str, Any], n_rows: int):
+        self.columns, self.n_rows = columns, n_rows
+
+    def __len__(self) -> int:
+        return self.n_rows
+
+    def __getitem__(self, key: Any) -> Any:
+        if isinstance(key, str):
+            return self.columns[key]
+        return {name: col[key].clone() for name, col in self.columns.items()}
+
+
+def preload(hf: Any) -> PreloadedRows | None:
+    """``hf`` (a LeRobot reader's ``hf_dataset``) in memory, or None when a column is not a fixed-size number (a
+    camera, a string, a ragged list) or the data is over :data:`PRELOAD_MAX_BYTES`. Floats become float32, ints int64
+    and bools bool, the dtypes ``torch.tensor`` gives the Python values the torch format reads."""
+    import numpy as np
+    import torch
+
+    if hf is None or hf.data.nbytes > PRELOAD_MAX_BYTES:
+        return None
+    table = hf.with_format("numpy")[:]  # every row at once: {column: ndarray}
+    columns = {}
+    for name in hf.column_names:
+        values = table[name]
+        if not isinstance(values, np.ndarray) or values.dtype == object:
+            return None
+        if np.issubdtype(values.dtype, np.floating):
+            columns[name] = torch.from_numpy(values.astype(np.float32, copy=False).copy())
+        elif np.issubdtype(values.dtype, np.bool_):
+            columns[name] = torch.from_numpy(values.copy())
+        elif np.issubdtype(values.dtype, np.integer):
+            columns[name] = torch.from_numpy(values.astype(np.int64))
+        else:
+            return None
+    return PreloadedRows(columns, len(hf))
+
+
+def preloaded_get_item(self: Any, idx: int) -> dict:
+    """``DatasetReader.get_item`` (same item) with the reader's rows from memory when :func:`preload` takes the
+    dataset (no cameras); else LeRobot's own read."""
+    cached = self.__dict__.get("_rl2_rows")
+    if cached is None or cached[0] is not self.hf_dataset:  # first read, or a reloaded dataset
+        rows = None if self._meta.camera_keys else preload(self.hf_dataset)
+        if rows is not None:
+            logger.info("read %d rows x %d columns of %s into memory", len(rows), len(rows.columns), self.root)
+        cached = self.__dict__["_rl2_rows"] = (self.hf_dataset, rows)
+    on_disk, rows = cached
+    if rows is None:
+        return self._lerobot_get_item(idx)
+    self.hf_dataset = rows
+    try:
+        return self._lerobot_get_item(idx)
+    finally:
+        self.hf_dataset = on_disk
+
+
+def cached_query_indices(self: Any, abs_idx: int, ep_idx: int) -> tuple[dict[str, list[int]], dict]:
+    """``DatasetReader._get_query_indices`` (same indices, same padding) with the episodes' bounds read once per
+    reader, not a metadata row per item."""
+    import torch
+
+    bounds = self.__dict__.get("_rl2_episode_bounds")
+    if bounds is None or bounds[0] is not self._meta.episodes:
+        episodes = self._meta.episodes
+        bounds = self.__dict__["_rl2_episode_bounds"] = (
+            episodes,
+            [int(i) for i in episodes["dataset_from_index"]],
+            [int(i) for i in episodes["dataset_to_index"]],
+        )
+    ep_start, ep_end = bounds[1][ep_idx], bounds[2][ep_idx]
+    query_indices = {key: [max(ep_start, min(ep_end - 1, abs_idx + d)) for d in delta]
+                     for key, delta in self.delta_indices.items()}  # fmt: skip
+    padding = {f"{key}_is_pad": torch.BoolTensor([(abs_idx + d < ep_start) | (abs_idx + d >= ep_end) for d in delta])
+               for key, delta in self.delta_indices.items()}  # fmt: skip
+    return query_indices, padding
 
 
 def install() -> bool:
@@ -53,4 +146,11 @@ def install() -> bool:
     if getattr(DatasetReader._query_hf_dataset, "__name__", "") != column_query.__name__:
         DatasetReader._lerobot_query_hf_dataset = DatasetReader._query_hf_dataset
         DatasetReader._query_hf_dataset = column_query
+    if (hasattr(DatasetReader, "_get_query_indices")
+            and DatasetReader._get_query_indices.__name__ != cached_query_indices.__name__):  # fmt: skip
+        DatasetReader._lerobot_get_query_indices = DatasetReader._get_query_indices
+        DatasetReader._get_query_indices = cached_query_indices
+    if hasattr(DatasetReader, "get_item") and DatasetReader.get_item.__name__ != preloaded_get_item.__name__:
+        DatasetReader._lerobot_get_item = DatasetReader.get_item
+        DatasetReader.get_item = preloaded_get_item
     return True

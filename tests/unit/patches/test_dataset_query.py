@@ -40,6 +40,7 @@ def test_column_query_returns_lerobots_tensors(tmp_path, monkeypatch, episodes):
     indices = list(range(len(ds)))
     ours = _items(ds, indices)
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._lerobot_query_hf_dataset)
+    monkeypatch.setattr(DatasetReader, "_get_query_indices", DatasetReader._lerobot_get_query_indices)
     theirs = _items(ds, indices)
     _assert_same(ours, theirs)
     assert ours[-1]["action_is_pad"].any() and ours[0]["observation.state_is_pad"].any()
@@ -94,3 +95,41 @@ def test_quiet_codecs_makes_lerobots_torchcodec_warning_one_line_once(caplog):
         log.warning(warning)
         log.warning("another warning")
     assert [r.getMessage() for r in caplog.records if r.name == log.name] == [CODEC_LINE, "another warning"]
+
+
+@pytest.mark.parametrize("episodes", [None, [0, 2]])
+def test_a_dataset_without_cameras_is_read_from_memory_with_lerobots_items_and_batches(tmp_path, monkeypatch,
+                                                                                       episodes):  # fmt: skip
+    """What the steering head trains on (latents without images): items and seeded DataLoader batches equal, bit
+    for bit and dtype for dtype, to LeRobot's own reads; a dataset with cameras stays on LeRobot's path."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.patches.dataset_query import PreloadedRows, preloaded_get_item
+
+    assert DatasetReader.get_item is preloaded_get_item
+    write_toy_dataset(tmp_path / "numeric", episodes=3, length=12, cameras=())
+    delta = {"action": [i / 10 for i in range(6)], "observation.state": [-0.1, 0.0]}
+    ds = LeRobotDataset("local/toy", root=tmp_path / "numeric", delta_timestamps=delta, episodes=episodes)
+
+    def batches() -> list[dict]:
+        loader = torch.utils.data.DataLoader(ds, batch_size=5, shuffle=True, generator=torch.Generator().manual_seed(0))
+        return list(loader)
+
+    ours_items, ours_batches = _items(ds, range(len(ds))), batches()
+    assert isinstance(ds.reader.__dict__["_rl2_rows"][1], PreloadedRows)  # it was read from memory
+    monkeypatch.setattr(DatasetReader, "get_item", DatasetReader._lerobot_get_item)
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._lerobot_query_hf_dataset)
+    monkeypatch.setattr(DatasetReader, "_get_query_indices", DatasetReader._lerobot_get_query_indices)
+    _assert_same(ours_items, _items(ds, range(len(ds))))
+    _assert_same(ours_batches, batches())
+    assert {ours_items[0][k].dtype for k in ("index", "frame_index", "timestamp", "action")} == {
+        torch.int64,
+        torch.float32,
+    }
+
+    monkeypatch.setattr(DatasetReader, "get_item", preloaded_get_item)
+    write_toy_dataset(tmp_path / "cameras", episodes=1, length=4)
+    with_cameras = LeRobotDataset("local/toy", root=tmp_path / "cameras")
+    with_cameras[0]
+    assert with_cameras.reader.__dict__["_rl2_rows"][1] is None  # images: LeRobot's read
