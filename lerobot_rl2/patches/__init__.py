@@ -4,8 +4,8 @@ Importing the plugin (LeRobot does, for every policy, once it is installed) regi
 ``--env.type=piperx`` and ``--robot.type=piperx`` and nothing else. Two changes to LeRobot exist, each installed
 only where this project asks for it:
 
-- ``dataset_query`` (:mod:`lerobot_rl2.patches.dataset_query`): LeRobotDataset delta queries read a one-column view (the
-  same tensors, ~6x faster items);
+- ``dataset_query`` (:mod:`lerobot_rl2.patches.dataset_query`): LeRobotDataset delta queries read a one-column view, and
+  a dataset that fits in memory decoded is read once into tensors (the same items, several times faster);
 - ``metaworld`` (:func:`lerobot_rl2.sim.metaworld.install_compat`): ``--env.type=metaworld`` runs on MuJoCo 4;
 - ``quiet_codecs``: on a machine where torchcodec cannot load FFmpeg, LeRobot's warning (which carries every
   loader traceback, ~60 lines, at the start of each command) becomes one line saying what it affects and what to

@@ -9,24 +9,26 @@ per reader. The tensors are the same (``tests/unit/patches/test_dataset_query.py
 with a
 10-step action chunk costs 1.2 ms instead of 8.3 ms (``scripts/bench_dataset_query.py``).
 
-A dataset without cameras whose columns are all fixed-size numbers (the latents ``rl2-extract-latents
---keep_images=false`` writes, which the steering head trains on) and that fits in :data:`PRELOAD_MAX_BYTES` is
-read into memory once per reader, one tensor per column (:class:`PreloadedRows`), and its items are answered from
-there: the same tensors as the datasets' format gives (dtypes included), without an Arrow decode per item.
+A dataset whose columns are all fixed-size numbers or 8-bit images (the latents the steering head trains on, the
+demos the base trains on) and whose rows fit in :data:`PRELOAD_MAX_BYTES` decoded is read into memory once per
+reader, one tensor per column (:class:`PreloadedRows`), and its items are answered from there: the same tensors as
+the datasets' format gives (dtypes included), without an Arrow or PNG decode per item. The episodes' bounds are read
+once per reader too.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
+
+import torch
 
 logger = logging.getLogger(__name__)
 
 
 def column_query(self: Any, query_indices: dict[str, list[int]]) -> dict:
     """``DatasetReader._query_hf_dataset`` (same keys, same tensors), reading each key from a one-column view."""
-    import torch
-
     result: dict = {}
     views = self.__dict__.setdefault("_rl2_column_views", {})
     for key, q_idx in query_indices.items():
@@ -35,7 +37,7 @@ def column_query(self: Any, query_indices: dict[str, list[int]]) -> dict:
         rel = q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[i] for i in q_idx]
         hf = self.hf_dataset
         if isinstance(hf, PreloadedRows):  # read from memory (see preloaded_get_item)
-            result[key] = hf.columns[key][rel]
+            result[key] = hf.rows(key, rel)
             continue
         view = views.get(key)
         if view is None or view[0] is not hf:  # a reloaded dataset gets a new view
@@ -53,36 +55,50 @@ PRELOAD_MAX_BYTES = 4 * 2**30  # a dataset larger than this (its Arrow data) is 
 
 class PreloadedRows:
     """A dataset's rows as one tensor per column, giving what the ``hf_transform_to_torch`` format gives: an int
-    row is a dict of each column's tensor (a copy, never a view of the column), a column name its whole tensor."""
+    row is a dict of each column's tensor (a copy, never a view of the column). Images are kept decoded as uint8
+    (C, H, W) and given as ``ToTensor`` gives them (float32 in [0, 1], the same arithmetic)."""
 
-    def __init__(self, columns: dict[str, Any], n_rows: int):
-        self.columns, self.n_rows = columns, n_rows
+    def __init__(self, columns: dict[str, Any], images: set[str], n_rows: int):
+        self.columns, self.images, self.n_rows = columns, images, n_rows
 
     def __len__(self) -> int:
         return self.n_rows
 
-    def __getitem__(self, key: Any) -> Any:
-        if isinstance(key, str):
-            return self.columns[key]
-        return {name: col[key].clone() for name, col in self.columns.items()}
+    def rows(self, name: str, index: Any) -> Any:
+        """Column ``name`` at ``index`` (an int or a list of row numbers), as the torch format gives it."""
+        value = self.columns[name][index]
+        return value.to(torch.float32).div(255) if name in self.images else value.clone()
+
+    def __getitem__(self, index: int) -> dict:
+        return {name: self.rows(name, index) for name in self.columns}
 
 
-def preload(hf: Any) -> PreloadedRows | None:
-    """``hf`` (a LeRobot reader's ``hf_dataset``) in memory, or None when a column is not a fixed-size number (a
-    camera, a string, a ragged list) or the data is over :data:`PRELOAD_MAX_BYTES`. Floats become float32, ints int64
-    and bools bool, the dtypes ``torch.tensor`` gives the Python values the torch format reads."""
+def _decoded_bytes(meta: Any, hf: Any) -> int:
+    """The size of ``hf``'s rows in memory: Arrow's for numbers, decoded pixels for the images."""
+    pixels = sum(math.prod(meta.features[k]["shape"]) for k in meta.image_keys if k in hf.column_names)
+    return hf.data.nbytes + pixels * len(hf)
+
+
+def preload(hf: Any, meta: Any) -> PreloadedRows | None:
+    """``hf`` (a LeRobot reader's ``hf_dataset``) in memory, or None when a column is not a fixed-size number or an
+    8-bit image (a string, a ragged list, a depth map), or the rows take over :data:`PRELOAD_MAX_BYTES`. Floats become
+    float32, ints int64 and bools bool, the dtypes ``torch.tensor`` gives the Python values the torch format reads."""
     import numpy as np
-    import torch
 
-    if hf is None or hf.data.nbytes > PRELOAD_MAX_BYTES:
+    if hf is None or meta.depth_keys or _decoded_bytes(meta, hf) > PRELOAD_MAX_BYTES:
         return None
-    table = hf.with_format("numpy")[:]  # every row at once: {column: ndarray}
-    columns = {}
+    table = hf.with_format("numpy")[:]  # every row at once: {column: ndarray}, images decoded (N, H, W, C)
+    columns, images = {}, set()
     for name in hf.column_names:
         values = table[name]
         if not isinstance(values, np.ndarray) or values.dtype == object:
             return None
-        if np.issubdtype(values.dtype, np.floating):
+        if name in meta.image_keys:
+            if values.dtype != np.uint8 or values.ndim != 4:
+                return None
+            columns[name] = torch.from_numpy(values).permute(0, 3, 1, 2).contiguous()
+            images.add(name)
+        elif np.issubdtype(values.dtype, np.floating):
             columns[name] = torch.from_numpy(values.astype(np.float32, copy=False).copy())
         elif np.issubdtype(values.dtype, np.bool_):
             columns[name] = torch.from_numpy(values.copy())
@@ -90,15 +106,15 @@ def preload(hf: Any) -> PreloadedRows | None:
             columns[name] = torch.from_numpy(values.astype(np.int64))
         else:
             return None
-    return PreloadedRows(columns, len(hf))
+    return PreloadedRows(columns, images, len(hf))
 
 
 def preloaded_get_item(self: Any, idx: int) -> dict:
     """``DatasetReader.get_item`` (same item) with the reader's rows from memory when :func:`preload` takes the
-    dataset (no cameras); else LeRobot's own read."""
+    dataset; else LeRobot's own read."""
     cached = self.__dict__.get("_rl2_rows")
     if cached is None or cached[0] is not self.hf_dataset:  # first read, or a reloaded dataset
-        rows = None if self._meta.camera_keys else preload(self.hf_dataset)
+        rows = preload(self.hf_dataset, self._meta)
         if rows is not None:
             logger.info("read %d rows x %d columns of %s into memory", len(rows), len(rows.columns), self.root)
         cached = self.__dict__["_rl2_rows"] = (self.hf_dataset, rows)
@@ -115,8 +131,6 @@ def preloaded_get_item(self: Any, idx: int) -> dict:
 def cached_query_indices(self: Any, abs_idx: int, ep_idx: int) -> tuple[dict[str, list[int]], dict]:
     """``DatasetReader._get_query_indices`` (same indices, same padding) with the episodes' bounds read once per
     reader, not a metadata row per item."""
-    import torch
-
     bounds = self.__dict__.get("_rl2_episode_bounds")
     if bounds is None or bounds[0] is not self._meta.episodes:
         episodes = self._meta.episodes

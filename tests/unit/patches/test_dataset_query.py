@@ -32,13 +32,17 @@ def test_column_query_returns_lerobots_tensors(tmp_path, monkeypatch, episodes):
     from lerobot.datasets.dataset_reader import DatasetReader
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_rl2.patches import dataset_query
+
     assert DatasetReader._query_hf_dataset is column_query  # the plugin installed it
+    monkeypatch.setattr(dataset_query, "PRELOAD_MAX_BYTES", 0)  # the one-column views (rows read from disk)
     write_toy_dataset(tmp_path / "toy", episodes=3, length=12)
     # an action chunk running past the episode end (padded) and a state history before its start
     delta = {"action": [i / 10 for i in range(6)], "observation.state": [-0.2, -0.1, 0.0]}
     ds = LeRobotDataset("local/toy", root=tmp_path / "toy", delta_timestamps=delta, episodes=episodes)
     indices = list(range(len(ds)))
     ours = _items(ds, indices)
+    monkeypatch.setattr(DatasetReader, "get_item", DatasetReader._lerobot_get_item)
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._lerobot_query_hf_dataset)
     monkeypatch.setattr(DatasetReader, "_get_query_indices", DatasetReader._lerobot_get_query_indices)
     theirs = _items(ds, indices)
@@ -97,20 +101,21 @@ def test_quiet_codecs_makes_lerobots_torchcodec_warning_one_line_once(caplog):
     assert [r.getMessage() for r in caplog.records if r.name == log.name] == [CODEC_LINE, "another warning"]
 
 
-@pytest.mark.parametrize("episodes", [None, [0, 2]])
-def test_a_dataset_without_cameras_is_read_from_memory_with_lerobots_items_and_batches(tmp_path, monkeypatch,
-                                                                                       episodes):  # fmt: skip
-    """What the steering head trains on (latents without images): items and seeded DataLoader batches equal, bit
-    for bit and dtype for dtype, to LeRobot's own reads; a dataset with cameras stays on LeRobot's path."""
+@pytest.mark.parametrize(("cameras", "episodes"), [((), None), ((), [0, 2]), (("front", "wrist"), [1, 2])])
+def test_a_dataset_read_from_memory_gives_lerobots_items_and_batches(tmp_path, monkeypatch, cameras, episodes):
+    """What the heads and the base train on (latents without images, demos with them): items and seeded DataLoader
+    batches equal, bit for bit and dtype for dtype, to LeRobot's own reads."""
     from lerobot.datasets.dataset_reader import DatasetReader
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_rl2.patches.dataset_query import PreloadedRows, preloaded_get_item
 
     assert DatasetReader.get_item is preloaded_get_item
-    write_toy_dataset(tmp_path / "numeric", episodes=3, length=12, cameras=())
+    write_toy_dataset(tmp_path / "ds", episodes=3, length=12, cameras=cameras)
     delta = {"action": [i / 10 for i in range(6)], "observation.state": [-0.1, 0.0]}
-    ds = LeRobotDataset("local/toy", root=tmp_path / "numeric", delta_timestamps=delta, episodes=episodes)
+    if cameras:
+        delta["observation.images.front"] = [-0.1, 0.0]  # an image history: the column query's image path
+    ds = LeRobotDataset("local/toy", root=tmp_path / "ds", delta_timestamps=delta, episodes=episodes)
 
     def batches() -> list[dict]:
         loader = torch.utils.data.DataLoader(ds, batch_size=5, shuffle=True, generator=torch.Generator().manual_seed(0))
@@ -123,13 +128,19 @@ def test_a_dataset_without_cameras_is_read_from_memory_with_lerobots_items_and_b
     monkeypatch.setattr(DatasetReader, "_get_query_indices", DatasetReader._lerobot_get_query_indices)
     _assert_same(ours_items, _items(ds, range(len(ds))))
     _assert_same(ours_batches, batches())
-    assert {ours_items[0][k].dtype for k in ("index", "frame_index", "timestamp", "action")} == {
-        torch.int64,
-        torch.float32,
-    }
+    dtypes = {ours_items[0][k].dtype for k in ("index", "frame_index", "timestamp", "action")}
+    assert dtypes == {torch.int64, torch.float32}
+    if cameras:
+        assert ours_items[0]["observation.images.front"].shape == (2, 3, 32, 32)
 
-    monkeypatch.setattr(DatasetReader, "get_item", preloaded_get_item)
-    write_toy_dataset(tmp_path / "cameras", episodes=1, length=4)
-    with_cameras = LeRobotDataset("local/toy", root=tmp_path / "cameras")
-    with_cameras[0]
-    assert with_cameras.reader.__dict__["_rl2_rows"][1] is None  # images: LeRobot's read
+
+def test_a_dataset_over_the_memory_limit_is_read_as_lerobot_does(tmp_path, monkeypatch):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_rl2.patches import dataset_query
+
+    monkeypatch.setattr(dataset_query, "PRELOAD_MAX_BYTES", 1000)
+    write_toy_dataset(tmp_path / "ds", episodes=1, length=4)
+    ds = LeRobotDataset("local/toy", root=tmp_path / "ds")
+    assert ds[0]["observation.images.front"].shape == (3, 32, 32)
+    assert ds.reader.__dict__["_rl2_rows"][1] is None
