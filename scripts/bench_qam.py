@@ -10,7 +10,7 @@ One update = critic TD + BC flow + adjoint matching losses, backward, the per-ne
     .venv/bin/python scripts/bench_qam.py --steps 10 --rounds 3 --reference_python ../qam_venv/bin/python \\
         --qam_repo ../qam [--threads 1]
 
-``--plain`` runs the update as it was before the fast path (every flow step's full first layer, per-tensor EMA,
+``--plain`` runs the plain update, without the fast path (every flow step's full first layer, per-tensor EMA,
 per-tensor Adam and clipping), to measure what the fast path buys in the same run.
 """
 
@@ -33,7 +33,7 @@ from lerobot_rl2.heads.qam import SteeringHead
 
 
 def _plain_update_path() -> None:
-    """The update before the fast path, for ``--plain``: the plain forward at every flow step, a per-tensor EMA,
+    """The plain update, for ``--plain``: the plain forward at every flow step, a per-tensor EMA,
     and Adam / clipping one tensor at a time."""
     import lerobot_rl2.configuration_rl2 as conf
 
