@@ -19,6 +19,7 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 MODES = (
     "vanilla",  # 1 sample, original prompt
@@ -252,6 +253,8 @@ class RL2Config(PreTrainedConfig):
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     openvla: OpenVLAConfig = field(default_factory=OpenVLAConfig)
+    # Real-time chunking (flow bases): set by lerobot-rollout --inference.type=rtc from its --inference.rtc.* flags.
+    rtc_config: RTCConfig | None = None
 
     # Pass-through: the base's own saved processors normalize inside RL2Policy.
     normalization_mapping: dict[str, NormalizationMode] = field(

@@ -19,24 +19,15 @@ from typing import Any
 import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from lerobot_rl2.bases.loading import resolve_base_dir
 from lerobot_rl2.bases.vla import FrozenVLA, load_vla
 from lerobot_rl2.configuration_rl2 import RL2Config
-from lerobot_rl2.data.extraction import (
-    CHUNK_REWARD,
-    LATENT,
-    NEXT_LATENT,
-    NEXT_MASK,
-    RL2_PREFIX,
-    check_latent_columns,
-    chunked_td,
-    td_table,
-)
+from lerobot_rl2.data.extraction import RL2_PREFIX, check_latent_columns
 from lerobot_rl2.data.recording import fault_point
 from lerobot_rl2.data.rephrases import load_rephrases, prompts_for
+from lerobot_rl2.data.training_batch import SteeringBatches
 from lerobot_rl2.heads import make_steering_head
 from lerobot_rl2.heads.calibration import (
     STATE_FILE,
@@ -52,10 +43,10 @@ from lerobot_rl2.heads.detector import make_detector
 from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
 from lerobot_rl2.heads.verifiers import Verifier, make_verifier
 from lerobot_rl2.inference.planner import Planner, StepTelemetry
+from lerobot_rl2.inference.rtc import RTCGuidance, check_rtc_call, leftover_rows, make_rtc_processor
 from lerobot_rl2.inference.telemetry import TelemetryWriter
 
 PROMPT_MODES = ("rephrase", "rbf", "compose_always", "compose_adaptive")
-LATENT_COLUMNS = (LATENT, NEXT_LATENT, CHUNK_REWARD, NEXT_MASK)
 
 
 class RL2Policy(PreTrainedPolicy):
@@ -95,10 +86,12 @@ class RL2Policy(PreTrainedPolicy):
         self.steering = make_steering_head(config.steering, obs_dim=vla.extractor.latent_dim)
         self.detector = make_detector(config.detector, vla.extractor.feature_dim(config.detector_latent))
         self._warned_tasks: set[str] = set()
+        object.__setattr__(self, "_batches", SteeringBatches(config, vla))
         planner = Planner(config, vla.generator(config, self.steering), self._make_verifier(), self.detector)
         object.__setattr__(self, "_planner", planner)
         if dataset_meta is not None and config.latent_source == "dataset":
             check_latent_columns(dataset_meta, config, vla.extractor.latent_dim, base_dir, vla.missing_latents_hint)
+        self.init_rtc_processor()
         self.reset()
 
     def _check_state(self) -> None:
@@ -291,80 +284,54 @@ class RL2Policy(PreTrainedPolicy):
             loss, info = head.compute_losses(sb)
         return loss, info
 
-    def _normalized_head_actions(self, batch: dict[str, Any]) -> Tensor:
-        """The dataset's action chunk in the base's normalized space, first H steps x A dims, flattened."""
-        actions = self._vla.normalized_actions(batch)
-        if actions.dim() == 2:
-            raise ValueError("rl2 training needs action chunks: the dataset must provide action delta indices")
-        sc = self.config.steering
-        return actions[:, : sc.horizon, : sc.action_dims].reshape(actions.shape[0], -1).float()
-
     def steering_batch(self, batch: dict[str, Any]) -> SteeringBatch:
-        """Latents, normalized action chunk and chunked-TD targets for a training batch."""
-        if self.config.latent_source == "dataset":
-            missing = [k for k in LATENT_COLUMNS if k not in batch]
-            if missing:
-                raise KeyError(f"batch lacks {missing}: run rl2-extract-latents, or use --policy.latent_source=base")
-            return SteeringBatch(
-                obs=batch[LATENT].float(), actions=self._normalized_head_actions(batch),
-                chunk_reward=batch[CHUNK_REWARD].float().reshape(-1), next_obs=batch[NEXT_LATENT].float(),
-                next_mask=batch[NEXT_MASK].float().reshape(-1), valid=self._chunk_valid(batch),
-            )  # fmt: skip
-        return self._steering_batch_on_the_fly(batch)
+        """Latents, normalized action chunk and chunked-TD targets for a training batch
+        (:class:`~lerobot_rl2.data.training_batch.SteeringBatches`)."""
+        return self._batches(batch, self._device)
 
-    def _chunk_valid(self, batch: dict[str, Any]) -> Tensor | None:
-        """1 where the head's H actions all lie inside the episode: LeRobot pads an action chunk that runs past the
-        episode's end with its last action and flags it in ``action_is_pad``; QAM leaves such chunks out of its
-        critic and BC losses (``valid[..., -1]``). None when the batch has no pad flags."""
-        pad = batch.get(f"{ACTION}_is_pad")
-        if pad is None:
+    # ----------------------------------------------------------------------------- real-time chunking
+    def supports_rtc(self) -> bool:
+        """Real-time chunking (lerobot-rollout --inference.type=rtc) on flow bases: :mod:`lerobot_rl2.inference.rtc`."""
+        return not self.is_autoregressive
+
+    def init_rtc_processor(self) -> None:
+        """LeRobot's RTC processor for ``config.rtc_config`` (lerobot-rollout sets it, then calls this)."""
+        self._rtc_processor = make_rtc_processor(self.config.rtc_config)
+
+    def _rtc_guidance(self, batch: dict[str, Any], inference_delay: int | None, prev: Tensor | None,
+                      execution_horizon: int | None) -> RTCGuidance | None:  # fmt: skip
+        """This step's RTC guidance, or None (no leftover yet, or RTC disabled in ``config.rtc_config``)."""
+        if prev is None or (self.config.rtc_config is not None and not self.config.rtc_config.enabled):
             return None
-        return (~pad[:, self.config.steering.horizon - 1].bool()).float().to(self._device)
-
-    def _steering_batch_on_the_fly(self, batch: dict[str, Any]) -> SteeringBatch:
-        """Same quantities as rl2-extract-latents writes, from frames t and t+H (observation delta indices)."""
-        sc = self.config.steering
-        meta = getattr(self.config, "_runtime_dataset_meta", None)
-        if meta is None:
-            raise RuntimeError("--policy.latent_source=base needs the dataset metadata (train with lerobot-train)")
-        obs_keys = [
-            k
-            for k in batch
-            if k.startswith("observation.") and not k.endswith("_is_pad") and not k.startswith(RL2_PREFIX)
-        ]
-        now = {k: (batch[k][:, 0] if k in obs_keys else v) for k, v in batch.items()}
-        nxt = {k: batch[k][:, 1] for k in obs_keys}
-        nxt["task"] = batch["task"]
-        index = batch["index"].long().reshape(-1)
-        if getattr(self, "_td_cache", None) is None:  # per frame of the training dataset, built once
-            self._td_cache = td_table(meta)
-        reward, done, ends = self._td_cache
-        chunk_reward, next_mask, next_index = chunked_td(reward, done, ends, index.numpy(), sc.horizon, sc.discount)
-        obs, _ = self._extractor({k: v for k, v in now.items() if k in obs_keys or k == "task"}, index.tolist())
-        next_obs, _ = self._extractor(nxt, next_index.tolist())
-        reward, mask = torch.from_numpy(chunk_reward), torch.from_numpy(next_mask)
-        dev = self._device
-        return SteeringBatch(
-            obs=obs.to(dev), actions=self._normalized_head_actions(now).to(dev), chunk_reward=reward.to(dev),
-            next_obs=next_obs.to(dev), next_mask=mask.to(dev), valid=self._chunk_valid(batch),
-        )  # fmt: skip
+        check_rtc_call(self.is_autoregressive)
+        if self._rtc_processor is None:
+            raise ValueError(
+                "prev_chunk_left_over was given but real-time chunking is not set up: set policy.config.rtc_config "
+                "= RTCConfig(...) and call policy.init_rtc_processor() (lerobot-rollout --inference.type=rtc does)."
+            )
+        leftover = self._vla.normalize_actions(leftover_rows(prev, _batch_size(batch), self._vla.action_dim))
+        return RTCGuidance(self._rtc_processor, leftover, int(inference_delay or 0), execution_horizon)
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Any], noise: Tensor | None = None, **kwargs: Any) -> Tensor:
+    def predict_action_chunk(self, batch: dict[str, Any], noise: Tensor | None = None,
+                             inference_delay: int | None = None, prev_chunk_left_over: Tensor | None = None,
+                             **kwargs: Any) -> Tensor:  # fmt: skip
         """One action chunk (B, chunk_size, action_dim), unnormalized, on the policy's device.
 
         ``batch`` is what the rl2 preprocessor outputs: raw observations plus ``task`` strings. The base's
         own processors normalize and tokenize them. ``vanilla`` runs the base's own sampler (``noise``
         (B, chunk, max_action_dim) fixes its flow noise); every other mode runs Algorithm 1
-        (:class:`~lerobot_rl2.inference.planner.Planner`).
+        (:class:`~lerobot_rl2.inference.planner.Planner`). ``inference_delay`` / ``prev_chunk_left_over``: LeRobot's
+        real-time chunking, guiding every sample of the step (:mod:`lerobot_rl2.inference.rtc`).
         """
-        plain = self.config.mode == "vanilla" and not self.record_latents
+        guidance = self._rtc_guidance(batch, inference_delay, prev_chunk_left_over, kwargs.get("execution_horizon"))
+        plain = self.config.mode == "vanilla" and not self.record_latents and guidance is None
         chunk = self._vla.vanilla_chunk(batch, noise) if plain else None
-        return self._plan(batch) if chunk is None else chunk
+        return self._plan(batch, guidance) if chunk is None else chunk
 
-    def _plan(self, batch: dict[str, Any]) -> Tensor:
+    def _plan(self, batch: dict[str, Any], guidance: RTCGuidance | None = None) -> Tensor:
         tasks = batch.get("task")
-        b = next(v.shape[0] for k, v in batch.items() if isinstance(v, Tensor) and k.startswith("observation."))
+        b = _batch_size(batch)
         tasks = [tasks] * b if isinstance(tasks, str) else list(tasks or [""] * b)
         if self._current_prompts is None or len(self._current_prompts) != b:
             self._current_prompts = list(tasks)
@@ -374,7 +341,8 @@ class RL2Policy(PreTrainedPolicy):
         history = torch.stack(list(self._history), 1) if self._history else None  # (B, h, A) executed actions
         if history is not None and history.shape[0] != b:
             history = None
-        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step, history=history, band=limits)
+        chunk, winners, telemetry = self._planner.plan(batch, prompts, self._step, history=history, band=limits,
+                                                       guidance=guidance)  # fmt: skip
         self.last_latents = self._planner.last_latents
         self._current_prompts = [prompts[i][w] for i, w in enumerate(winners)]
         self.telemetry.append(telemetry)
@@ -395,3 +363,8 @@ class RL2Policy(PreTrainedPolicy):
         action = self._action_queue.popleft()
         self._history.append(action)
         return action
+
+
+def _batch_size(batch: dict[str, Any]) -> int:
+    """Observations in a batch (the leading dim of its first observation tensor)."""
+    return next(v.shape[0] for k, v in batch.items() if isinstance(v, Tensor) and k.startswith("observation."))

@@ -172,19 +172,15 @@ class FlowVLAAdapter:
         ).to(self.device)
 
     @torch.no_grad()
-    def sample(
-        self,
-        ctx: FlowContext,
-        noise: Tensor | None = None,
-        num_steps: int | None = None,
-        velocity_fn: VelocityFn | None = None,
-        return_latents: bool = True,
-        generator: torch.Generator | None = None,
-    ) -> FlowSample:
+    def sample(self, ctx: FlowContext, noise: Tensor | None = None, num_steps: int | None = None,
+               velocity_fn: VelocityFn | None = None, return_latents: bool = True,
+               generator: torch.Generator | None = None, guidance: Any = None) -> FlowSample:  # fmt: skip
         """Integrate from noise (s=0) to an action chunk (s=1) for all ``ctx.batch`` candidates.
 
         ``velocity_fn(x, s, ctx, u_base, latent)`` may replace the base velocity at each step (e.g. the
         composed velocity of compositional steering); ``None`` gives the base's own sampler exactly.
+        ``guidance`` (:class:`~lerobot_rl2.inference.rtc.RTCGuidance`): real-time chunking, applied to the velocity
+        the step would follow (the override's, else the base's).
         """
         k = num_steps or self.num_steps
         x = self.sample_noise(ctx.batch, generator) if noise is None else noise.to(self.device, torch.float32)
@@ -198,9 +194,12 @@ class FlowVLAAdapter:
         for step in range(k):
             tau_val = 1.0 + step * dt
             tau = torch.tensor(tau_val, dtype=torch.float32, device=x.device).expand(x.shape[0])
-            u, lat = self._velocity_at_tau(ctx, x, tau)
-            if velocity_fn is not None:
-                u = velocity_fn(x, 1.0 - tau_val, ctx, u, lat)
+
+            def step_velocity(x_in: Tensor, tau: Tensor = tau, s: float = 1.0 - tau_val) -> tuple[Tensor, Tensor]:
+                u_in, lat_in = self._velocity_at_tau(ctx, x_in, tau)
+                return (u_in if velocity_fn is None else velocity_fn(x_in, s, ctx, u_in, lat_in)), lat_in
+
+            u, lat = step_velocity(x) if guidance is None else guidance.velocity(x, tau_val, step_velocity)
             x = x + (-dt) * u
             if return_latents:
                 latents.append(lat)

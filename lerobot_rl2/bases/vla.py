@@ -114,6 +114,14 @@ class FlowVLA(FrozenVLA):
     def normalized_actions(self, batch: dict[str, Any]) -> Tensor:
         return self.pre(dict(batch))[ACTION]
 
+    def normalize_actions(self, actions: Tensor) -> Tensor:
+        """Actions in robot units (..., A) → the base's normalized space, by its preprocessor's normalizer (the inverse
+        of ``self.post``; identity for a base without one)."""
+        from lerobot.processor import NormalizerProcessorStep, TransitionKey, create_transition
+
+        step = next((s for s in self.pre.steps if isinstance(s, NormalizerProcessorStep)), None)
+        return actions if step is None else step(create_transition(action=actions))[TransitionKey.ACTION]
+
     def vanilla_chunk(self, batch: dict[str, Any], noise: Tensor | None) -> Tensor:
         base_batch = self.pre(dict(batch))
         chunk = self.model.predict_action_chunk(base_batch) if noise is None else (

@@ -111,21 +111,23 @@ class FlowCandidates:
     def mode(self) -> str:
         return self.cfg.mode
 
-    def probe(self, batch: dict[str, Any], prompts: list[list[str]], p: int, s: int) -> Probe:
-        """Line 1: encode the B·P prefixes once each, draw the step's noise, and sample one plain probe per prompt."""
+    def probe(self, batch: dict[str, Any], prompts: list[list[str]], p: int, s: int, guidance: Any = None) -> Probe:
+        """Line 1: encode the B·P prefixes once each, draw the step's noise, and sample one plain probe per prompt
+        (``guidance``: real-time chunking of every sample of the step, :mod:`lerobot_rl2.inference.rtc`)."""
         adapter = self.sampler.adapter
         b = len(prompts)
         noise, gen = candidate_noise(b, p * s, adapter.chunk_size, adapter.max_action_dim)
         noise = noise.to(adapter.device)
         ctx = self.sampler.encode(batch, prompts)  # B·P prefixes, once each
         probe_noise = noise.reshape(b * p, s, *noise.shape[1:])[:, 0]
-        sample = adapter.sample(ctx, noise=probe_noise)
+        sample = adapter.sample(ctx, noise=probe_noise, guidance=guidance)
         per_step = token_aggregate(sample.latents, self.cfg.latent.token_agg)  # (steps, B·P, F)
         e = step_aggregate(per_step, self.cfg.latent.step_agg)  # (B·P, D)
         per_step0 = per_step.reshape(per_step.shape[0], b, p, -1)[:, :, 0]
         e_det = step_aggregate(per_step0, self.cfg.detector_latent.step_agg)  # (B, D_det), current prompt
         latents = {"latent": e.reshape(b, p, -1)[:, 0], "detector_latent": e_det, "per_step": per_step0}
-        return Probe(latents, {"ctx": ctx, "sample": sample, "e": e, "noise": noise, "gen": gen, "p": p, "s": s})
+        state = {"ctx": ctx, "sample": sample, "e": e, "noise": noise, "gen": gen, "p": p, "s": s, "guidance": guidance}
+        return Probe(latents, state)
 
     def candidates(self, batch: dict[str, Any], prompts: list[list[str]], probe: Probe, flagged: Tensor
                    ) -> Iterator[CandidateGroup]:  # fmt: skip
@@ -171,7 +173,8 @@ class FlowCandidates:
             out = st["sample"]  # one plain sample per prompt with the probe's noise: the probe *is* the candidate
         else:
             ctx = adapter.expand(st["ctx"], s)
-            out = adapter.sample(ctx, noise=noise, velocity_fn=velocity_fn, return_latents=False)
+            out = adapter.sample(ctx, noise=noise, velocity_fn=velocity_fn, return_latents=False,
+                                 guidance=st["guidance"])  # fmt: skip
         act_norm = out.actions[..., : adapter.action_dim].reshape(b, p, s, adapter.chunk_size, -1)
         actions = self.sampler.unnormalize(out.actions).reshape(b, p, s, adapter.chunk_size, -1)
         return CandidateGroup(list(range(b)), actions, w.reshape(b, -1), act_norm, st["e"].reshape(b, p, -1))

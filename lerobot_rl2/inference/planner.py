@@ -147,7 +147,8 @@ class CandidateGenerator(Protocol):
     gripper_dim: int | None
     gripper_threshold: float
 
-    def probe(self, batch: dict[str, Any], prompts: list[list[str]], p: int, s: int) -> Probe: ...
+    def probe(self, batch: dict[str, Any], prompts: list[list[str]], p: int, s: int, guidance: Any = None
+              ) -> Probe: ...  # fmt: skip
 
     def candidates(self, batch: dict[str, Any], prompts: list[list[str]], probe: Probe, flagged: Tensor
                    ) -> Iterator[CandidateGroup]:  # fmt: skip
@@ -211,15 +212,16 @@ class Planner:
     @torch.no_grad()
     def plan(
         self, batch: dict[str, Any], prompts: list[list[str]], step: int, history: Tensor | None = None,
-        band: Tensor | None = None,
+        band: Tensor | None = None, guidance: Any = None,
     ) -> tuple[Tensor, list[int], StepTelemetry]:  # fmt: skip
         """Returns the chosen chunk (B, chunk, A) in robot units, the winning prompt index per observation,
         and the telemetry of this step. ``prompts``: per observation, at least P prompts (current first);
-        ``band``: (B,) conformal-band values at this step (``compose_adaptive``)."""
+        ``band``: (B,) conformal-band values at this step (``compose_adaptive``); ``guidance``: real-time chunking
+        (:class:`~lerobot_rl2.inference.rtc.RTCGuidance`) of every sample the step draws."""
         p, s = candidate_shape(self.mode, self.cfg.sampling)
         prompts = [ps[:p] for ps in prompts]
         b = len(prompts)
-        probe = self.generator.probe(batch, prompts, p, s)
+        probe = self.generator.probe(batch, prompts, p, s, guidance=guidance)
         self.last_latents = probe.latents
         gate = self.gate(probe.latents["detector_latent"], band, b)
         chosen: list[Tensor | None] = [None] * b

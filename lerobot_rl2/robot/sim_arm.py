@@ -106,6 +106,7 @@ class SimulatedPiperArm(VirtualBusNode):
         self.silent = False
         self.users = 0  # acquire_sim_arm / release_sim_arm
         self.joint_commands: list[np.ndarray] = []  # every complete JointCtrl, model frame, rad
+        self.command_times: list[float] = []  # time.perf_counter() at each joint_commands entry
         self.gripper_commands: list[float] = []  # every GripperCtrl opening, m
         self.enable_commands: list[tuple[int, int]] = []
         self._pending: dict[int, tuple[int, int]] = {}
@@ -212,6 +213,7 @@ class SimulatedPiperArm(VirtualBusNode):
                     self._pending = {}
                     target = np.array([proto.mdeg_to_rad(v) for v in mdeg]) + self.offset
                     self.joint_commands.append(target)
+                    self.command_times.append(time.perf_counter())
                     if self.enabled.all() and self.ctrl_mode == 0x01:  # CAN control mode only
                         self.target = target
             elif arb == proto.GRIPPER_CTRL:

@@ -321,3 +321,43 @@ def test_rl2_policy_drives_the_simulated_arm_with_lerobot_rollout(tiny_base_dirs
     finally:
         release_sim_arm(arm)
     assert ch not in SimulatedPiperArm.registry
+
+
+def test_rl2_policy_drives_the_simulated_arm_with_lerobot_rollout_rtc(tiny_base_dirs, tmp_path):
+    """``--inference.type=rtc``: LeRobot's RTC engine plans in its thread and hands rl2 the executing chunk's leftover,
+    which guides the composed flow (:mod:`lerobot_rl2.inference.rtc`)."""
+    from eval_helpers import save_rl2
+    from lerobot.scripts import lerobot_rollout
+
+    from lerobot_rl2 import RL2Config, RL2Policy
+
+    cfg = RL2Config(base_policy_path=str(tiny_base_dirs["pi0"]), mode="compose_always", push_to_hub=False)
+    cfg.steering.hidden_dim, cfg.steering.num_critics, cfg.steering.flow_steps = 16, 2, 4
+    cfg.sampling.num_prompts = 1
+    ckpt = save_rl2(RL2Policy(cfg), tmp_path / "rl2")
+    calls = []
+    plan = RL2Policy.predict_action_chunk
+
+    def recorded(policy, batch, **kwargs):
+        calls.append((kwargs.get("inference_delay"), kwargs.get("prev_chunk_left_over"), policy.config.rtc_config))
+        return plan(policy, batch, **kwargs)
+
+    ch = _channel()
+    arm = acquire_sim_arm(ch, "piper", "cube_in_toolbox", "new")
+    try:
+        with mock.patch.object(RL2Policy, "predict_action_chunk", recorded):
+            _run_cli(lerobot_rollout, [
+                "lerobot-rollout", "--strategy.type=base", "--inference.type=rtc", "--inference.queue_threshold=6",
+                "--inference.rtc.execution_horizon=4", f"--policy.path={ckpt}", "--policy.device=cpu",
+                "--robot.type=piperx", "--robot.id=sim", f"--robot.calibration_dir={tmp_path / 'c'}",
+                f"--robot.can_channel={ch}", "--robot.can_interface=virtual", "--robot.sim_arm=true",
+                f"--robot.cameras={_cams(ch)}", "--fps=10", "--duration=2", f"--task={TASK}",
+            ])  # fmt: skip
+        assert len(calls) >= 2 and calls[0][1] is None  # the first chunk has nothing to continue
+        guided = [(d, prev) for d, prev, _ in calls[1:] if prev is not None]
+        assert guided and all(prev.shape == (4, 7) for _, prev in guided)  # the leftover, cut to the horizon
+        assert calls[0][2].execution_horizon == 4  # the engine's --inference.rtc.* reached the policy
+        assert len(arm.joint_commands) >= 10
+        assert np.abs(np.diff(np.array(arm.joint_commands), axis=0)).max() <= 0.05 + 1e-5  # through the limiter
+    finally:
+        release_sim_arm(arm)
