@@ -8,8 +8,8 @@ On a CUDA machine (≤ 8 minutes on one GPU):
    chunk each), the GPU's ``vanilla`` chunk against the CPU's on the same noise, and QAM training steps on the GPU
    (finite losses, the weights moved);
 2. **latency** (``rl2-bench``) at N = 1 / 8 / 40 candidates: the pi0-proportioned base (2 layers) and full-size pi0
-   (18 layers: Gemma-2B + Gemma-300M widths and depth, random weights), each in fp32 and bf16, beside the paper's
-   table (RTX 5090);
+   (``rl2-bench --base=full_size``: Gemma-2B, SigLIP so400m and the Gemma-300M expert at their real sizes, random
+   weights), each in fp32 and bf16, beside the paper's table (RTX 5090);
 3. **QAM training updates/s** at the paper's sizes (``scripts/bench_qam.py``).
 
 Without a GPU, or with ``--smoke``, it runs the same steps on the CPU at smoke sizes (the tiny base, small heads): the
@@ -136,11 +136,11 @@ def _latency(device: str, smoke: bool) -> list[str]:
 
     sizes = [1, 8, 40]
     runs = [("tiny", 2, "auto")] if smoke else [
-        (base, depth, dtype) for base, depth in (("pi0_proportioned", 2), ("pi0_proportioned", 18))
+        (base, 2, dtype) for base in ("pi0_proportioned", "full_size")
         for dtype in ("float32", "bfloat16")]  # fmt: skip
     out = []
     for base, depth, dtype in runs:
-        label = "full-size pi0 (18 layers)" if depth == 18 else base
+        label = "full-size pi0" if base == "full_size" else base
         try:
             text = run(BenchConfig(base=base, depth=depth, batch_sizes=sizes, repeats=1 if smoke else 3, device=device,
                                    base_dtype=dtype))  # fmt: skip

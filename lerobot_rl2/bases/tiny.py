@@ -125,6 +125,16 @@ def pi0_proportioned_spec(kind: str = "pi0", depth: int = 2) -> TinyVLASpec:
     )
 
 
+def full_size_spec(kind: str = "pi0") -> TinyVLASpec:
+    """pi0 / pi0.5 at their real sizes (random weights): PaliGemma's Gemma-2B (18 layers) and SigLIP so400m (27
+    layers) with its 257,152-token embedding, the Gemma-300M action expert (18 layers); what ``lerobot/pi0_base`` and
+    ``lerobot/pi05_base`` hold, about 3.5 B parameters."""
+    spec = pi0_proportioned_spec(kind, depth=18)
+    spec.vision.num_hidden_layers = 27
+    spec.vocab_size = 257152
+    return spec
+
+
 # ------------------------------------------------------------------------------ pi0 / pi05 patching
 def _pi_modules():
     from lerobot.policies.pi0 import modeling_pi0, processor_pi0

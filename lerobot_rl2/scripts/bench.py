@@ -8,7 +8,9 @@ and the **detector** (one LSTM step on B latents). Median of ``--repeats`` after
     rl2-bench --base=pi0_proportioned --batch_sizes='[1,8,32]' --device=cuda --output=outputs/bench.md
 
 ``--base=pi0_proportioned`` is pi0's real widths with ``--depth`` layers (random weights): the per-layer costs of pi0
-without its 3 B parameters; the steering head, verifier and detector are at the paper's sizes either way.
+without its 3 B parameters; ``--base=full_size`` is pi0 at its real sizes (random weights,
+:func:`~lerobot_rl2.bases.tiny.full_size_spec`). The steering head, verifier and detector are at the paper's sizes
+either way.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from tqdm import tqdm
 
 @dataclass
 class BenchConfig:
-    base: str = "tiny"  # tiny | pi0_proportioned
+    base: str = "tiny"  # tiny | pi0_proportioned | full_size (pi0's real sizes, random weights)
     depth: int = 2  # layers of the pi0-proportioned base
     batch_sizes: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128])
     repeats: int = 5
@@ -59,8 +61,14 @@ _COMPONENTS = ["base VLA (B chunks, shared prefix)", "steering head (B blocks)",
 
 def _make_base(cfg: BenchConfig, work: Path) -> tuple[Path, int]:
     """The base ``cfg.base`` names, written under ``work``, and its image size; SystemExit for an unknown one."""
-    from lerobot_rl2.bases.tiny import default_features, make_tiny_base, pi0_proportioned_spec
+    from lerobot_rl2.bases.tiny import default_features, full_size_spec, make_tiny_base, pi0_proportioned_spec
 
+    if cfg.base == "full_size":
+        inputs, outputs = default_features(7, 7, ("front",), (224, 224))
+        base = make_tiny_base("pi0", work / "base", spec=full_size_spec("pi0"), input_features=inputs,
+                              output_features=outputs, chunk_size=50, num_steps=10, max_state_dim=32,
+                              max_action_dim=32)  # fmt: skip
+        return base, 224
     if cfg.base == "pi0_proportioned":
         inputs, outputs = default_features(7, 7, ("front",), (224, 224))
         base = make_tiny_base("pi0", work / "base", spec=pi0_proportioned_spec("pi0", cfg.depth), input_features=inputs,
@@ -68,7 +76,7 @@ def _make_base(cfg: BenchConfig, work: Path) -> tuple[Path, int]:
         return base, 224
     if cfg.base == "tiny":
         return make_tiny_base("pi0", work / "base", seed=0), 32
-    raise SystemExit(f"--base must be tiny or pi0_proportioned, got {cfg.base!r}")
+    raise SystemExit(f"--base must be tiny, pi0_proportioned or full_size, got {cfg.base!r}")
 
 
 def _time_batch(policy: Any, critic: Any, batch: dict, b: int, det_dim: int, repeats: int, device: str) -> list[float]:
