@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+from types import SimpleNamespace
 from typing import Any
 
 import torch
@@ -109,9 +110,33 @@ def preload(hf: Any, meta: Any) -> PreloadedRows | None:
     return PreloadedRows(columns, images, len(hf))
 
 
+class _TaskNames:
+    """``meta.tasks.iloc[i].name`` (how LeRobot's ``get_item`` names an item's task) from a list, not a pandas row."""
+
+    def __init__(self, tasks: Any):
+        self.source, self._names = tasks, [str(name) for name in tasks.index]
+
+    @property
+    def iloc(self) -> _TaskNames:
+        return self
+
+    def __getitem__(self, i: int) -> SimpleNamespace:
+        return SimpleNamespace(name=self._names[i])
+
+
+class _MetaWithTaskNames:
+    """A reader's metadata with :class:`_TaskNames` for ``tasks``; every other attribute is the metadata's own."""
+
+    def __init__(self, meta: Any):
+        self._meta, self.tasks = meta, _TaskNames(meta.tasks)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._meta, name)
+
+
 def preloaded_get_item(self: Any, idx: int) -> dict:
     """``DatasetReader.get_item`` (same item) with the reader's rows from memory when :func:`preload` takes the
-    dataset; else LeRobot's own read."""
+    dataset, and its task names from a list; else LeRobot's own read."""
     cached = self.__dict__.get("_rl2_rows")
     if cached is None or cached[0] is not self.hf_dataset:  # first read, or a reloaded dataset
         rows = preload(self.hf_dataset, self._meta)
@@ -121,11 +146,15 @@ def preloaded_get_item(self: Any, idx: int) -> dict:
     on_disk, rows = cached
     if rows is None:
         return self._lerobot_get_item(idx)
-    self.hf_dataset = rows
+    meta = self._meta
+    fast = self.__dict__.get("_rl2_meta")
+    if fast is None or fast._meta is not meta or fast.tasks.source is not meta.tasks:  # tasks added: read again
+        fast = self.__dict__["_rl2_meta"] = _MetaWithTaskNames(meta)
+    self.hf_dataset, self._meta = rows, fast
     try:
         return self._lerobot_get_item(idx)
     finally:
-        self.hf_dataset = on_disk
+        self.hf_dataset, self._meta = on_disk, meta
 
 
 def cached_query_indices(self: Any, abs_idx: int, ep_idx: int) -> tuple[dict[str, list[int]], dict]:

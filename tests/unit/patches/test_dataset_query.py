@@ -123,6 +123,9 @@ def test_a_dataset_read_from_memory_gives_lerobots_items_and_batches(tmp_path, m
 
     ours_items, ours_batches = _items(ds, range(len(ds))), batches()
     assert isinstance(ds.reader.__dict__["_rl2_rows"][1], PreloadedRows)  # it was read from memory
+    assert ds.reader._meta is ds.meta and ds.reader.__dict__["_rl2_meta"]._meta is ds.meta  # task names: restored
+    if episodes is None:
+        assert len({item["task"] for item in ours_items}) == 2  # both tasks' names looked up
     monkeypatch.setattr(DatasetReader, "get_item", DatasetReader._lerobot_get_item)
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._lerobot_query_hf_dataset)
     monkeypatch.setattr(DatasetReader, "_get_query_indices", DatasetReader._lerobot_get_query_indices)
