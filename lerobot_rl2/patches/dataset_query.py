@@ -68,10 +68,12 @@ class PreloadedRows:
     def rows(self, name: str, index: Any) -> Any:
         """Column ``name`` at ``index`` (an int or a list of row numbers), as the torch format gives it."""
         value = self.columns[name][index]
-        return value.to(torch.float32).div(255) if name in self.images else value.clone()
+        return value.div(255) if name in self.images else value.clone()  # uint8 / 255: float32, as ToTensor's
 
     def __getitem__(self, index: int) -> dict:
-        return {name: self.rows(name, index) for name in self.columns}
+        images = self.images
+        return {name: column[index].div(255) if name in images else column[index].clone()
+                for name, column in self.columns.items()}  # fmt: skip
 
 
 def _decoded_bytes(meta: Any, hf: Any) -> int:
