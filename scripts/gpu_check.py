@@ -173,7 +173,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="rl2_gpu_check_"))
     t0 = time.perf_counter()
     rows: list[tuple[str, str, str]] = []
-    for kind in ("pi0", "pi05", "smolvla"):
+    # smoke: pi0 only (tests/integration/test_bf16.py runs every mode of every tiny base in both precisions)
+    for kind in ("pi0",) if smoke else ("pi0", "pi05", "smolvla"):
         for dtype in ("float32", "bfloat16"):
             _check(
                 rows,

@@ -50,6 +50,7 @@ scales:
     detector_wording_episodes: 1
     alpha_sweep_episodes: 1
     alpha_sweep_wording_episodes: 1
+    alpha_sweep_wordings: 2
   # the default, sized for 2 CPU cores from measured costs: base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
   # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts from
   # random weights). The latents are written without images, so the steering head trains at ~2 steps/s at batch 128;

@@ -98,6 +98,7 @@ class Scale:
     # the balanced-accuracy pick
     alpha_sweep_episodes: int = 0
     alpha_sweep_wording_episodes: int = 0
+    alpha_sweep_wordings: int = 0  # unseen wordings per task the sweep runs, the table's first ones (0: all of them)
     # α is chosen by balanced accuracy counting a failure as detected only when flagged in the first half of the
     # episode (rl2-train-detector --detect_by): flagged anywhere, the surest, latest band wins, too late to steer
     detector_detect_by: float = 0.5

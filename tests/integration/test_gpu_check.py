@@ -19,9 +19,9 @@ def test_the_gpu_check_runs_its_cpu_fallback_and_writes_the_report(tmp_path):
     assert "Device: CPU" in report and "the CPU fallback" in report and "Sizes: smoke" in report
     rows = [line for line in report.splitlines() if line.startswith("| every mode") or line.startswith("| vanilla")
             or line.startswith("| QAM training")]  # fmt: skip
-    assert len(rows) == 3 * 2 + 2 and all("| pass |" in row for row in rows), rows
-    for kind in ("pi0", "pi05", "smolvla"):
-        assert f"every mode, {kind}, bfloat16 base, cpu | pass | 8 modes" in report
+    assert len(rows) == 2 + 2 and all("| pass |" in row for row in rows), rows  # smoke: the pi0 base's modes
+    for dtype in ("float32", "bfloat16"):
+        assert f"every mode, pi0, {dtype} base, cpu | pass | 8 modes" in report
     assert "## Latency (rl2-bench, ms)" in report and "| B=1 | B=8 | B=40 |" in report
     assert "The paper's pi0 alone (RTX 5090, ms)" in report
     assert "## QAM training" in report and "updates/s (smoke sizes)" in report

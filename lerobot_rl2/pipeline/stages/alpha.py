@@ -70,6 +70,8 @@ def sweep_tasks(pipe: Pipeline) -> list[tuple[str, str, str | None, int]]:
         from lerobot_rl2.sim.tasks import rephrased_tasks, save_task_file
 
         wordings = unseen_wordings(pipe, pipe.cfg.alpha_wordings_path, s.in_domain)
+        if s.alpha_sweep_wordings:  # each row: the instruction, then its wordings
+            wordings = {k: ws[: 1 + s.alpha_sweep_wordings] for k, ws in wordings.items()}
         variants = rephrased_tasks(s.in_domain, wordings, suffix="sweep_wording")
         path = save_task_file(variants, pipe.out / "alpha" / "sweep_wording_tasks.yaml")
         runs += [("unseen_wording", t, str(path), s.alpha_sweep_wording_episodes) for t in variants]
