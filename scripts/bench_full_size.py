@@ -9,6 +9,9 @@ expert, 2 cameras at 224 px, chunk 50, 10 denoising steps), wrapped in rl2 with 
 4. one replanning step at N = P x S candidates per mode, timed by component (prefix encoding, the probes, the
    candidates' flow, steering-head velocity inside it, verifier, detector).
 
+``openvla`` is sized, not built: OpenVLA-7B's parameters counted on the meta device, its weights against this
+machine's memory, and a prefill's time estimated from this CPU's measured matmul rates (:func:`openvla_geometry`).
+
 Memory: the process's peak RSS per phase (``VmHWM``, reset before each), the weights, the prefix KV cache per prompt
 and after the expansion to S candidates. Writes a markdown report; measure on idle cores::
 
@@ -215,11 +218,64 @@ def bench_kind(kind: str, work: Path, args: argparse.Namespace) -> dict:
     return report
 
 
+def matmul_gflops(dtype: torch.dtype, tokens: int = 276, width: int = 4096, hidden: int = 11008) -> float:
+    """This CPU's rate on a Llama-2-7B MLP matmul (``tokens`` rows) in ``dtype``, GFLOP/s (median of 3)."""
+    a, w = torch.randn(tokens, width, dtype=dtype), torch.randn(hidden, width, dtype=dtype)
+    a @ w.T
+    times = []
+    for _ in range(3):
+        t = time.perf_counter()
+        a @ w.T
+        times.append(time.perf_counter() - t)
+    return 2 * tokens * width * hidden / statistics.median(times) / 1e9
+
+
+def openvla_geometry() -> dict:
+    """OpenVLA-7B's size (Prismatic: DINOv2 ViT-L/14 + SigLIP so400m at 224 px, a fused-GELU MLP projector,
+    Llama-2-7B with a 32,064-token vocabulary), counted on the meta device, and what a replanning step would cost here:
+    its weights in bf16 / fp32 against this machine's memory, and one prompt's prefill (256 image + 20 text tokens) at
+    the measured matmul rates. An estimate: the model is not built (nothing is run through it)."""
+    from transformers import (
+        Dinov2Config,
+        Dinov2Model,
+        LlamaConfig,
+        LlamaForCausalLM,
+        SiglipVisionConfig,
+        SiglipVisionModel,
+    )
+
+    with torch.device("meta"):
+        llm = LlamaForCausalLM(LlamaConfig(hidden_size=4096, intermediate_size=11008, num_hidden_layers=32,
+                                           num_attention_heads=32, vocab_size=32064))  # fmt: skip
+        dino = Dinov2Model(Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16,
+                                        intermediate_size=4096, patch_size=14, image_size=224))  # fmt: skip
+        siglip_cfg = SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
+                                        num_attention_heads=16, patch_size=14, image_size=224)  # fmt: skip
+        siglip = SiglipVisionModel(siglip_cfg)
+    fused = 1024 + 1152
+    projector = fused * 4 * fused + 4 * fused * 4096 + 4096 * 4096  # fc1, fc2, fc3 (weights; biases are negligible)
+    counts = {name: sum(p.numel() for p in m.parameters()) for name, m in
+              (("llama-2-7b", llm), ("dinov2-vit-l", dino), ("siglip-so400m", siglip))}  # fmt: skip
+    counts["projector"] = projector
+    total = sum(counts.values())
+    tokens = 256 + 20
+    flops = 2 * counts["llama-2-7b"] * tokens + 2 * (counts["dinov2-vit-l"] + counts["siglip-so400m"]) * 256
+    rates = {"bfloat16": matmul_gflops(torch.bfloat16), "float32": matmul_gflops(torch.float32)}
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / GIB
+    return {"params_b": {k: v / 1e9 for k, v in counts.items()}, "total_params_b": total / 1e9,
+            "weights_gib": {"bfloat16": 2 * total / GIB, "float32": 4 * total / GIB}, "machine_memory_gib": mem,
+            "matmul_gflops": rates, "prefill_tflop": flops / 1e12,
+            "prefill_s_estimate": {k: flops / (r * 1e9) for k, r in rates.items()}}  # fmt: skip
+
+
 def markdown(reports: dict[str, dict], args: argparse.Namespace) -> str:
     lines = [f"# Full-size pi0 / pi0.5 wrapped in rl2, CPU ({os.cpu_count()} cores visible, fp32, random weights)", "",
              f"2 cameras at 224 px, chunk 50, 10 denoising steps; N = {args.prompts} prompts x {args.samples} samples "
              "per replanning step (vanilla: 1); paper-size heads.", ""]  # fmt: skip
     for kind, r in reports.items():
+        if kind == "openvla":
+            lines += openvla_markdown(r, args)
+            continue
         w = r["weights_gib"]
         head = (
             f"## {kind}: {r['base_params_b']:.2f} B parameters ({w['base']:.1f} GiB fp32; heads {w['heads']:.2f} GiB)"
@@ -239,13 +295,32 @@ def markdown(reports: dict[str, dict], args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def openvla_markdown(r: dict, args: argparse.Namespace) -> list[str]:
+    w, t = r["weights_gib"], r["prefill_s_estimate"]
+    parts = ", ".join(f"{k} {v:.2f} B" for k, v in r["params_b"].items())
+    n_prompts = args.prompts
+    return [
+        f"## openvla: OpenVLA-7B's geometry, {r['total_params_b']:.2f} B parameters ({parts}); not built",
+        "",
+        f"- weights: {w['bfloat16']:.1f} GiB in bf16, {w['float32']:.1f} GiB in fp32; this machine has "
+        f"{r['machine_memory_gib']:.1f} GiB: "
+        + ("bf16 fits, fp32 does not;" if w["float32"] > r["machine_memory_gib"] > w["bfloat16"] else "see the sizes;"),
+        f"- this CPU's matmul rate at Llama-2-7B's MLP shape: {r['matmul_gflops']['bfloat16']:.1f} GFLOP/s in bf16, "
+        f"{r['matmul_gflops']['float32']:.1f} in fp32;",
+        f"- one prompt's prefill (256 image + 20 text tokens, {r['prefill_tflop']:.2f} TFLOP) would take about "
+        f"{t['bfloat16'] / 60:.0f} min in bf16, so a replanning step with {n_prompts} prompts about "
+        f"{n_prompts * t['bfloat16'] / 60:.0f} min before any action token: an estimate from the rates, not run.",
+        "",
+    ]
+
+
 _COMPONENTS = ("prefix (tokenize, SigLIP, VLM)", "flow: probes", "flow: candidates",
                "steering head velocity (inside the flow)", "expand to candidates", "verifier", "detector")  # fmt: skip
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--kinds", nargs="+", default=["pi0", "pi05"])
+    ap.add_argument("--kinds", nargs="+", default=["pi0", "pi05", "openvla"], help="pi0 | pi05 | openvla (sized only)")
     ap.add_argument("--prompts", type=int, default=8)
     ap.add_argument("--samples", type=int, default=5)
     ap.add_argument("--frames", type=int, default=2)
@@ -257,7 +332,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_full_size_"))
     reports = {}
     for kind in args.kinds:
-        reports[kind] = bench_kind(kind, work, args)
+        reports[kind] = openvla_geometry() if kind == "openvla" else bench_kind(kind, work, args)
         if args.output:  # after each base: a crash in the next one keeps this one's figures
             args.output.with_suffix(".json").write_text(json.dumps(reports, indent=1))
     text = markdown(reports, args)
