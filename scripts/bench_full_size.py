@@ -210,7 +210,7 @@ def bench_kind(kind: str, work: Path, args: argparse.Namespace) -> dict:
     with phase(report, f"head training ({args.train_steps} updates, batch {args.train_batch})"):
         report["train_step_s"] = statistics.median(train_steps(policy, args.train_steps, args.train_batch))
     report["modes"] = {}
-    for mode in tqdm(MODES, desc=f"{kind}: replanning steps", unit="mode"):
+    for mode in tqdm(args.modes, desc=f"{kind}: replanning steps", unit="mode"):
         report["modes"][mode] = replan(policy, pre, mode)
     del policy
     gc.collect()
@@ -323,12 +323,17 @@ def main() -> None:
     ap.add_argument("--kinds", nargs="+", default=["pi0", "pi05", "openvla"], help="pi0 | pi05 | openvla (sized only)")
     ap.add_argument("--prompts", type=int, default=8)
     ap.add_argument("--samples", type=int, default=5)
+    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     ap.add_argument("--frames", type=int, default=2)
     ap.add_argument("--depth", type=int, default=None, help="a smoke run: pi0's widths with this many layers")
     ap.add_argument("--train_steps", type=int, default=3)
     ap.add_argument("--train_batch", type=int, default=256)
     ap.add_argument("--output", type=Path, default=None, help="markdown report (also printed); a .json beside it")
+    ap.add_argument("--from_json", type=Path, default=None, help="render the report of a saved .json, run nothing")
     args = ap.parse_args()
+    if args.from_json:
+        print(markdown(json.loads(args.from_json.read_text()), args))
+        return
     work = Path(tempfile.mkdtemp(prefix="bench_full_size_"))
     reports = {}
     for kind in args.kinds:
