@@ -16,7 +16,8 @@ base and heads, so the jumps mean something), or ``--pi0_proportioned``: pi0's w
 paper-size heads, random weights (the gaps are meaningful, the jumps are not). Measure on idle cores::
 
     .venv/bin/python scripts/bench_rtc.py --policy_path <run>/alpha/pretrained_model --fps 10 --duration 20
-    .venv/bin/python scripts/bench_rtc.py --pi0_proportioned --fps 1 --duration 150 --queue_threshold 45
+    .venv/bin/python scripts/bench_rtc.py --pi0_proportioned --fps 0.5 --duration 200 --queue_threshold 45 \
+        --sync_n_action_steps 10 --feedback_timeout_s 2
 """
 
 from __future__ import annotations
@@ -125,6 +126,12 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--queue_threshold", type=int, default=6, help="RTC plans when the queue holds this many or fewer")
     ap.add_argument("--sync_n_action_steps", type=int, default=None, help="actions executed per chunk under sync")
+    ap.add_argument(
+        "--feedback_timeout_s",
+        type=float,
+        default=0.25,
+        help="--robot.feedback_timeout_s: raise it where planning starves the simulated arm's thread",
+    )
     ap.add_argument("--output", type=Path, default=None, help="write the two summaries as JSON here")
     args = ap.parse_args()
     if bool(args.policy_path) == args.pi0_proportioned:
@@ -157,7 +164,8 @@ def main() -> None:
                 f"--robot.sim_task={TASK_NAME}", f"--robot.control_hz={args.fps}",
                 f"--robot.cameras={cams.replace('CH', ch)}",
                 f"--fps={args.fps}", f"--duration={args.duration}", f"--task={instruction}",
-                "--return_to_initial_position=false", "--play_sounds=false"]  # fmt: skip
+                f"--robot.feedback_timeout_s={args.feedback_timeout_s}", "--return_to_initial_position=false",
+                "--play_sounds=false"]  # fmt: skip
         if engine == "rtc":
             argv += [f"--inference.queue_threshold={args.queue_threshold}",
                      f"--inference.rtc.execution_horizon={args.queue_threshold}"]  # fmt: skip
