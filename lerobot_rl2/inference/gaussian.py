@@ -115,12 +115,9 @@ class GaussianCandidates:
         return a, torch.ones(a.shape[:3])
 
     def probe(self, batch: dict[str, Any], prompts: list[list[str]], p: int, s: int, guidance: Any = None) -> Probe:
-        """Line 1: the hidden state before the first action token, per prompt (deterministic). ``guidance`` must be
-        None: real-time chunking guides a flow, and this base has none."""
-        if guidance is not None:
-            from lerobot_rl2.inference.rtc import check_rtc_call
-
-            check_rtc_call(autoregressive=True)
+        """Line 1: the hidden state before the first action token, per prompt (deterministic). ``guidance`` is always
+        None here: real-time chunking guides a flow, and ``RL2Policy`` refuses it for this base before planning
+        (:func:`~lerobot_rl2.inference.rtc.check_rtc_call`)."""
         latents = self.base.latents(batch, prompts).cpu()  # (B, P, D)
         e0 = latents[:, 0]
         return Probe({"latent": e0, "detector_latent": e0, "per_step": e0.unsqueeze(0)}, {"latents": latents, "s": s})

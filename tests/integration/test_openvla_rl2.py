@@ -196,6 +196,21 @@ def test_lerobot_train_steering_head_on_openvla_latents(openvla_dir, tmp_path):
     assert weights["steering.actor.mlp.net.0.weight"].shape[1] == 64 + 7 + 1  # OpenVLA latent (64) + action + s
 
 
+def test_real_time_chunking_is_refused_on_the_openvla_base(openvla_dir):
+    """An autoregressive base has no flow to guide: lerobot-rollout's check says no, and a direct call says why."""
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+    from lerobot.rollout.inference.rtc import supports_rtc_inference
+
+    policy = RL2Policy(_config(openvla_dir))
+    policy.config.rtc_config = RTCConfig()
+    policy.init_rtc_processor()
+    assert not policy.supports_rtc() and not supports_rtc_inference(policy)
+    pre, _ = make_rl2_pre_post_processors(policy.config)
+    with torch.no_grad(), pytest.raises(ValueError, match=r"base is autoregressive \(OpenVLA\): run lerobot-rollout "
+                                                            r"with --inference.type=sync"):  # fmt: skip
+        policy.predict_action_chunk(pre(_batch()), inference_delay=1, prev_chunk_left_over=torch.zeros(4, 7))
+
+
 def test_user_errors_on_the_openvla_base_are_clear(openvla_dir, tmp_path):
     with pytest.raises(ValueError, match="autoregressive"):
         RL2Policy(_config(openvla_dir, "rbf", p=1))
