@@ -30,6 +30,7 @@ import statistics
 import tempfile
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -88,34 +89,26 @@ class Timers:
             delattr(obj, method)  # the class's method again
 
 
-def build_base(kind: str, work: Path, depth: int | None) -> tuple[Path, float, float]:
-    """The full-size base (``depth``: pi0's widths with that many layers instead) written to disk, then freed; build
-    seconds and peak RSS."""
+def build_base(kind: str, work: Path, depth: int | None) -> Path:
+    """The full-size base (``depth``: pi0's widths with that many layers instead) written to disk; the built model is
+    freed on return."""
     from lerobot_rl2.bases.tiny import default_features, full_size_spec, make_tiny_base, pi0_proportioned_spec
 
-    peak_rss_reset()
-    t = time.perf_counter()
     inputs, outputs = default_features(7, 7, ("front", "wrist"), (224, 224))
     spec = full_size_spec(kind) if depth is None else pi0_proportioned_spec(kind, depth)
-    path = make_tiny_base(kind, work / kind, spec=spec, input_features=inputs, output_features=outputs,
+    return make_tiny_base(kind, work / kind, spec=spec, input_features=inputs, output_features=outputs,
                           chunk_size=50, num_steps=10, max_state_dim=32, max_action_dim=32,
                           tokenizer_max_length=48 if kind == "pi0" else 200)  # fmt: skip
+
+
+@contextlib.contextmanager
+def phase(report: dict, name: str) -> Iterator[None]:
+    """Times the block and records its peak RSS under ``report[name]`` (``s``, ``peak_rss_gib``)."""
     gc.collect()
-    return path, time.perf_counter() - t, peak_rss_gib()
-
-
-def phase(report: dict, name: str):
-    """Times a phase and records its peak RSS under ``report[name]``."""
-
-    @contextlib.contextmanager
-    def block():
-        gc.collect()
-        peak_rss_reset()
-        t = time.perf_counter()
-        yield
-        report[name] = {"s": time.perf_counter() - t, "peak_rss_gib": peak_rss_gib()}
-
-    return block()
+    peak_rss_reset()
+    t = time.perf_counter()
+    yield
+    report[name] = {"s": time.perf_counter() - t, "peak_rss_gib": peak_rss_gib()}
 
 
 def observation(pre: Any, frames: int, seed: int = 0) -> dict:
@@ -171,14 +164,11 @@ def replan(policy: Any, pre: Any, mode: str) -> dict:
         stack.enter_context(timers.wrap(policy.steering, "velocity", "steering head velocity (inside the flow)"))
         stack.enter_context(timers.wrap(planner.verifier, "score", "verifier"))
         stack.enter_context(timers.wrap(policy.detector, "step", "detector"))
-        gc.collect()
-        peak_rss_reset()
         torch.manual_seed(0)
-        t = time.perf_counter()
-        with torch.inference_mode():
+        step: dict[str, dict] = {}
+        with phase(step, "step"), torch.inference_mode():
             policy.predict_action_chunk(batch)
-        total = time.perf_counter() - t
-    out = {"total_s": total, "peak_rss_gib": peak_rss_gib(), **timers.notes}
+    out = {"total_s": step["step"]["s"], "peak_rss_gib": step["step"]["peak_rss_gib"], **timers.notes}
     flow = timers.calls.pop("flow sampling", [])
     out["components_s"] = {k: sum(v) for k, v in timers.calls.items()}
     out["components_s"].update({"flow: probes": sum(flow[:1]), "flow: candidates": sum(flow[1:])})
@@ -190,8 +180,8 @@ def bench_kind(kind: str, work: Path, args: argparse.Namespace) -> dict:
     from lerobot_rl2.heads.calibration import RL2State, make_calibration
 
     report: dict[str, Any] = {}
-    base, build_s, build_rss = build_base(kind, work, args.depth)
-    report["build"] = {"s": build_s, "peak_rss_gib": build_rss}
+    with phase(report, "build"):
+        base = build_base(kind, work, args.depth)
     reph = work / "rephrases.json"
     reph.write_text(json.dumps({TASK: [f"{TASK}, variant {i}" for i in range(args.prompts)]}))
     flagged = RL2State(detector=make_calibration({"*": {0.1: np.full(100, -np.inf)}}, 1))  # every step composed
