@@ -16,7 +16,7 @@ base and heads, so the jumps mean something), or ``--pi0_proportioned``: pi0's w
 paper-size heads, random weights (the gaps are meaningful, the jumps are not). Measure on idle cores::
 
     .venv/bin/python scripts/bench_rtc.py --policy_path <run>/alpha/pretrained_model --fps 10 --duration 20
-    .venv/bin/python scripts/bench_rtc.py --pi0_proportioned --fps 0.5 --duration 200 --queue_threshold 45 \
+    .venv/bin/python scripts/bench_rtc.py --pi0_proportioned --fps 0.5 --duration 200 --queue_threshold 45 \\
         --sync_n_action_steps 10 --feedback_timeout_s 2
 """
 
