@@ -40,6 +40,7 @@ from lerobot_rl2.heads.calibration import (
 from lerobot_rl2.heads.conformal import COMBINED_BAND, band_at_env_step
 from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
 from lerobot_rl2.heads.detector import make_detector
+from lerobot_rl2.heads.host_memory import keep_freed_memory
 from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
 from lerobot_rl2.heads.verifiers import Verifier, make_verifier
 from lerobot_rl2.inference.planner import Planner, StepTelemetry
@@ -278,6 +279,8 @@ class RL2Policy(PreTrainedPolicy):
         # the update's noise depends on (noise_seed, update number) only, not on what else drew from torch's RNG
         # before it: a run resumed from a checkpoint draws what the uninterrupted run drew
         device = next(head.parameters()).device
+        if device.type == "cpu":
+            keep_freed_memory()  # freed activations serve the next update: lerobot_rl2.heads.host_memory
         with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
             torch.manual_seed(seed)
             sb = self.steering_batch(batch)

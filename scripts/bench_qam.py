@@ -10,8 +10,9 @@ One update = critic TD + BC flow + adjoint matching losses, backward, the per-ne
     .venv/bin/python scripts/bench_qam.py --steps 10 --rounds 3 --reference_python ../qam_venv/bin/python \\
         --qam_repo ../qam [--threads 1]
 
-``--plain`` runs the plain update, without the fast path (every flow step's full first layer, per-tensor EMA,
-per-tensor Adam and clipping), to measure what the fast path buys in the same run.
+``--plain`` runs the plain update, without the fast path (every flow step's full first layer, torch's tanh-GELU
+kernel, per-tensor EMA, Adam and clipping, glibc's default allocator thresholds), to measure what the fast path buys
+in the same run.
 """
 
 from __future__ import annotations
@@ -28,16 +29,21 @@ from pathlib import Path
 import torch
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.heads.networks import SteeringBatch, VelocityField, network_param_groups
+from lerobot_rl2.heads.host_memory import keep_freed_memory
+from lerobot_rl2.heads.networks import EnsembleMLP, SteeringBatch, VelocityField, network_param_groups
 from lerobot_rl2.heads.qam import SteeringHead
 
 
 def _plain_update_path() -> None:
-    """The plain update, for ``--plain``: the plain forward at every flow step, a per-tensor EMA,
-    and Adam / clipping one tensor at a time."""
+    """The plain update, for ``--plain``: the plain forward at every flow step and for the terminal adjoint's
+    critic, torch's tanh-GELU kernel, a per-tensor EMA, Adam / clipping one tensor at a time, and glibc's default
+    allocator thresholds (the rollout's f_θ velocities are reused by the loss in both)."""
     import lerobot_rl2.configuration_rl2 as conf
+    import lerobot_rl2.heads.networks as networks
 
     VelocityField.conditioned = lambda self, obs, repeats=1: lambda x, s: self(obs.repeat(repeats, 1), x, s)
+    EnsembleMLP.conditioned = lambda self, obs: lambda a: self(torch.cat([obs, a], dim=-1))
+    networks.gelu_tanh = lambda x: torch.nn.functional.gelu(x, approximate="tanh")
 
     @torch.no_grad()
     def update_targets(self) -> None:
@@ -60,6 +66,8 @@ def measure(args: argparse.Namespace) -> dict:
 
     if args.plain:
         _plain_update_path()
+    elif args.device == "cpu":
+        keep_freed_memory()  # as RL2Policy.forward does before an update on CPU
     torch.manual_seed(0)
     cfg = SteeringConfig(hidden_dim=args.width, num_critics=args.critics)
     head = SteeringHead(cfg, obs_dim=args.latent).to(args.device)

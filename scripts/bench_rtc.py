@@ -183,8 +183,14 @@ def main() -> None:
     for engine, r in results.items():
         print(f"| {engine} | " + " | ".join(f"{r[k]:.3g}" for k in keys) + " |")
     if args.output:
-        args.output.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, **results}, indent=1))
+        machine = f"{len(os.sched_getaffinity(0))} CPU cores"
+        record = {"args": {k: str(v) for k, v in vars(args).items()}, **results, "machine": machine}
+        args.output.write_text(json.dumps(record, indent=1))
 
 
 if __name__ == "__main__":
     main()
+    # LeRobot's RTC thread can still be inside a replanning step (a minute on a large base) when the rollout ends; it
+    # is not joined, and the interpreter's shutdown under it aborts the process. The results are written: leave now.
+    sys.stdout.flush()
+    os._exit(0)

@@ -20,6 +20,39 @@ from torch import Tensor, nn
 # Layer order and numerics follow QAM's Flax MLP (Dense → GELU(tanh approx.) → LayerNorm(eps 1e-6)), so
 # the official checkpoints convert exactly (lerobot_rl2.heads.qam_import).
 LN_EPS = 1e-6
+# GELU's tanh approximation 0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³))) is x·σ(C1·x + C2·x³), as 0.5(1 + tanh u) = σ(2u).
+_GELU_C1 = 2.0 * math.sqrt(2.0 / math.pi)
+_GELU_C2 = _GELU_C1 * 0.044715
+
+
+class _SigmoidFormGELU(torch.autograd.Function):
+    """Tanh-approximate GELU through its sigmoid form, with a backward that reuses σ from the forward."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        s = torch.sigmoid_((x * x).mul_(_GELU_C2).add_(_GELU_C1).mul_(x))
+        ctx.save_for_backward(x, s)
+        return x * s
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        x, s = ctx.saved_tensors
+        d = (x * x).mul_(3.0 * _GELU_C2).add_(_GELU_C1).mul_(x)  # x·u', u = C1·x + C2·x³
+        return d.mul_(torch.addcmul(s, s, s, value=-1.0)).add_(s).mul_(grad)  # (σ + x·u'·σ(1 − σ))·grad
+
+
+def gelu_tanh(x: Tensor) -> Tensor:
+    """``F.gelu(x, approximate="tanh")`` (QAM's ``nn.gelu``), equal up to float rounding. On CPU it is computed as
+    x·σ(C1·x + C2·x³): torch's CPU kernel evaluates tanh, which costs about 3.6× a sigmoid there, so this form is about
+    twice as fast forward and backward (``scripts/bench_qam.py``). Elsewhere torch's fused kernel."""
+    return _SigmoidFormGELU.apply(x) if x.device.type == "cpu" else F.gelu(x, approximate="tanh")
+
+
+class TanhGELU(nn.Module):
+    """:func:`gelu_tanh` as a layer."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return gelu_tanh(x)
 
 
 class MLP(nn.Module):
@@ -31,7 +64,7 @@ class MLP(nn.Module):
         d = in_dim
         for _ in range(num_layers):
             norm = nn.LayerNorm(hidden_dim, eps=LN_EPS) if layer_norm else nn.Identity()
-            layers += [nn.Linear(d, hidden_dim), nn.GELU(approximate="tanh"), norm]
+            layers += [nn.Linear(d, hidden_dim), TanhGELU(), norm]
             d = hidden_dim
         layers.append(nn.Linear(d, out_dim))
         self.net = nn.Sequential(*layers)
@@ -69,11 +102,25 @@ class EnsembleMLP(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.k, -1, -1)
-        for lin, g, b in zip(self.hidden, self.norm_scale, self.norm_bias, strict=True):
-            x = F.gelu(lin(x), approximate="tanh")
+        return self._after_first_linear(self.hidden[0](x))
+
+    def _after_first_linear(self, z: Tensor) -> Tensor:
+        """The network from the first layer's pre-activation z (K, B, hidden) on."""
+        x = z
+        for i, (lin, g, b) in enumerate(zip(self.hidden, self.norm_scale, self.norm_bias, strict=True)):
+            x = gelu_tanh(lin(x) if i else x)
             if self.layer_norm:
                 x = F.layer_norm(x, x.shape[-1:], eps=LN_EPS) * g + b
         return self.out(x)
+
+    def conditioned(self, obs: Tensor) -> Callable[[Tensor], Tensor]:
+        """The ensemble on inputs ``cat([obs, a])`` at fixed ``obs`` (B, d), as ``f(a)`` for a (B, in − d): the first
+        layer's ``obs`` part is computed once, and a gradient with respect to ``a`` flows through a's columns only
+        (not all ``in``). Equal to :meth:`forward` on the concatenation up to float rounding."""
+        first, d = self.hidden[0], obs.shape[-1]
+        h_obs = torch.baddbmm(first.bias, obs.unsqueeze(0).expand(self.k, -1, -1), first.weight[:, :d])
+        w_rest = first.weight[:, d:]
+        return lambda a: self._after_first_linear(h_obs + torch.bmm(a.unsqueeze(0).expand(self.k, -1, -1), w_rest))
 
 
 def _time_column(s: Tensor | float, x: Tensor) -> Tensor:

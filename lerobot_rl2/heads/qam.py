@@ -118,30 +118,34 @@ class SteeringHead(nn.Module):
         loss = (((self.prior(b.obs, xs, s) - (b.actions - x0)) ** 2).mean(-1) * b.weights()).mean()
         return loss, {"flow_loss": loss.item()}
 
-    def rollout(self, obs: Tensor, x0: Tensor) -> tuple[list[Tensor], Tensor]:
-        """Memoryless-SDE forward rollout of f_θ (no grad): states before each step, and the final x_K.
-        The last step is a plain ODE step with the base field, as in QAM."""
+    def rollout(self, obs: Tensor, x0: Tensor) -> tuple[list[Tensor], Tensor, list[Tensor]]:
+        """Memoryless-SDE forward rollout of f_θ: the states x_i before each step (no grad), the final x_K, and
+        f_θ(x_i, s_i) at every step *with* grad to θ, which the adjoint-matching loss regresses (so f_θ is evaluated
+        once per state, not again in the loss). The last step is a plain ODE step with the base field, as in QAM."""
         k = self.cfg.flow_steps
         h = 1.0 / k
-        xs, x = [], x0
+        xs, us, x = [], [], x0
+        actor = self.actor.conditioned(obs)
         with torch.no_grad():
-            actor, base = self.actor.conditioned(obs), self.target_prior.conditioned(obs)
-            for i in range(k):
-                s = i * h
-                xs.append(x)
+            base = self.target_prior.conditioned(obs)
+        for i in range(k):
+            s = i * h
+            xs.append(x)
+            us.append(actor(x, s))
+            with torch.no_grad():
                 if i < k - 1:
-                    drift = 2 * actor(x, s) - x / (s + h)
+                    drift = 2 * us[-1] - x / (s + h)
                     x = x + h * drift + math.sqrt(h) * sigma_schedule(s, h) * torch.randn_like(x)
                 else:
                     x = x + h * base(x, s)
-        return xs, x
+        return xs, x, us
 
     def terminal_adjoint(self, obs: Tensor, x_final: Tensor) -> Tensor:
         """ã_K = −τ_inv·∇ₐ mean_E Q_target(e, a) at the rollout's end (clipped action, as QAM)."""
         with torch.enable_grad():
             a = x_final.detach().requires_grad_(True)
             a_in = a.clamp(-self.cfg.action_clip, self.cfg.action_clip) if self.cfg.action_clip else a
-            q = self.q_values(obs, a_in, target=True).mean(0).sum()
+            q = self.target_critic.conditioned(obs)(a_in).mean(0).sum()  # only a's columns in the backward
             (grad,) = torch.autograd.grad(q, a)
         return -self.cfg.inv_temperature * grad
 
@@ -169,7 +173,7 @@ class SteeringHead(nn.Module):
         k = self.cfg.flow_steps
         h = 1.0 / k
         obs = b.obs
-        xs, x_final = self.rollout(obs, torch.randn_like(b.actions))
+        xs, x_final, actor_u = self.rollout(obs, torch.randn_like(b.actions))
         adjs = self.lean_adjoint(obs, xs, self.terminal_adjoint(obs, x_final))
         x_all = torch.cat(xs)  # (K·B, D): one batched forward per network
         s_all = torch.cat([torch.full((x.shape[0], 1), i * h, device=x.device) for i, x in enumerate(xs)])
@@ -177,7 +181,7 @@ class SteeringHead(nn.Module):
         sig = sig.repeat_interleave(obs.shape[0]).unsqueeze(-1)
         with torch.no_grad():
             base = self.target_prior.conditioned(obs, k)(x_all, s_all)
-        diff = self.actor.conditioned(obs, k)(x_all, s_all) - base
+        diff = torch.cat(actor_u) - base
         residual = 2 * diff / sig + sig * torch.cat(adjs)
         loss = (residual**2).sum(-1).reshape(k, -1).sum(0).mean()
         return loss, {"adjoint_loss": loss.item(), "adjoint_norm": adjs[-1].norm(dim=-1).mean().item()}

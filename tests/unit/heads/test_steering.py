@@ -9,8 +9,8 @@ import torch
 from torch import nn
 
 from lerobot_rl2.configuration_rl2 import SteeringConfig
-from lerobot_rl2.heads.networks import EnsembleMLP, SteeringBatch, VelocityField
-from lerobot_rl2.heads.qam import SteeringHead, ensemble_std
+from lerobot_rl2.heads.networks import EnsembleMLP, SteeringBatch, VelocityField, gelu_tanh
+from lerobot_rl2.heads.qam import SteeringHead, ensemble_std, sigma_schedule
 
 
 def _train(head: SteeringHead, sample_batch, steps: int, lr: float = 1e-3) -> None:
@@ -231,10 +231,43 @@ def _plain_conditioned(self, obs, repeats=1):
     return lambda x, s: self(obs.repeat(repeats, 1), x, s)
 
 
-def test_the_fused_flow_evaluation_gives_the_plain_losses_and_gradients(monkeypatch):
-    """:meth:`VelocityField.conditioned` (the first layer's latent part once per training step) against the plain
-    forward at every flow step: the same losses, logged values and gradients of every parameter, on fixed inputs
-    and noise."""
+def _plain_critic_conditioned(self, obs):
+    """The critic ensemble on the concatenated input (the input gradient through every column)."""
+    return lambda a: self(torch.cat([obs, a], dim=-1))
+
+
+def _textbook_adjoint_matching_loss(self, b):
+    """Adjoint matching written step by step as in QAM: the rollout without grad, the terminal adjoint through the
+    target critic's forward, then f_θ and f_β evaluated again at every state for the loss."""
+    k, h, clip = self.cfg.flow_steps, 1.0 / self.cfg.flow_steps, self.cfg.action_clip
+    xs, x = [], torch.randn_like(b.actions)
+    with torch.no_grad():
+        for i in range(k):
+            s = i * h
+            xs.append(x)
+            if i < k - 1:
+                noise = math.sqrt(h) * sigma_schedule(s, h) * torch.randn_like(x)
+                x = x + h * (2 * self.actor(b.obs, x, s) - x / (s + h)) + noise
+            else:
+                x = x + h * self.target_prior(b.obs, x, s)
+    a = x.clone().requires_grad_(True)
+    q = self.q_values(b.obs, a.clamp(-clip, clip) if clip else a, target=True).mean(0).sum()
+    adjs = self.lean_adjoint(b.obs, xs, -self.cfg.inv_temperature * torch.autograd.grad(q, a)[0])
+    loss = 0
+    for i, x_i in enumerate(xs):
+        sig = sigma_schedule(i * h, h)
+        with torch.no_grad():
+            base = self.target_prior(b.obs, x_i, i * h)
+        loss = loss + ((2 * (self.actor(b.obs, x_i, i * h) - base) / sig + sig * adjs[i]) ** 2).sum(-1)
+    loss = loss.mean()
+    return loss, {"adjoint_loss": loss.item(), "adjoint_norm": adjs[-1].norm(dim=-1).mean().item()}
+
+
+def test_the_fast_update_gives_the_textbook_losses_and_gradients(monkeypatch):
+    """The training step's fast path against a plain one on fixed inputs and noise: the same losses, logged values
+    and gradients of every parameter. Fast: the flow networks' and the target critic's first-layer latent part once
+    per step (:meth:`VelocityField.conditioned`, :meth:`EnsembleMLP.conditioned`), f_θ's rollout velocities reused
+    by the loss. Plain: the plain forward at every call and the loss written step by step."""
     torch.manual_seed(0)
     cfg = SteeringConfig(hidden_dim=32, num_layers=3, num_critics=3, flow_steps=5, inv_temperature=0.5)
     head = SteeringHead(cfg, obs_dim=48)
@@ -251,6 +284,8 @@ def test_the_fused_flow_evaluation_gives_the_plain_losses_and_gradients(monkeypa
 
     fast = losses_and_grads()
     monkeypatch.setattr(VelocityField, "conditioned", _plain_conditioned)
+    monkeypatch.setattr(EnsembleMLP, "conditioned", _plain_critic_conditioned)
+    monkeypatch.setattr(SteeringHead, "adjoint_matching_loss", _textbook_adjoint_matching_loss)
     plain = losses_and_grads()
     torch.testing.assert_close(fast[0], plain[0], rtol=1e-5, atol=1e-6)
     assert fast[1].keys() == plain[1].keys() and "adjoint_loss" in fast[1]
@@ -260,6 +295,16 @@ def test_the_fused_flow_evaluation_gives_the_plain_losses_and_gradients(monkeypa
     assert {n.split(".")[0] for n in fast[2]} == {"critic", "prior", "actor"}
     for name in fast[2]:
         torch.testing.assert_close(fast[2][name], plain[2][name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_conditioned_critic_equals_its_forward_on_the_concatenation():
+    torch.manual_seed(0)
+    critic = EnsembleMLP(3, 6 + 4, 1, hidden_dim=16, num_layers=2)
+    obs, a = torch.randn(5, 6), torch.randn(5, 4, requires_grad=True)
+    got, want = critic.conditioned(obs)(a), critic(torch.cat([obs, a], dim=-1))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    (g_got,), (g_want,) = torch.autograd.grad(got.sum(), a), torch.autograd.grad(want.sum(), a)
+    torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
 
 
 def test_conditioned_field_stacks_repeats_of_the_batch():
@@ -284,3 +329,14 @@ def test_target_update_is_the_per_tensor_ema_bit_for_bit():
     head.update_targets()
     got = [tp for _, target in pairs for tp in target.parameters()]
     assert len(got) == len(want) and all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+
+
+def test_sigmoid_form_gelu_equals_torch_tanh_gelu_forward_and_backward():
+    x = torch.cat([3 * torch.randn(4000, generator=torch.Generator().manual_seed(0)), torch.linspace(-40, 40, 801)])
+    x.requires_grad_(True)
+    grad = torch.randn_like(x)
+    got, want = gelu_tanh(x), torch.nn.functional.gelu(x, approximate="tanh")
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=2e-6)
+    (g_got,), (g_want,) = torch.autograd.grad(got, x, grad), torch.autograd.grad(want, x, grad)
+    torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=2e-6)
+    assert torch.isfinite(g_got).all()
