@@ -18,6 +18,7 @@ in the same run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -92,11 +93,14 @@ def measure(args: argparse.Namespace) -> dict:
     if dev.startswith("cuda"):
         torch.cuda.synchronize()
     t = time.perf_counter()
-    for sb in data:
-        step(sb)
+    with torch.profiler.profile() if args.profile else contextlib.nullcontext() as prof:
+        for sb in data:
+            step(sb)
     if dev.startswith("cuda"):
         torch.cuda.synchronize()
     dt = (time.perf_counter() - t) / args.steps
+    if prof is not None:
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20, max_name_column_width=40))
     n_params = sum(p.numel() for p in head.parameters() if p.requires_grad)
     return {"impl": "ours (torch, plain)" if args.plain else "ours (torch)", "updates_per_s": 1 / dt,
             "torch": torch.__version__, "threads": torch.get_num_threads(), "params_m": n_params / 1e6}  # fmt: skip
@@ -157,6 +161,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--plain", action="store_true", help="the update without the fast path")
+    ap.add_argument("--profile", action="store_true", help="print torch's profile of the timed updates (slows them)")
     ap.add_argument("--json", action="store_true", help="one JSON line (for the side by side)")
     ap.add_argument("--rounds", type=int, default=0, help="side by side: interleaved rounds in fresh processes")
     ap.add_argument("--with_plain", action="store_true", help="side by side: add ours --plain to each round")
