@@ -3,7 +3,8 @@
 glibc serves an allocation above its mmap threshold (128 KiB at start, adapting up to 32 MiB) with a fresh ``mmap``
 and unmaps it on free, and it returns the heap's free top to the OS above its trim threshold; memory allocated again
 is then page-faulted in, page by page. A QAM update allocates and frees hundreds of activations of 1–10 MiB, and those
-faults cost about a tenth of an update on 2 cores (``scripts/bench_qam.py``). Fixing both thresholds high lets freed
+faults take a visible share of an update on CPU (``scripts/bench_qam.py --with_plain`` measures the update with and
+without its fast path, this included). Fixing both thresholds high lets freed
 blocks serve the next allocations. JAX (the reference QAM) keeps a pool of its own and needs none of this.
 """
 

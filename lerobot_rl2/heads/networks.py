@@ -43,8 +43,8 @@ class _SigmoidFormGELU(torch.autograd.Function):
 
 def gelu_tanh(x: Tensor) -> Tensor:
     """``F.gelu(x, approximate="tanh")`` (QAM's ``nn.gelu``), equal up to float rounding. On CPU it is computed as
-    x·σ(C1·x + C2·x³): torch's CPU kernel evaluates tanh, which costs about 3.6× a sigmoid there, so this form is about
-    twice as fast forward and backward (``scripts/bench_qam.py``). Elsewhere torch's fused kernel."""
+    x·σ(C1·x + C2·x³): torch's CPU kernel evaluates tanh, several times the cost of a sigmoid there (the whole update
+    with and without it: ``scripts/bench_qam.py --with_plain``). Elsewhere torch's fused kernel."""
     return _SigmoidFormGELU.apply(x) if x.device.type == "cpu" else F.gelu(x, approximate="tanh")
 
 
