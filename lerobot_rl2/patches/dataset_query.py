@@ -6,14 +6,14 @@ column of those rows to answer it, images included: a 10-step action chunk on ou
 it throws away, and ``lerobot-train`` spends ~85 % of a step of the pipeline's base in its dataloader. This module
 answers the same query on a view of the dataset holding that one column (``select_columns``, same format), cached
 per reader. The tensors are the same (``tests/unit/patches/test_dataset_query.py``); on the pipeline's demos an item
-with a
-10-step action chunk costs 1.2 ms instead of 8.3 ms (``scripts/bench_dataset_query.py``).
+with a 10-step action chunk costs 1.2 ms instead of 8.3 ms (``scripts/bench_dataset_query.py``).
 
 A dataset whose columns are all fixed-size numbers or 8-bit images (the latents the steering head trains on, the
 demos the base trains on) and whose rows fit in :data:`PRELOAD_MAX_BYTES` decoded is read into memory once per
 reader, one tensor per column (:class:`PreloadedRows`), and its items are answered from there: the same tensors as
-the datasets' format gives (dtypes included), without an Arrow or PNG decode per item. The episodes' bounds are read
-once per reader too.
+the datasets' format gives (dtypes included), without an Arrow or PNG decode per item: a row leaves out the columns
+the delta query answers, consecutive rows are read as one slice, and an unpadded item's padding masks are built
+without a per-element conversion. The episodes' bounds are read once per reader too.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import torch
+from torch import Tensor
 
 logger = logging.getLogger(__name__)
 
@@ -57,22 +58,32 @@ PRELOAD_MAX_BYTES = 4 * 2**30  # a dataset larger than this (its Arrow data) is 
 class PreloadedRows:
     """A dataset's rows as one tensor per column, giving what the ``hf_transform_to_torch`` format gives: an int
     row is a dict of each column's tensor (a copy, never a view of the column). Images are kept decoded as uint8
-    (C, H, W) and given as ``ToTensor`` gives them (float32 in [0, 1], the same arithmetic)."""
+    (C, H, W) and given as ``ToTensor`` gives them (float32 in [0, 1], the same arithmetic).
+
+    ``replaced`` names the columns the reader's delta query answers for the item being read (LeRobot's ``get_item``
+    overwrites the row's value of each): a row gives ``None`` in their place, keeping the key order, instead of
+    copying and converting a value that is thrown away."""
 
     def __init__(self, columns: dict[str, Any], images: set[str], n_rows: int):
         self.columns, self.images, self.n_rows = columns, images, n_rows
+        self.replaced: frozenset[str] = frozenset()
 
     def __len__(self) -> int:
         return self.n_rows
 
-    def rows(self, name: str, index: Any) -> Any:
-        """Column ``name`` at ``index`` (an int or a list of row numbers), as the torch format gives it."""
-        value = self.columns[name][index]
-        return value.div(255) if name in self.images else value.clone()  # uint8 / 255: float32, as ToTensor's
+    def rows(self, name: str, index: list[int]) -> Tensor:
+        """Column ``name`` at the row numbers ``index``, as the torch format gives it: a new tensor, read as one
+        slice where the rows are consecutive (a frame, an action chunk inside its episode), else gathered."""
+        column, first = self.columns[name], index[0] if index else 0
+        if index and index[-1] - first == len(index) - 1 and index == list(range(first, first + len(index))):
+            value = column[first : first + len(index)]
+            return value.div(255) if name in self.images else value.clone()  # uint8 / 255: float32, as ToTensor's
+        value = column.index_select(0, torch.tensor(index, dtype=torch.long))
+        return value.div(255) if name in self.images else value
 
     def __getitem__(self, index: int) -> dict:
-        images = self.images
-        return {name: column[index].div(255) if name in images else column[index].clone()
+        images, replaced = self.images, self.replaced
+        return {name: None if name in replaced else column[index].div(255) if name in images else column[index].clone()
                 for name, column in self.columns.items()}  # fmt: skip
 
 
@@ -153,6 +164,7 @@ def preloaded_get_item(self: Any, idx: int) -> dict:
     if fast is None or fast._meta is not meta or fast.tasks.source is not meta.tasks:  # tasks added: read again
         fast = self.__dict__["_rl2_meta"] = _MetaWithTaskNames(meta)
     self.hf_dataset, self._meta = rows, fast
+    rows.replaced = frozenset(self.delta_indices or ())
     try:
         return self._lerobot_get_item(idx)
     finally:
@@ -173,9 +185,14 @@ def cached_query_indices(self: Any, abs_idx: int, ep_idx: int) -> tuple[dict[str
     ep_start, ep_end = bounds[1][ep_idx], bounds[2][ep_idx]
     query_indices = {key: [max(ep_start, min(ep_end - 1, abs_idx + d)) for d in delta]
                      for key, delta in self.delta_indices.items()}  # fmt: skip
-    padding = {f"{key}_is_pad": torch.BoolTensor([(abs_idx + d < ep_start) | (abs_idx + d >= ep_end) for d in delta])
+    padding = {f"{key}_is_pad": _pad_mask([(abs_idx + d < ep_start) | (abs_idx + d >= ep_end) for d in delta])
                for key, delta in self.delta_indices.items()}  # fmt: skip
     return query_indices, padding
+
+
+def _pad_mask(pad: list[bool]) -> Tensor:
+    """``torch.BoolTensor(pad)``, built without a per-element conversion where nothing is padded (most items)."""
+    return torch.tensor(pad, dtype=torch.bool) if any(pad) else torch.zeros(len(pad), dtype=torch.bool)
 
 
 def install() -> bool:

@@ -147,3 +147,24 @@ def test_a_dataset_over_the_memory_limit_is_read_as_lerobot_does(tmp_path, monke
     ds = LeRobotDataset("local/toy", root=tmp_path / "ds")
     assert ds[0]["observation.images.front"].shape == (3, 32, 32)
     assert ds.reader.__dict__["_rl2_rows"][1] is None
+
+
+def test_an_item_read_from_memory_is_a_copy_of_the_preloaded_rows(tmp_path):
+    """Every tensor of an item is new memory, on the slice path (a frame, a chunk inside its episode) and the gather
+    path (a chunk clamped at the episode's end): a training loop writing into a batch changes no later read."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    write_toy_dataset(tmp_path / "ds", episodes=2, length=8, cameras=("front",))
+    delta = {"action": [i / 10 for i in range(4)], "observation.images.front": [0.0]}
+    ds = LeRobotDataset("local/toy", root=tmp_path / "ds", delta_timestamps=delta)
+    inside, at_end = ds[0], ds[6]  # frame 6 of 8: its chunk repeats the last frame (padded)
+    assert at_end["action_is_pad"].tolist() == [False, False, True, True] and not inside["action_is_pad"].any()
+    before = [{k: v.clone() for k, v in ds[i].items() if torch.is_tensor(v)} for i in (0, 6)]
+    for item in (inside, at_end):
+        for value in item.values():
+            if torch.is_tensor(value) and value.dtype.is_floating_point:
+                value.add_(1.0)
+            elif torch.is_tensor(value) and value.dtype == torch.int64:
+                value.add_(1)
+    for i, old in zip((0, 6), before, strict=True):
+        _assert_same([old], [{k: v for k, v in ds[i].items() if torch.is_tensor(v)}])
