@@ -101,9 +101,34 @@ def measure(args: argparse.Namespace) -> dict:
     dt = (time.perf_counter() - t) / args.steps
     if prof is not None:
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20, max_name_column_width=40))
+        with torch.profiler.profile(with_flops=True) as counted:  # counting slows the ops: one more update, untimed
+            step(data[0])
+        print(_matmul_rates(prof.key_averages(), counted.key_averages(), args.steps, dev))
     n_params = sum(p.numel() for p in head.parameters() if p.requires_grad)
     return {"impl": "ours (torch, plain)" if args.plain else "ours (torch)", "updates_per_s": 1 / dt,
             "torch": torch.__version__, "threads": torch.get_num_threads(), "params_m": n_params / 1e6}  # fmt: skip
+
+
+def _matmul_rates(timed, counted, steps: int, device: str) -> str:
+    """The matmuls' FLOPs per update (``counted``: one update profiled with FLOP counting) and their rate in the
+    ``timed`` profile of ``steps`` updates, beside a 2048² fp32 matmul's rate on this device at the same threads."""
+    names = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"}
+    flops = sum(e.flops for e in counted if e.key in names)
+    seconds = sum(e.self_device_time_total if device != "cpu" else e.self_cpu_time_total
+                  for e in timed if e.key in names) / 1e6 / steps  # fmt: skip
+    a = torch.randn(2048, 2048, device=device)
+    for _ in range(3):
+        a @ a
+    t, n = time.perf_counter(), 10
+    for _ in range(n):
+        a @ a
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    peak = 2 * 2048**3 * n / (time.perf_counter() - t)
+    return (
+        f"matmuls: {flops / 1e9:.1f} GFLOP per update, {seconds * 1e3:.0f} ms per update at "
+        f"{flops / seconds / 1e9:.1f} GFLOP/s; a 2048x2048 fp32 matmul here: {peak / 1e9:.1f} GFLOP/s"
+    )
 
 
 def _run_one(cmd: list[str], env: dict) -> dict:
@@ -161,7 +186,11 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--plain", action="store_true", help="the update without the fast path")
-    ap.add_argument("--profile", action="store_true", help="print torch's profile of the timed updates (slows them)")
+    ap.add_argument(
+        "--profile",
+        action="store_true",
+        help="print torch's profile of the timed updates (slows them) and the matmuls' GFLOP/s",
+    )
     ap.add_argument("--json", action="store_true", help="one JSON line (for the side by side)")
     ap.add_argument("--rounds", type=int, default=0, help="side by side: interleaved rounds in fresh processes")
     ap.add_argument("--with_plain", action="store_true", help="side by side: add ours --plain to each round")
