@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 CONTAINERS = ("toolbox", "basket", "plate", "towel")
-SPLITS = ("in_domain", "unseen_object", "ood_prompt", "custom")
+SPLITS = ("in_domain", "unseen_object", "ood_prompt", "shift", "custom")
 SIZES = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}  # MuJoCo geom size entries per shape
 
 
@@ -162,6 +162,15 @@ for _suffix, _table in (("ood_prompt", _OOD), ("ood_mild", _OOD_MILD)):
     for _name, _instruction in _table.items():
         TASKS[f"{_name}_{_suffix}"] = replace(TASKS[_name], name=f"{_name}_{_suffix}", instruction=_instruction,
                                               split="ood_prompt")  # fmt: skip
+# visual and placement shifts: an in-domain task, its instruction as trained, one field of its scene outside the
+# range its demos are recorded in (rl2-make-demos records the in-domain tasks as listed above)
+_SHIFTS = {
+    "cube_in_toolbox_dim_light": ("cube_in_toolbox", {"light": (0.25, 0.4)}),
+    "carrot_on_plate_far_object": ("carrot_on_plate", {"object_xy": ((0.32, 0.36), (0.10, 0.16))}),
+    "cube_in_toolbox_grey_toolbox": ("cube_in_toolbox", {"container_rgba": (0.5, 0.5, 0.5, 1.0)}),
+}
+for _new, (_name, _fields) in _SHIFTS.items():
+    TASKS[_new] = replace(TASKS[_name], name=_new, split="shift", **_fields)
 IN_DOMAIN = [n for n, t in TASKS.items() if t.split == "in_domain"]
 
 

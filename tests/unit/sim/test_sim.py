@@ -269,3 +269,23 @@ def test_make_demos_cycles_instruction_phrasings_and_resumes_across_them(tmp_pat
     ds = LeRobotDataset("local/piperx_demos", root=tmp_path / "d")
     per_episode = [t[0] for t in ds.meta.episodes["tasks"]]
     assert per_episode == [instr, "drop the red cube into the toolbox", "the red cube should go in the toolbox", instr]
+
+
+@pytest.mark.parametrize("name", [n for n, t in TASKS.items() if t.split == "shift"])
+def test_a_shift_task_changes_one_field_of_its_in_domain_task_outside_its_range(name):
+    """A visual or placement shift keeps the in-domain task's instruction, object and container, and moves one field
+    of its scene out of the range the demos were recorded in."""
+    from dataclasses import asdict
+
+    shift = TASKS[name]
+    source = next(t for t in TASKS.values() if t.split == "in_domain" and name.startswith(t.name + "_"))
+    changed = {k for k, v in asdict(shift).items() if v != asdict(source)[k]} - {"name", "split"}
+    assert len(changed) == 1 and shift.instruction == source.instruction
+    (field,) = changed
+    new, old = getattr(shift, field), getattr(source, field)
+    if field == "light":  # dimmer than any demo
+        assert new[1] < old[0]
+    elif field.endswith("_xy"):  # some positions no demo had
+        assert any(hi > o_hi or lo < o_lo for (lo, hi), (o_lo, o_hi) in zip(new, old, strict=True))
+    else:  # a colour no demo had
+        assert field == "container_rgba"

@@ -1,0 +1,90 @@
+"""The OOD screen of a pipeline run: the base alone (``vanilla``) on every candidate OOD task, on validation seeds.
+
+Which OOD tasks a run's table holds is a choice, so it is made on validation seeds, by the rule in
+:mod:`lerobot_rl2.evidence.screen` (fixed before the screen runs): a candidate is kept when the base solves it
+partly. Candidates: every PiperX task of the sim's ``unseen_object``, ``ood_prompt`` and ``shift`` splits; the run's
+in-domain tasks are screened beside them for reference. The episodes start at env seed
+``validation start + SCREEN_OFFSET`` (the alpha stage's runs start at the validation block's start).
+
+    .venv/bin/python scripts/screen_ood_tasks.py --output_dir=<run> [--scale=small] [--episodes=20] \\
+        [--tasks=cube_in_toolbox_ood_prompt,tape_in_toolbox] [--jobs=2]
+
+Writes ``<run>/ood_screen/``: one lerobot-eval run per task, ``episodes.jsonl`` and ``screen.md``. A finished run of
+the same checkpoint, start seed and episode count is kept, so an interrupted screen resumes where it stopped.
+``--from_episodes=<dir>/episodes.jsonl`` writes ``<dir>/screen.md`` again from the records alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lerobot_rl2.evidence.records import run_records, write_episodes
+from lerobot_rl2.evidence.screen import screen_table
+from lerobot_rl2.pipeline.config import PipelineConfig
+from lerobot_rl2.pipeline.fingerprints import finished_overall
+from lerobot_rl2.pipeline.runner import Pipeline
+from lerobot_rl2.sim.tasks import TASKS
+
+SCREEN_OFFSET = 200_000_000  # from the validation block's start: seeds no alpha-stage run reaches
+CANDIDATE_SPLITS = ("unseen_object", "ood_prompt", "shift")
+
+
+def candidates() -> list[str]:
+    """The sim's OOD candidates, in the sim's order."""
+    return [name for name, t in TASKS.items() if t.split in CANDIDATE_SPLITS]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--output_dir", default=None, help="a pipeline run (rl2-pipeline --output_dir) with its checkpoint")
+    ap.add_argument("--scale", default="small")
+    ap.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    ap.add_argument("--tasks", default=None, help="comma-separated OOD candidates (default: the sim's)")
+    ap.add_argument("--jobs", type=int, default=None, help="lerobot-eval runs at a time (default: the pipeline's)")
+    ap.add_argument("--from_episodes", default=None, help="only write screen.md beside this episodes file")
+    args = ap.parse_args()
+    if args.from_episodes:
+        print(write_screen(Path(args.from_episodes)))
+        return
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes={args.episodes}: give a positive number of episodes")
+    if not args.output_dir:
+        raise SystemExit("give --output_dir=<run> (a pipeline run), or --from_episodes=<episodes.jsonl>")
+    pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale, suite="piperx", jobs=args.jobs))
+    ckpt = pipe.verified_ckpt  # vanilla runs the base alone: no detector, so no need of the later stages
+    if not (ckpt / "config.json").is_file():
+        raise SystemExit(f"{ckpt} holds no rl2 checkpoint: run the pipeline up to its verifier stage first "
+                         f"(rl2-pipeline --scale={args.scale} --output_dir={args.output_dir})")  # fmt: skip
+    ood = args.tasks.split(",") if args.tasks else candidates()
+    unknown = [t for t in ood if t not in TASKS]
+    if unknown:
+        raise SystemExit(f"--tasks names {unknown}, not PiperX tasks; choose from {list(TASKS)}")
+    tasks = [*pipe.s.in_domain, *[t for t in ood if t not in pipe.s.in_domain]]
+    start = pipe.blocks.validation[0] + SCREEN_OFFSET
+    fingerprint = pipe.ckpt_fingerprint(ckpt, "vanilla")
+    out = pipe.out / "ood_screen"
+    runs = []
+    for task in tasks:
+        run = out / task
+        if finished_overall(run, fingerprint, start, args.episodes) is None:
+            runs.append((pipe.eval_argv(ckpt, "vanilla", task, args.episodes, start, run), run, start, fingerprint))
+    if runs:
+        pipe.evaluate_runs("ood_screen", runs, ckpt, block="validation")
+    records = []
+    for task in tasks:
+        split = "in_domain" if task in pipe.s.in_domain else "ood"
+        records += run_records(out / task, suite="piperx", scale=args.scale, task=task, split=split, mode="vanilla",
+                               seed_block="validation", seed=0)  # fmt: skip
+    print(write_screen(write_episodes(records, out / "episodes.jsonl")))
+
+
+def write_screen(episodes: Path) -> str:
+    """``screen.md`` beside ``episodes`` from the records alone (each task's category: its split in the sim)."""
+    report = screen_table(episodes, {name: t.split for name, t in TASKS.items()})
+    (episodes.parent / "screen.md").write_text(report)
+    return report
+
+
+if __name__ == "__main__":
+    main()

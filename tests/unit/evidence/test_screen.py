@@ -1,0 +1,61 @@
+"""The OOD screen (lerobot_rl2.evidence.screen): the rule's known answers at its edges, the records it refuses, and
+the committed screen reproduced from its committed episodes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_rl2.evidence.records import RecordError, write_episodes
+from lerobot_rl2.evidence.screen import KEEP, kept_tasks, screen_table
+
+REPO = Path(__file__).resolve().parents[3]
+SCREEN = REPO / "docs" / "results" / "piperx-small" / "ood_screen"
+
+
+def _records(outcomes: dict[str, tuple[str, int, int]], **kw) -> list[dict]:
+    """``outcomes``: task -> (split, successes, episodes)."""
+    out = []
+    for task, (split, k, n) in outcomes.items():
+        for i in range(n):
+            out.append({"suite": "piperx", "scale": "small", "task": task, "split": split, "mode": "vanilla",
+                        "seed_block": "validation", "seed": 0, "start_seed": 700, "episode_index": i,
+                        "env_seed": 700 + i, "success": i < k, "length": 5, "first_flagged_step": None,
+                        "fingerprint": "f", **kw})  # fmt: skip
+    return out
+
+
+def test_the_rule_keeps_the_candidates_inside_its_range_edges_included(tmp_path):
+    assert KEEP == (0.10, 0.70)
+    recs = _records({"a": ("in_domain", 5, 10), "never": ("ood", 0, 10), "one": ("ood", 1, 10),
+                     "seven": ("ood", 7, 10), "eight": ("ood", 8, 10), "half": ("ood", 10, 20)})  # fmt: skip
+    assert kept_tasks(recs) == ["one", "seven", "half"]  # 10 % and 70 % are in; the in-domain task is no candidate
+    table = screen_table(write_episodes(recs, tmp_path / "episodes.jsonl"), {"one": "shift"})
+    assert "| one | ood | shift | 10.0 [1.8, 40.4] | 10 | yes |" in table  # Wilson 95 % of 1 / 10
+    assert "| eight | ood |  | 80.0 [49.0, 94.3] | 10 | no |" in table
+    assert "| a | in_domain |  | 50.0 [23.7, 76.3] | 10 | — |" in table
+    assert table.rstrip().endswith("Kept: one, seven, half (3 of 5 candidates).")
+
+
+@pytest.mark.parametrize(("field", "value"), [("seed_block", "test"), ("mode", "compose_adaptive")])
+def test_the_screen_reads_the_base_alone_on_validation_seeds_only(tmp_path, field, value):
+    recs = _records({"a": ("ood", 1, 2)}, **{field: value})
+    with pytest.raises(RecordError, match=r"the screen reads the base alone \(vanilla\) on validation seeds only"):
+        screen_table(write_episodes(recs, tmp_path / "episodes.jsonl"))
+
+
+def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path):
+    """``scripts/screen_ood_tasks.py --from_episodes`` on a copy of the committed episodes writes the committed
+    screen.md, byte for byte."""
+    (tmp_path / "episodes.jsonl").write_bytes((SCREEN / "episodes.jsonl").read_bytes())
+    cmd = [
+        sys.executable,
+        str(REPO / "scripts" / "screen_ood_tasks.py"),
+        f"--from_episodes={tmp_path / 'episodes.jsonl'}",
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "screen.md").read_text() == (SCREEN / "screen.md").read_text()
