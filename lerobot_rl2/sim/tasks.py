@@ -168,6 +168,9 @@ _SHIFTS = {
     "cube_in_toolbox_dim_light": ("cube_in_toolbox", {"light": (0.25, 0.4)}),
     "carrot_on_plate_far_object": ("carrot_on_plate", {"object_xy": ((0.32, 0.36), (0.10, 0.16))}),
     "cube_in_toolbox_grey_toolbox": ("cube_in_toolbox", {"container_rgba": (0.5, 0.5, 0.5, 1.0)}),
+    "carrot_on_plate_dim_light": ("carrot_on_plate", {"light": (0.25, 0.4)}),
+    "cube_in_toolbox_far_object": ("cube_in_toolbox", {"object_xy": ((0.32, 0.36), (0.10, 0.16))}),
+    "carrot_on_plate_green_plate": ("carrot_on_plate", {"container_rgba": (0.3, 0.75, 0.35, 1.0)}),
 }
 for _new, (_name, _fields) in _SHIFTS.items():
     TASKS[_new] = replace(TASKS[_name], name=_new, split="shift", **_fields)
