@@ -1,11 +1,11 @@
 """``rl2-report``: the results of a run, computed from its episode records alone (``episodes.jsonl``).
 
 Success rates with 95 % Wilson intervals per (task, mode) and per split (the split's episodes pooled), paired
-comparisons of ``compose_adaptive`` against every other mode per split (episode by episode: the same task, eval
-seed and episode index are the same initial state; exact McNemar test), and how often the detector flagged
-``compose_adaptive``'s episodes at the first replanning step. Writes ``results.md``, ``results.json`` and
-``results.png``. ``run.json`` beside the episodes file, when present, adds what the run chose before its test eval
-(α, verifier, the command) to the page; it changes no number.
+comparisons of ``compose_adaptive`` (or another ``reference`` mode) against every other mode per split (episode by
+episode: the same task, eval seed and episode index are the same initial state; exact McNemar test), and how often
+the detector flagged ``compose_adaptive``'s episodes at the first replanning step. Writes ``results.md``,
+``results.json`` and ``results.png``. ``run.json`` beside the episodes file, when present, adds what the run chose
+before its test eval (α, verifier, the command) to the page; it changes no number.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.evidence.records import SPLITS, load_episodes
 from lerobot_rl2.evidence.stats import exact_mcnemar, wilson_interval
 
-REFERENCE = "compose_adaptive"  # the mode every other is compared with, episode by episode
+REFERENCE = "compose_adaptive"  # the mode every other is compared with, episode by episode (default)
+ADAPTIVE = "compose_adaptive"  # the mode whose detector flags are counted
 RUN_INFO = "run.json"
 
 
@@ -39,13 +40,17 @@ def _paired(a: dict[tuple, bool], b: dict[tuple, bool]) -> dict[str, Any] | None
             "difference": 100 * (only_a - only_b) / len(keys), "p": exact_mcnemar(only_a, only_b)}  # fmt: skip
 
 
-def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Every number of the report, from ``records`` (see :mod:`lerobot_rl2.evidence.records`)."""
+def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = None,
+                 reference: str = REFERENCE) -> dict[str, Any]:  # fmt: skip
+    """Every number of the report, from ``records`` (see :mod:`lerobot_rl2.evidence.records`); ``reference``: the
+    mode every other is compared with, episode by episode."""
     suites = sorted({r["suite"] for r in records})
     scales = sorted({r["scale"] for r in records})
     if len(suites) != 1 or len(scales) != 1:
         raise ValueError(f"the episodes mix suites {suites} / scales {scales}: report each run on its own")
     modes = sorted({r["mode"] for r in records}, key=lambda m: (MODES.index(m) if m in MODES else len(MODES), m))
+    if reference != REFERENCE and reference not in modes:
+        raise ValueError(f"reference mode {reference!r} has no episodes here; the episodes hold {modes}")
     tasks = {s: list(dict.fromkeys(r["task"] for r in records if r["split"] == s)) for s in SPLITS}
     outcome: dict[str, dict[tuple, bool]] = {m: {} for m in modes}
     for r in records:
@@ -57,17 +62,17 @@ def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = Non
         if not ts:
             continue
         averages[split] = {m: _rate(v) for m in modes if (v := [o for k, o in outcome[m].items() if k[0] in ts])}
-        if REFERENCE in modes:
-            ref = {k: o for k, o in outcome[REFERENCE].items() if k[0] in ts}
-            paired[split] = {m: p for m in modes if m != REFERENCE and (p := _paired(ref, outcome[m]))}
-            adaptive = [r for r in records if r["mode"] == REFERENCE and r["task"] in ts]
-            if adaptive:
-                steps = [r["first_flagged_step"] for r in adaptive]
-                flagged[split] = {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
-                                  "ever": sum(s is not None for s in steps)}  # fmt: skip
+        if reference in modes:
+            ref = {k: o for k, o in outcome[reference].items() if k[0] in ts}
+            paired[split] = {m: p for m in modes if m != reference and (p := _paired(ref, outcome[m]))}
+        adaptive = [r for r in records if r["mode"] == ADAPTIVE and r["task"] in ts]
+        if adaptive:
+            steps = [r["first_flagged_step"] for r in adaptive]
+            flagged[split] = {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
+                              "ever": sum(s is not None for s in steps)}  # fmt: skip
     return {"suite": suites[0], "scale": scales[0], "modes": modes, "tasks": tasks,
             "seed_blocks": sorted({r["seed_block"] for r in records}), "seeds": sorted({r["seed"] for r in records}),
-            "cells": cells, "averages": averages, "paired": paired, "flagged": flagged,
+            "cells": cells, "averages": averages, "reference": reference, "paired": paired, "flagged": flagged,
             "run": run or {}}  # fmt: skip
 
 
@@ -81,7 +86,7 @@ def _p(p: float) -> str:
 
 def report_markdown(rep: dict[str, Any]) -> str:
     """The report as a page: the table, the paired comparisons, the detector's flags, the run's choices."""
-    modes, run = rep["modes"], rep["run"]
+    modes, run, ref = rep["modes"], rep["run"], rep["reference"]
     n = sorted({c["n"] for per in rep["cells"].values() for c in per.values()})
     lines = [f"# RL² on {run.get('suite_title', rep['suite'])} — success rate (%), `--scale={rep['scale']}`", "",
              f"Success rate with its 95 % Wilson interval; {'/'.join(map(str, n))} episodes per cell (eval seeds "
@@ -95,9 +100,9 @@ def report_markdown(rep: dict[str, Any]) -> str:
     for split, avg in rep["averages"].items():
         lines.append(f"| **average** | {split} | " + " | ".join(f"**{_cell(avg.get(m))}**" for m in modes) + " |")
     if rep["paired"]:
-        lines += ["", f"Paired, episode by episode (same task, seed and initial state): `{REFERENCE}` against each "
+        lines += ["", f"Paired, episode by episode (same task, seed and initial state): `{ref}` against each "
                   "mode; exact McNemar test on the episodes only one of the two solved.", "",
-                  "| split | other mode | pairs | only `compose_adaptive` | only other | difference (points) | p |",
+                  f"| split | other mode | pairs | only `{ref}` | only other | difference (points) | p |",
                   "|---|---|---|---|---|---|---|"]  # fmt: skip
         for split, per in rep["paired"].items():
             for m, c in per.items():
@@ -106,7 +111,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
     if rep["flagged"]:
         parts = [f"{split}: {f['at_first_step']} of {f['episodes']} at the first replanning step, {f['ever']} ever"
                  for split, f in rep["flagged"].items()]  # fmt: skip
-        lines += ["", f"Episodes of `{REFERENCE}` the detector flagged (steering on): " + "; ".join(parts) + "."]
+        lines += ["", f"Episodes of `{ADAPTIVE}` the detector flagged (steering on): " + "; ".join(parts) + "."]
     for mode, why in run.get("not_evaluated", {}).items():
         lines += ["", f"`{mode}` was not evaluated ({why})."]
     lines += _choices_lines(run)
@@ -142,7 +147,7 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
     return lines
 
 
-def write_report(episodes: Path, output_dir: Path | None = None) -> Path:
+def write_report(episodes: Path, output_dir: Path | None = None, reference: str = REFERENCE) -> Path:
     """Compute the report of ``episodes`` (with ``run.json`` beside it, if any) and write ``results.md``,
     ``results.json`` and ``results.png`` to ``output_dir`` (default: the episodes file's folder)."""
     from lerobot_rl2.evidence.plotting import plot_report
@@ -151,7 +156,7 @@ def write_report(episodes: Path, output_dir: Path | None = None) -> Path:
     out = Path(output_dir) if output_dir else episodes.parent
     out.mkdir(parents=True, exist_ok=True)
     info = episodes.parent / RUN_INFO
-    rep = build_report(load_episodes(episodes), json.loads(info.read_text()) if info.is_file() else None)
+    rep = build_report(load_episodes(episodes), json.loads(info.read_text()) if info.is_file() else None, reference)
     (out / "results.json").write_text(json.dumps(rep, indent=2) + "\n")
     (out / "results.md").write_text(report_markdown(rep))
     plot_report(rep, out / "results.png")

@@ -153,6 +153,20 @@ def test_report_known_answers():
         build_report([*recs, _record(suite="metaworld", episode_index=99)])
 
 
+def test_another_reference_mode_is_compared_with_every_other_and_flags_stay_compose_adaptives():
+    t, f = True, False
+    recs = _records({("a_ood", "vanilla"): [f, f, t, f], ("a_ood", "compose_always"): [t, t, t, f],
+                     ("a_ood", "compose_adaptive"): [t, f, f, f]}, flagged=[0, None, 1, None])  # fmt: skip
+    rep = build_report(recs, reference="compose_always")
+    assert set(rep["paired"]["ood"]) == {"vanilla", "compose_adaptive"} and rep["reference"] == "compose_always"
+    p = rep["paired"]["ood"]["vanilla"]
+    assert (p["pairs"], p["only_reference"], p["only_other"]) == (4, 2, 0)
+    assert rep["flagged"]["ood"] == {"episodes": 4, "at_first_step": 1, "ever": 2}
+    assert "| split | other mode | pairs | only `compose_always` | only other |" in report_markdown(rep)
+    with pytest.raises(ValueError, match=r"reference mode 'rephrase' has no episodes here; the episodes hold"):
+        build_report(recs, reference="rephrase")
+
+
 def test_write_report_is_deterministic_and_rl2_report_refuses_a_missing_file(tmp_path):
     recs = _records({("a", "vanilla"): [True, False], ("a", "compose_adaptive"): [True, True]}, flagged=[0, None])
     write_episodes(recs, tmp_path / "episodes.jsonl")
