@@ -12,6 +12,11 @@ in-domain tasks are screened beside them for reference. The episodes start at en
 Writes ``<run>/ood_screen/``: one lerobot-eval run per task, ``episodes.jsonl`` and ``screen.md``. A finished run of
 the same checkpoint, start seed and episode count is kept, so an interrupted screen resumes where it stopped.
 ``--from_episodes=<dir>/episodes.jsonl`` writes ``<dir>/screen.md`` again from the records alone.
+
+``--pilot_modes=rephrase,compose_always`` then runs those modes on the kept tasks, ``--pilot_episodes`` each from the
+same seeds, and writes ``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla`` episodes and
+``rl2-report``'s page of them, every mode compared with the last pilot mode
+(``rl2-report --episodes=<run>/ood_screen/pilot/episodes.jsonl --reference=compose_always`` writes it again).
 """
 
 from __future__ import annotations
@@ -20,7 +25,8 @@ import argparse
 from pathlib import Path
 
 from lerobot_rl2.evidence.records import run_records, write_episodes
-from lerobot_rl2.evidence.screen import screen_table
+from lerobot_rl2.evidence.report import write_report
+from lerobot_rl2.evidence.screen import kept_tasks, screen_table
 from lerobot_rl2.pipeline.config import PipelineConfig
 from lerobot_rl2.pipeline.fingerprints import finished_overall
 from lerobot_rl2.pipeline.runner import Pipeline
@@ -42,17 +48,21 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20, help="episodes per task")
     ap.add_argument("--tasks", default=None, help="comma-separated OOD candidates (default: the sim's)")
     ap.add_argument("--jobs", type=int, default=None, help="lerobot-eval runs at a time (default: the pipeline's)")
+    ap.add_argument("--pilot_modes", default=None, help="comma-separated modes to run on the kept tasks, e.g. "
+                    "rephrase,compose_always (paired with the screen's vanilla episodes)")  # fmt: skip
+    ap.add_argument("--pilot_episodes", type=int, default=50, help="episodes per kept task and pilot mode")
     ap.add_argument("--from_episodes", default=None, help="only write screen.md beside this episodes file")
     args = ap.parse_args()
     if args.from_episodes:
         print(write_screen(Path(args.from_episodes)))
         return
-    if args.episodes < 1:
-        raise SystemExit(f"--episodes={args.episodes}: give a positive number of episodes")
+    if min(args.episodes, args.pilot_episodes) < 1 or args.pilot_episodes > args.episodes:
+        raise SystemExit(f"--episodes={args.episodes}, --pilot_episodes={args.pilot_episodes}: give positive numbers, "
+                         "the pilot's no more than the screen's (its episodes pair with the screen's)")  # fmt: skip
     if not args.output_dir:
         raise SystemExit("give --output_dir=<run> (a pipeline run), or --from_episodes=<episodes.jsonl>")
     pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale, suite="piperx", jobs=args.jobs))
-    ckpt = pipe.verified_ckpt  # vanilla runs the base alone: no detector, so no need of the later stages
+    ckpt = pipe.verified_ckpt  # no mode run here uses the detector, so no need of the later stages
     if not (ckpt / "config.json").is_file():
         raise SystemExit(f"{ckpt} holds no rl2 checkpoint: run the pipeline up to its verifier stage first "
                          f"(rl2-pipeline --scale={args.scale} --output_dir={args.output_dir})")  # fmt: skip
@@ -61,22 +71,29 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"--tasks names {unknown}, not PiperX tasks; choose from {list(TASKS)}")
     tasks = [*pipe.s.in_domain, *[t for t in ood if t not in pipe.s.in_domain]]
-    start = pipe.blocks.validation[0] + SCREEN_OFFSET
-    fingerprint = pipe.ckpt_fingerprint(ckpt, "vanilla")
     out = pipe.out / "ood_screen"
-    runs = []
-    for task in tasks:
-        run = out / task
-        if finished_overall(run, fingerprint, start, args.episodes) is None:
-            runs.append((pipe.eval_argv(ckpt, "vanilla", task, args.episodes, start, run), run, start, fingerprint))
+    records = _evaluate(pipe, ckpt, "vanilla", tasks, args.episodes, out)
+    print(write_screen(write_episodes(records, out / "episodes.jsonl")))
+    if args.pilot_modes:
+        kept = kept_tasks(records)
+        pilot = [r for r in records if r["task"] in kept and r["episode_index"] < args.pilot_episodes]
+        for mode in args.pilot_modes.split(","):
+            pilot += _evaluate(pipe, ckpt, mode, kept, args.pilot_episodes, out / "pilot" / mode)
+        episodes = write_episodes(pilot, out / "pilot" / "episodes.jsonl")
+        print(write_report(episodes, reference=args.pilot_modes.split(",")[-1]).read_text())
+
+
+def _evaluate(pipe: Pipeline, ckpt: Path, mode: str, tasks: list[str], episodes: int, out: Path) -> list[dict]:
+    """``mode`` on ``tasks`` from the screen's start seed (runs finished with this checkpoint kept): the records."""
+    start = pipe.blocks.validation[0] + SCREEN_OFFSET
+    fingerprint = pipe.ckpt_fingerprint(ckpt, mode)
+    runs = [(pipe.eval_argv(ckpt, mode, task, episodes, start, out / task), out / task, start, fingerprint)
+            for task in tasks if finished_overall(out / task, fingerprint, start, episodes) is None]  # fmt: skip
     if runs:
         pipe.evaluate_runs("ood_screen", runs, ckpt, block="validation")
-    records = []
-    for task in tasks:
-        split = "in_domain" if task in pipe.s.in_domain else "ood"
-        records += run_records(out / task, suite="piperx", scale=args.scale, task=task, split=split, mode="vanilla",
-                               seed_block="validation", seed=0)  # fmt: skip
-    print(write_screen(write_episodes(records, out / "episodes.jsonl")))
+    return [r for task in tasks for r in run_records(
+        out / task, suite="piperx", scale=pipe.cfg.scale, task=task, mode=mode, seed_block="validation", seed=0,
+        split="in_domain" if task in pipe.s.in_domain else "ood")]  # fmt: skip
 
 
 def write_screen(episodes: Path) -> str:

@@ -59,3 +59,22 @@ def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "screen.md").read_text() == (SCREEN / "screen.md").read_text()
+
+
+def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path):
+    """The pilot's page is ``rl2-report --reference=compose_always`` of its committed episodes, byte for byte."""
+    pilot = SCREEN / "pilot"
+    (tmp_path / "episodes.jsonl").write_bytes((pilot / "episodes.jsonl").read_bytes())
+    cmd = [str(Path(sys.executable).parent / "rl2-report"), f"--episodes={tmp_path / 'episodes.jsonl'}",
+           "--reference=compose_always"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    for name in ("results.md", "results.json"):
+        assert (tmp_path / name).read_text() == (pilot / name).read_text(), name
+
+
+def test_the_screen_refuses_a_pilot_longer_than_the_screen():
+    cmd = [sys.executable, str(REPO / "scripts" / "screen_ood_tasks.py"), "--output_dir=nowhere", "--episodes=20",
+           "--pilot_episodes=50"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and "the pilot's no more than the screen's" in done.stderr
