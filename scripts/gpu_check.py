@@ -170,8 +170,21 @@ def main() -> None:
     cuda = torch.cuda.is_available()
     device, smoke = ("cuda", args.smoke) if cuda else ("cpu", True)
     name = torch.cuda.get_device_name() if cuda else f"CPU ({os.cpu_count()} cores): no GPU, the CPU fallback"
-    work = Path(tempfile.mkdtemp(prefix="rl2_gpu_check_"))
     t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="rl2_gpu_check_") as work:  # the checkpoints the checks write
+        rows = _run_checks(device, smoke, Path(work))
+    report = _report(rows, device, name, smoke, t0)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "gpu_check.md").write_text("\n".join(report) + "\n")
+    print("\n".join(report))
+    failed = [n for n, r, _ in rows if r != "pass"]
+    if failed:
+        raise SystemExit(f"gpu check: {len(failed)} check(s) failed: {failed}; see {out / 'gpu_check.md'}")
+
+
+def _run_checks(device: str, smoke: bool, work: Path) -> list[tuple[str, str, str]]:
+    """The CUDA path's checks, each a row (check, pass / FAIL, detail); their checkpoints go to ``work``."""
     rows: list[tuple[str, str, str]] = []
     # smoke: pi0 only (tests/integration/test_bf16.py runs every mode of every tiny base in both precisions)
     for kind in ("pi0",) if smoke else ("pi0", "pi05", "smolvla"):
@@ -183,20 +196,20 @@ def main() -> None:
             )
     _check(rows, f"vanilla chunk on {device} vs cpu, same noise", lambda: _gpu_matches_cpu(device, work))
     _check(rows, f"QAM training steps on {device}", lambda: _qam_steps(device, smoke))
-    report = ["# rl2 GPU check", "", f"Device: {name}. torch {torch.__version__}"
+    return rows
+
+
+def _report(rows: list[tuple[str, str, str]], device: str, name: str, smoke: bool, t0: float) -> list[str]:
+    """The report's lines: the header, the checks' table, then the latency and QAM figures it measures now; the
+    total time counts from ``t0`` (the checks' start)."""
+    cuda = device == "cuda"
+    return ["# rl2 GPU check", "", f"Device: {name}. torch {torch.__version__}"
               + (f", CUDA {torch.version.cuda}" if cuda else "") + f". Sizes: {'smoke' if smoke else 'full'}.", "",
               "## CUDA path" if cuda else "## Checks (CPU fallback)", "",
               "| check | result | detail |", "|---|---|---|",
               *[f"| {n} | {r} | {d} |" for n, r, d in rows], "", "## Latency (rl2-bench, ms)", "",
               *_latency(device, smoke), "## QAM training", "", _qam_rate(device, smoke), "",
               f"Total: {time.perf_counter() - t0:.0f} s."]  # fmt: skip
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "gpu_check.md").write_text("\n".join(report) + "\n")
-    print("\n".join(report))
-    failed = [n for n, r, _ in rows if r != "pass"]
-    if failed:
-        raise SystemExit(f"gpu check: {len(failed)} check(s) failed: {failed}; see {out / 'gpu_check.md'}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""scripts/gpu_check.sh's CPU fallback (what CI can run): every check passes and the report has its sections."""
+"""scripts/gpu_check.sh's CPU fallback (what CI can run): every check passes, the report has its sections, and the
+checks' scratch folder is removed."""
 
 from __future__ import annotations
 
@@ -11,10 +12,14 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_the_gpu_check_runs_its_cpu_fallback_and_writes_the_report(tmp_path):
-    env = {**os.environ, "PYTHON": sys.executable, "CUDA_VISIBLE_DEVICES": ""}  # the fallback even on a GPU machine
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    env = {**os.environ, "PYTHON": sys.executable, "CUDA_VISIBLE_DEVICES": "",  # the fallback even on a GPU machine
+           "TMPDIR": str(scratch)}  # fmt: skip
     r = subprocess.run(["bash", str(REPO / "scripts" / "gpu_check.sh"), f"--output={tmp_path}", "--smoke"],
                        capture_output=True, text=True, env=env, timeout=900)  # fmt: skip
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert not [p.name for p in scratch.iterdir() if p.name.startswith("rl2_gpu_check_")]  # its checkpoints: gone
     report = (tmp_path / "gpu_check.md").read_text()
     assert "Device: CPU" in report and "the CPU fallback" in report and "Sizes: smoke" in report
     rows = [line for line in report.splitlines() if line.startswith("| every mode") or line.startswith("| vanilla")
