@@ -74,9 +74,9 @@ class PreloadedRows:
     def rows(self, name: str, index: list[int]) -> Tensor:
         """Column ``name`` at the row numbers ``index``, as the torch format gives it: a new tensor, read as one
         slice where the rows are consecutive (a frame, an action chunk inside its episode), else gathered."""
-        column, first = self.columns[name], index[0] if index else 0
-        if index and index[-1] - first == len(index) - 1 and index == list(range(first, first + len(index))):
-            value = column[first : first + len(index)]
+        column, n = self.columns[name], len(index)
+        if n and index == list(range(index[0], index[0] + n)):
+            value = column[index[0] : index[0] + n]
             return value.div(255) if name in self.images else value.clone()  # uint8 / 255: float32, as ToTensor's
         value = column.index_select(0, torch.tensor(index, dtype=torch.long))
         return value.div(255) if name in self.images else value

@@ -164,12 +164,14 @@ for _suffix, _table in (("ood_prompt", _OOD), ("ood_mild", _OOD_MILD)):
                                               split="ood_prompt")  # fmt: skip
 # visual and placement shifts: an in-domain task, its instruction as trained, one field of its scene outside the
 # range its demos are recorded in (rl2-make-demos records the in-domain tasks as listed above)
+_DIM_LIGHT = {"light": (0.25, 0.4)}
+_FAR_OBJECT = {"object_xy": ((0.32, 0.36), (0.10, 0.16))}
 _SHIFTS = {
-    "cube_in_toolbox_dim_light": ("cube_in_toolbox", {"light": (0.25, 0.4)}),
-    "carrot_on_plate_far_object": ("carrot_on_plate", {"object_xy": ((0.32, 0.36), (0.10, 0.16))}),
+    "cube_in_toolbox_dim_light": ("cube_in_toolbox", _DIM_LIGHT),
+    "carrot_on_plate_far_object": ("carrot_on_plate", _FAR_OBJECT),
     "cube_in_toolbox_grey_toolbox": ("cube_in_toolbox", {"container_rgba": (0.5, 0.5, 0.5, 1.0)}),
-    "carrot_on_plate_dim_light": ("carrot_on_plate", {"light": (0.25, 0.4)}),
-    "cube_in_toolbox_far_object": ("cube_in_toolbox", {"object_xy": ((0.32, 0.36), (0.10, 0.16))}),
+    "carrot_on_plate_dim_light": ("carrot_on_plate", _DIM_LIGHT),
+    "cube_in_toolbox_far_object": ("cube_in_toolbox", _FAR_OBJECT),
     "carrot_on_plate_green_plate": ("carrot_on_plate", {"container_rgba": (0.3, 0.75, 0.35, 1.0)}),
 }
 for _new, (_name, _fields) in _SHIFTS.items():
