@@ -119,6 +119,8 @@ def _matmul_rates(timed, counted, steps: int, device: str) -> str:
     a = torch.randn(2048, 2048, device=device)
     for _ in range(3):
         a @ a
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()  # the warm-up's kernels finish before the clock starts
     t, n = time.perf_counter(), 10
     for _ in range(n):
         a @ a
