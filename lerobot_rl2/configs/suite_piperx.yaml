@@ -35,6 +35,8 @@ scales:
     verifier_candidate_frames: 16
     rollout_episodes: 12
     rollout_seeds: [0]
+    steering_rollout_episodes: 3
+    steering_rollout_seeds: [10]
     detector_epochs: 5
     detector_grid_seeds: [0]
     detector_lambda_regs: [1.0e-3, 1.0e-2]
@@ -72,6 +74,8 @@ scales:
     verifier_candidate_frames: 4000
     rollout_episodes: 20
     rollout_seeds: [0, 1]
+    steering_rollout_episodes: 25
+    steering_rollout_seeds: [10, 11]
     detector_epochs: 100
     detector_grid_seeds: [0]
     detector_lambda_regs: [1.0e-3, 1.0e-2]
@@ -103,6 +107,8 @@ scales:
     verifier_candidate_frames: 20000
     rollout_episodes: 100
     rollout_seeds: [0, 1, 2]
+    steering_rollout_episodes: 100
+    steering_rollout_seeds: [10, 11, 12]
     detector_epochs: 300
     detector_grid_seeds: [0, 1, 2]
     detector_lambda_regs: [1.0e-3, 1.0e-2, 1.0e-1, 1.0]

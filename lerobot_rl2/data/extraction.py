@@ -103,13 +103,19 @@ def _episode_runs(episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts, np.r_[starts[1:], len(episode_index)] - 1
 
 
-def convention_rewards(episode_index: np.ndarray, conv: RewardConvention) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame (reward, done) for frames in global order, from episode membership only."""
+def convention_rewards(
+    episode_index: np.ndarray, conv: RewardConvention, success: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame (reward, done) for frames in global order, from episode membership only. ``success``: per frame,
+    whether its episode succeeded (None: every episode did, as demos do); a failed episode gets ``step_reward`` on
+    every frame and no terminal, so its last chunks bootstrap as a time limit does."""
     n = len(episode_index)
     reward = np.full(n, conv.step_reward, dtype=np.float32)
     done = np.zeros(n, dtype=bool)
     if conv.terminal_steps > 0:
         for first, last in zip(*_episode_runs(episode_index), strict=True):
+            if success is not None and not success[first]:
+                continue
             tail = slice(max(first, last + 1 - conv.terminal_steps), last + 1)
             reward[tail], done[tail] = conv.final_reward, True
     return reward, done
@@ -229,3 +235,78 @@ def reward_columns(root: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
         reward[idx] = np.asarray(t[REWARD], dtype=np.float32).reshape(len(idx), -1)[:, 0]
         done[idx] = np.asarray(t[DONE], dtype=bool).reshape(len(idx), -1)[:, 0]
     return reward, done
+
+
+# what every part of a merged latents dataset must agree on (its meta/rl2_latents.json)
+MERGE_KEYS = ("latent", "latent_dim", "base_action_shape", "horizon", "discount")
+
+
+def merge_latent_datasets(roots: list[Path], out: Path, repo_id: str) -> Path:
+    """One dataset holding every frame of the ``rl2-extract-latents`` outputs ``roots`` (e.g. the demos' and the
+    base's own rollouts'), in that order, by LeRobot's :func:`~lerobot.datasets.aggregate.aggregate_datasets`.
+
+    The parts must come from the same base weights and agree on :data:`MERGE_KEYS`; the merged
+    ``meta/rl2_latents.json`` records each part's. Written beside ``out`` and renamed at the end (an interrupted merge
+    leaves no half dataset); a re-run with the same parts does nothing. ValueError says what differs."""
+    import json
+    import os
+    import shutil
+
+    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_rl2.data.inputs import dataset_fingerprint
+
+    if len(roots) < 2:
+        raise ValueError(f"give at least two rl2-extract-latents outputs to merge, not {len(roots)}")
+    metas = []
+    for root in roots:
+        f = Path(root) / "meta" / META_FILE
+        if not f.is_file():
+            raise ValueError(f"{root} was not written by rl2-extract-latents (no meta/{META_FILE}): extract its "
+                             "latents first")  # fmt: skip
+        metas.append(json.loads(f.read_text()))
+    fingerprints = [m.get("identity", {}).get("base_fingerprint") for m in metas]
+    if len(set(fingerprints)) != 1 or fingerprints[0] is None:
+        which = dict(zip(map(str, roots), fingerprints, strict=True))
+        raise ValueError(f"the parts' latents come from different base weights (fingerprints {which}): extract "
+                         "them all with the same --base_policy_path")  # fmt: skip
+    for k in MERGE_KEYS:
+        if any(m.get(k) != metas[0].get(k) for m in metas):
+            raise ValueError(f"the parts were extracted with different {k} ({[m.get(k) for m in metas]}): extract "
+                             "them with the same --latent.* / --horizon / --discount")  # fmt: skip
+    lmetas = [LeRobotDatasetMetadata(f"local/part{i}", root=Path(r)) for i, r in enumerate(roots)]
+    for r, m in zip(roots[1:], lmetas[1:], strict=True):
+        if m.robot_type != lmetas[0].robot_type:
+            raise ValueError(
+                f"{r} is of robot type {m.robot_type!r}, {roots[0]} of {lmetas[0].robot_type!r}: LeRobot "
+                "merges one robot type (record rollouts with rl2-collect-rollouts --like=<demos root>)"
+            )
+        if m.features != lmetas[0].features:
+            diff = sorted(k for k in set(m.features) | set(lmetas[0].features)
+                          if m.features.get(k) != lmetas[0].features.get(k))  # fmt: skip
+            raise ValueError(f"{r} and {roots[0]} differ in the columns {diff} (record rollouts with "
+                             "rl2-collect-rollouts --like=<demos root>; extract all parts with the same "
+                             "--keep_images)")  # fmt: skip
+    parts = [{"root": str(r), "fingerprint": dataset_fingerprint(Path(r)), "identity": m.get("identity"),
+              "reward_source": m.get("reward_source"), "frames": lm.total_frames}
+             for r, m, lm in zip(roots, metas, lmetas, strict=True)]  # fmt: skip
+    identity = {"base_fingerprint": fingerprints[0], "merged": [{k: p[k] for k in ("root", "fingerprint")}
+                                                                for p in parts]}  # fmt: skip
+    done = out / "meta" / META_FILE
+    if done.is_file():
+        if json.loads(done.read_text()).get("identity") == identity:
+            return out
+        raise ValueError(f"{out} holds a merge of other parts: give another output dir, or delete it to start over")
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(f"{out} exists and was not written by rl2-merge-latents; choose another output dir")
+    staging = out.with_name(out.name + ".merging")
+    shutil.rmtree(staging, ignore_errors=True)
+    aggregate_datasets([m.repo_id for m in lmetas], repo_id, roots=[Path(r) for r in roots], aggr_root=staging)
+    merged = {**{k: metas[0][k] for k in MERGE_KEYS}, "identity": identity, "parts": parts,
+              "base_policy_path": metas[0].get("base_policy_path"), "reward_source": "per part (parts)"}  # fmt: skip
+    (staging / "meta" / META_FILE).write_text(json.dumps(merged, indent=2))
+    if out.exists():
+        out.rmdir()
+    os.replace(staging, out)
+    return out

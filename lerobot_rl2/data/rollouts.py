@@ -16,6 +16,10 @@ column                             content
 ``rl2.episode_success``            the episode's label (success at any step), on every frame
 ``rl2.seed``, ``rl2.episode``      the collection seed and episode number within it
 ``rl2.env_task_index``             index into ``env_tasks`` of ``meta/rl2_rollouts.json``
+``observation.images.*``           with ``keep_images``: each camera's frame as the policy saw it (before its
+                                   preprocessor), so that ``rl2-extract-latents`` can compute the steering head's
+                                   latents at every frame, as it does for demos (the steering head then learns from
+                                   the base's own successes and failures: ``rl2-merge-latents``)
 =================================  ======================================================================
 
 Each group of ``batch_size`` episodes (one vectorised env) is one unit of
@@ -36,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.utils.constants import OBS_IMAGE
 from tqdm import tqdm
 
 from lerobot_rl2.data.extraction import LATENT, RL2_PREFIX
@@ -70,17 +75,40 @@ class Rollout:
     per_step: np.ndarray  # (T_inf, steps, F) token-aggregated, for re-aggregating over denoising steps
 
 
-def _features(state_dim: int, action_dim: int, latent_dim: int, per_step_dim: int) -> dict:
+def _features(state_dim: int, action_dim: int, latent_dim: int, per_step_dim: int,
+              cameras: dict[str, tuple[int, ...]] | None = None) -> dict:  # fmt: skip
+    """The dataset's features; ``cameras``: ``{key: (height, width, channels)}`` of the frames kept."""
+
     def f(dtype: str, n: int) -> dict:
         return {"dtype": dtype, "shape": (n,), "names": None}
 
-    return {
+    images = {k: {"dtype": "image", "shape": tuple(hwc), "names": ["height", "width", "channels"]}
+              for k, hwc in (cameras or {}).items()}  # fmt: skip
+    return {**images,
         "observation.state": f("float32", state_dim), "action": f("float32", action_dim),
         LATENT: f("float32", latent_dim), PER_STEP: f("float32", per_step_dim),
         REPLAN: f("int64", 1), INFERENCE_STEP: f("int64", 1), "next.reward": f("float32", 1),
         "next.done": f("bool", 1), "next.success": f("bool", 1), EPISODE_SUCCESS: f("bool", 1),
         SEED: f("int64", 1), EPISODE: f("int64", 1), ENV_TASK: f("int64", 1),
     }  # fmt: skip
+
+
+def _as_in(features: dict, like: dict) -> dict:
+    """``features`` with the names of ``like``'s (another dataset's features, e.g. the demos') state, action and
+    cameras, so that LeRobot can merge the two datasets; RolloutError when their cameras or shapes differ."""
+    ours = {k for k in features if k.startswith(OBS_IMAGE)}
+    theirs = {k for k, ft in like.items() if ft.get("dtype") in ("image", "video")}
+    if ours != theirs:
+        raise RolloutError(f"the env gives the cameras {sorted(ours)}, the dataset to match has {sorted(theirs)}: "
+                           "collect with --keep_images=true, from an env with that dataset's cameras")  # fmt: skip
+    out = dict(features)
+    for k in ("observation.state", "action", *sorted(ours)):
+        want = tuple(like[k]["shape"]) if k in like else None
+        if tuple(features[k]["shape"]) != want:
+            raise RolloutError(f"{k}: the env gives shape {tuple(features[k]['shape'])}, the dataset to match has "
+                               f"{want}; match a dataset recorded in this env")  # fmt: skip
+        out[k] = {**features[k], "names": like[k]["names"]}
+    return out
 
 
 def _read_frames(root: Path, columns: list[str]) -> Any:
@@ -116,7 +144,8 @@ def _check_success_key(info: dict, env_name: str) -> None:
         )
 
 
-def _static_meta(policy: Any, env_cfg: Any, env_tasks: list[str], reworded: dict[str, tuple[str, str]]) -> dict:
+def _static_meta(policy: Any, env_cfg: Any, env_tasks: list[str], reworded: dict[str, tuple[str, str]],
+                 keep_images: bool = False) -> dict:  # fmt: skip
     """The settings a collection is written with (``meta/rl2_rollouts.json``), its provenance among them (the base's
     weights fingerprint, :func:`~lerobot_rl2.heads.calibration.heads_fingerprint`); ``per_step_shape`` still unset."""
     from lerobot_rl2.heads.calibration import heads_fingerprint
@@ -128,6 +157,7 @@ def _static_meta(policy: Any, env_cfg: Any, env_tasks: list[str], reworded: dict
         "n_action_steps": config.n_action_steps, "per_step_shape": None,
         "base_weights": policy.rl2_state.provenance.get("base_weights"), "heads": heads_fingerprint(policy),
         **({"reworded": {k: list(v) for k, v in reworded.items() if k in env_tasks}} if reworded else {}),
+        **({"images": True} if keep_images else {}),
     }  # fmt: skip
 
 
@@ -164,13 +194,17 @@ def _roll_group(
     return episodes
 
 
-def _record_group(
-    rec: Any, meta_file: Path, static: dict, ti: int, group: list[tuple[int, int, int]], episodes: list[dict]
-) -> None:
-    """Write ``episodes`` (those of ``group``, env task ``ti``) as one unit of ``rec``; the metadata with the first."""
+def _record_group(rec: Any, meta_file: Path, static: dict, ti: int, group: list[tuple[int, int, int]],
+                  episodes: list[dict], like: dict | None = None) -> None:  # fmt: skip
+    """Write ``episodes`` (those of ``group``, env task ``ti``) as one unit of ``rec``; the metadata with the first
+    (``like``: features whose names the state, action and cameras take, see :func:`_as_in`)."""
     first = episodes[0]
-    feats = {k: len(first["frames"][0][k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
-    with rec.unit(features=_features(*feats.values())) as ds:  # one group: one unit of the recording
+    frame = first["frames"][0]
+    feats = {k: len(frame[k]) for k in ("observation.state", "action", LATENT, PER_STEP)}
+    cameras = {k: v.shape for k, v in frame.items() if k.startswith(OBS_IMAGE)}
+    features = _features(*feats.values(), cameras=cameras)
+    features = features if like is None else _as_in(features, like)
+    with rec.unit(features=features) as ds:  # one group: one unit of the recording
         if not meta_file.is_file():
             static["per_step_shape"] = list(first["per_step_shape"])
             meta_file.write_text(json.dumps(static, indent=2))
@@ -185,11 +219,13 @@ def _record_group(
 def collect_rollouts(
     policy: Any, env_cfg: Any, env_tasks: list[str], root: Path, episodes_per_seed: int, seeds: list[int],
     batch_size: int = 10, repo_id: str = "local/rl2_rollouts", preprocessor: Any = None, postprocessor: Any = None,
-    reworded: dict[str, tuple[str, str]] | None = None,
+    reworded: dict[str, tuple[str, str]] | None = None, keep_images: bool = False, like: str | Path | None = None,
 ) -> Any:  # fmt: skip
     """Run ``policy`` on every (task, seed, episode) not yet in ``root`` and record it (see the module doc).
     ``reworded``: ``{name: (env task, instruction)}``: an ``env_tasks`` entry named there runs that env task with
-    that instruction in place of the env's own (for envs, like LeRobot's Meta-World, that fix their instruction)."""
+    that instruction in place of the env's own (for envs, like LeRobot's Meta-World, that fix their instruction).
+    ``keep_images``: also record the cameras; ``like``: the root of a LeRobotDataset (the demos) whose robot type and
+    state, action and camera names the rollouts take, so that LeRobot can merge the two (``rl2-merge-latents``)."""
     reworded = reworded or {}
     from lerobot.envs.factory import make_env_pre_post_processors
 
@@ -200,8 +236,14 @@ def collect_rollouts(
         preprocessor, postprocessor = make_rl2_pre_post_processors(policy.config)
     env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
     meta_file = root / "meta" / META
-    static = _static_meta(policy, env_cfg, env_tasks, reworded)
-    rec = CrashSafeRecorder(root, repo_id, fps=getattr(env_cfg, "fps", 10), use_videos=False)
+    static = _static_meta(policy, env_cfg, env_tasks, reworded, keep_images)
+    like_meta = None
+    if like is not None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        like_meta = LeRobotDatasetMetadata("local/like", root=Path(like))
+    robot_type = like_meta.robot_type if like_meta else None
+    rec = CrashSafeRecorder(root, repo_id, fps=getattr(env_cfg, "fps", 10), use_videos=False, robot_type=robot_type)
     _check_root(root, rec, meta_file, static)
     done = episodes_done(root) if rec.exists else set()
     plan = [(ti, s, e) for ti in range(len(env_tasks)) for s in seeds for e in range(episodes_per_seed)]
@@ -212,7 +254,7 @@ def collect_rollouts(
         logger.info("%s already holds all %d episodes", root, len(plan))
         return rec.read()
     bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="rollouts", unit="ep")
-    procs = (preprocessor, postprocessor, env_pre, env_post)
+    procs = (preprocessor, postprocessor, env_pre, env_post, keep_images)
     policy.record_latents = True
     try:
         for ti in range(len(env_tasks)):
@@ -222,7 +264,7 @@ def collect_rollouts(
             for start in range(0, len(mine), batch_size):
                 group = mine[start : start + batch_size]
                 episodes = _roll_group(policy, cfg, instruction, ti, group, procs)
-                _record_group(rec, meta_file, static, ti, group, episodes)
+                _record_group(rec, meta_file, static, ti, group, episodes, like_meta and like_meta.features)
                 bar.update(len(group))
     finally:
         policy.record_latents = False
@@ -276,11 +318,11 @@ def _one_vec_env(envs: dict) -> Any:
 @torch.no_grad()
 def _run_group(policy: Any, vec: Any, reset_seeds: list[int], procs: tuple, env_name: str) -> list[dict]:
     """One batch of episodes (one per sub-env) until each is done; frames kept per episode. ``procs``: the policy's
-    and the env's pre/post-processors, applied as lerobot-eval does."""
+    and the env's pre/post-processors, applied as lerobot-eval does, and whether to keep the camera frames."""
     from lerobot.envs.utils import preprocess_observation
     from lerobot.utils.constants import ACTION, OBS_STATE
 
-    pre, post, env_pre, env_post = procs
+    pre, post, env_pre, env_post, keep_images = procs
     n = len(reset_seeds)
     obs, _ = vec.reset(seed=reset_seeds)
     policy.reset()
@@ -293,6 +335,7 @@ def _run_group(policy: Any, vec: Any, reset_seeds: list[int], procs: tuple, env_
         batch = preprocess_observation(obs)
         batch["task"] = list(vec.call("task_description"))
         state = batch[OBS_STATE].float().numpy()
+        images = _camera_frames(batch) if keep_images else {}
         batch = pre(env_pre(batch))
         before = policy.inference_step
         with torch.inference_mode():
@@ -308,7 +351,7 @@ def _run_group(policy: Any, vec: Any, reset_seeds: list[int], procs: tuple, env_
         act = action.to("cpu").numpy()
         obs, reward, terminated, truncated, info = vec.step(act)
         _check_success_key(info, env_name)
-        step_success = np.asarray(info.get("is_success", np.zeros(n)), dtype=bool).reshape(n)
+        step_success = _step_success(info, n)
         for i in np.flatnonzero(~done):
             frames[i].append({
                 "observation.state": state[i], "action": act[i].astype(np.float32), LATENT: latent[i],
@@ -317,12 +360,33 @@ def _run_group(policy: Any, vec: Any, reset_seeds: list[int], procs: tuple, env_
                 "next.reward": np.array([reward[i]], dtype=np.float32),
                 "next.done": np.array([bool(terminated[i] or truncated[i])]),
                 "next.success": np.array([bool(step_success[i])]), "task": batch["task"][i],
+                **{k: v[i] for k, v in images.items()},
             })  # fmt: skip
             success[i] |= step_success[i]
         done |= np.asarray(terminated) | np.asarray(truncated)
         if done.all():
             break
     return [{"frames": frames[i], "success": bool(success[i]), "per_step_shape": per_step_shape} for i in range(n)]
+
+
+def _step_success(info: dict, n: int) -> np.ndarray:
+    """Per sub-env, whether this step succeeded. A sub-env that just ended (LeRobot's vector envs reset it in the
+    same step) reports its last step in ``info["final_info"]``, and ``info["is_success"]`` is then its new episode's."""
+    success = np.asarray(info.get("is_success", np.zeros(n)), dtype=bool).reshape(n)
+    final = info.get("final_info")
+    if isinstance(final, dict) and "is_success" in final:
+        success = success | np.asarray(final["is_success"], dtype=bool).reshape(n)
+    return success
+
+
+def _camera_frames(batch: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Each camera of a :func:`~lerobot.envs.utils.preprocess_observation` batch as the env gave it: (B, H, W, C)
+    uint8 (that function divides the env's uint8 frames by 255, so this is exact)."""
+    out = {}
+    for k, v in batch.items():
+        if k.startswith(OBS_IMAGE) and not k.endswith("_is_pad"):
+            out[k] = (v.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
+    return out
 
 
 def load_rollouts(root: str | Path) -> tuple[list[Rollout], dict]:

@@ -19,6 +19,7 @@ from lerobot_rl2.evidence.seeds import seed_blocks
 STAGES = ("demos", "base", "latents", "steering", "verifier", "detector", "alpha", "eval", "report")
 MODES = ["vanilla", "repeated", "rephrase", "compose_always", "compose_adaptive"]
 VERIFIERS = ("contrastive", "critic")
+STEERING_DATA = ("demos", "demos+rollouts")  # what the steering head learns from (--steering_data)
 # the detector's rollouts under other wordings of its tasks' instructions: their task files
 DETECTOR_VARIANT_TASKS = {
     "rephrased": "detector_rephrased_tasks.yaml",
@@ -27,7 +28,9 @@ DETECTOR_VARIANT_TASKS = {
 DETECTOR_REPHRASES = "detector_rephrases.yaml"  # rephrase mode: rephrases of the reworded instructions
 DETECTOR_OTHER_TASKS = "rollouts_other_tasks"  # the detector's rollouts on tasks never trained nor evaluated on
 # what each stage writes under the output dir: ``--redo`` removes it before the stage runs again
-STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"], "latents": ["latents", "latents.parts"],
+STAGE_OUTPUTS = {"demos": ["demos"], "base": ["base_init", "base"],
+                 "latents": ["latents", "latents.parts", "steering_rollouts", "latents_rollouts",
+                             "latents_rollouts.parts", "latents_mixed"],
                  "steering": ["steering"],
                  "detector": ["rollouts", "rollouts.made_by.json",
                               *(f"rollouts_{name}{suffix}" for name in DETECTOR_VARIANT_TASKS
@@ -106,6 +109,10 @@ class Scale:
     # until the last one is done, so where a step is dear (Meta-World's 480² renders) 1 is cheaper: each episode
     # then costs its own length, not the longest of its batch
     env_batch: int = 10
+    # --steering_data=demos+rollouts: the base's own rollouts (episodes per seed and in-domain task, training-block
+    # seeds other than the detector's) that the steering head learns from beside the demos, with their failures
+    steering_rollout_episodes: int = 0
+    steering_rollout_seeds: list[int] = field(default_factory=lambda: [10])
 
 
 @dataclass(frozen=True)
@@ -193,6 +200,9 @@ class PipelineConfig:
     # (Algorithm 1's else-branch: P x S plain candidates, the verifier picks) or "vanilla" (the base's own sample).
     # The detector's rollouts are collected in that mode, so it predicts the failures of what runs unflagged
     adaptive_fallback: str = "vanilla"
+    # what the steering head learns from: "demos" (expert demos only) or "demos+rollouts" (also the base's own
+    # rollouts on the in-domain tasks, Scale.steering_rollout_*: failures give its critic what demos cannot)
+    steering_data: str = "demos"
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
     # lerobot-eval runs (eval, alpha stages) and rollout collections (detector stage) made at a time, in processes
@@ -226,6 +236,11 @@ class PipelineConfig:
         if self.adaptive_fallback not in ADAPTIVE_FALLBACKS:
             raise ValueError(f"--adaptive_fallback={self.adaptive_fallback!r}: choose one of "
                              f"{list(ADAPTIVE_FALLBACKS)}")  # fmt: skip
+        if self.steering_data not in STEERING_DATA:
+            raise ValueError(f"--steering_data={self.steering_data!r}: choose one of {list(STEERING_DATA)}")
+        if self.steering_data != "demos" and self.sizes.steering_rollout_episodes < 1:
+            raise ValueError(f"--steering_data={self.steering_data}: the scale {self.scale!r} sets no "
+                             "steering_rollout_episodes in its suite table")  # fmt: skip
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
         if bad:
             raise ValueError(f"unknown --stages / --redo {bad}; stages are {list(STAGES)}")
@@ -252,4 +267,5 @@ class PipelineConfig:
         extra += "" if self.verifier == "contrastive" else f" --verifier={self.verifier}"
         default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
         extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"
+        extra += "" if self.steering_data == "demos" else f" --steering_data={self.steering_data}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"

@@ -58,6 +58,13 @@ class Pipeline:
         return self.out / "steering" / "checkpoints" / "last" / "pretrained_model"
 
     @property
+    def steering_latents(self) -> tuple[str, Path]:
+        """The repo id and root of the dataset the steering head learns from (the latents stage's output)."""
+        if self.cfg.steering_data == "demos":
+            return f"{DEMOS_REPO}_rl2_latents", self.out / "latents"
+        return f"{DEMOS_REPO}_rl2_latents_mixed", self.out / "latents_mixed"
+
+    @property
     def detector_problem(self) -> str | None:
         """Why no detector could be trained (too few successful rollouts, ...), or None."""
         done = self.done_file("detector")
@@ -188,8 +195,12 @@ class Pipeline:
     def _stale(self, stage: str) -> bool:
         """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
         (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
-        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or a
-        detector stage whose rollouts ran another ``--adaptive_fallback``."""
+        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, a
+        detector stage whose rollouts ran another ``--adaptive_fallback``, or a latents stage made for another
+        ``--steering_data``."""
+        if stage == "latents":  # made for the other --steering_data
+            info = json.loads(self.done_file(stage).read_text())
+            return info.get("steering_data", "demos") != self.cfg.steering_data
         if stage == "detector":  # its rollouts ran the other fallback's mode
             info = json.loads(self.done_file(stage).read_text())
             return info.get("adaptive_fallback", "vanilla") != self.cfg.adaptive_fallback
@@ -323,7 +334,7 @@ class Pipeline:
         keys = ("alpha", "task_alphas", "unseen_alpha", "chosen", "ranked", "success", "steering_beats_base", "seed")
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
                 "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,
-                "adaptive_fallback": self.cfg.adaptive_fallback,
+                "adaptive_fallback": self.cfg.adaptive_fallback, "steering_data": self.cfg.steering_data,
                 "alpha": {k: sweep[k] for k in keys if k in sweep},
                 "seed_blocks": {name: list(getattr(self.blocks, name)) for name in ("train", "validation", "test")},
                 "eval_seeds": list(self.s.eval_seeds), "episodes_per_seed": self.s.eval_episodes,

@@ -8,6 +8,9 @@ training the failure detector (``rl2-train-detector``). See :mod:`lerobot_rl2.da
 A base VLA runs alone (``vanilla``); an rl2 checkpoint runs in its mode (``--policy.mode=...`` to change it).
 ``--reworded_tasks=told.yaml`` (``{name: {task: <env task>, instruction: <text>}}``) runs the ``--tasks`` entries
 named there as their env task told another instruction (LeRobot's Meta-World env fixes its own).
+``--keep_images=true`` also records the cameras, so that ``rl2-extract-latents`` can give the rollouts the steering
+head's latents at every frame (to train it on the base's own successes and failures beside the demos:
+``rl2-merge-latents``); ``--robot_type`` then names the demos' robot type (LeRobot merges one robot type only).
 Re-running the same command resumes after the last complete episode.
 """
 
@@ -34,6 +37,8 @@ class CollectRolloutsConfig:
     root: str = "data/rl2_rollouts"
     repo_id: str = "local/rl2_rollouts"
     device: str = "cpu"
+    keep_images: bool = False  # also record each camera's frames (for rl2-extract-latents)
+    like: str | None = None  # root of a dataset (the demos) whose robot type and feature names the rollouts take
 
     def __post_init__(self) -> None:
         from lerobot_rl2.data.inputs import check_writable
@@ -70,7 +75,8 @@ def collect(cfg: CollectRolloutsConfig):
     reworded = load_reworded_tasks(cfg.reworded_tasks) if cfg.reworded_tasks else None
     policy = load_rl2_policy(cfg.policy).eval()
     ds = collect_rollouts(policy, cfg.env, cfg.tasks, Path(cfg.root), cfg.episodes_per_seed, cfg.seeds,
-                          batch_size=cfg.batch_size, repo_id=cfg.repo_id, reworded=reworded)  # fmt: skip
+                          batch_size=cfg.batch_size, repo_id=cfg.repo_id, reworded=reworded,
+                          keep_images=cfg.keep_images, like=cfg.like)  # fmt: skip
     print(f"{ds.meta.total_episodes} rollouts, {ds.meta.total_frames} frames in {ds.root}")
     return ds
 

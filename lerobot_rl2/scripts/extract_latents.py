@@ -4,6 +4,10 @@ Reads any LeRobotDataset v3 (``--repo_id`` with optional ``--root``) and writes 
 ``--output_dir`` holding every original column plus the ``rl2.*`` columns described in
 :mod:`lerobot_rl2.data.extraction`; statistics are recomputed for the new columns.
 
+An ``rl2-collect-rollouts --keep_images=true`` dataset is read as the demos are: its own latents, reward and labels
+are left out, and its rewards follow the convention with its success labels (a failed episode is never terminal), so
+that ``rl2-merge-latents`` can put the two derived datasets together.
+
 - **Resumable**: each batch of frames is written atomically to ``<work_dir>/batch-XXXXXX.safetensors``
   before the next starts; a re-run skips finished batches (same batch boundaries, same per-frame noise:
   identical values), so a kill loses at most the batch in flight and never duplicates a frame.
@@ -41,6 +45,7 @@ from lerobot_rl2.data.extraction import (
     META_FILE,
     NEXT_LATENT,
     NEXT_MASK,
+    RL2_PREFIX,
     LatentExtractor,
     RewardConvention,
     convention_rewards,
@@ -184,22 +189,43 @@ def _gather_batches(work: Path, n: int, latent_dim: int) -> tuple[np.ndarray, np
     return latents, chunk
 
 
-def _rewards(cfg: ExtractLatentsConfig, dataset, episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, dict]:
-    """Per-frame reward and done: the dataset's own columns when it has both, else ``cfg.rewards``' convention.
-    Also where they came from, and the columns to add (the convention's, or none)."""
+def rollout_columns(dataset) -> list[str] | None:
+    """The columns of an ``rl2-collect-rollouts`` dataset that its derived dataset leaves out (its latents of the
+    last replanning step, the env's reward and labels: the derived dataset gets the demos' columns), or None when
+    ``dataset`` is not one."""
     from lerobot.utils.constants import DONE, REWARD
 
+    from lerobot_rl2.data.rollouts import META
+
+    if not (Path(dataset.root) / "meta" / META).is_file():
+        return None
+    own = (RL2_PREFIX, "rl2.", REWARD, DONE, "next.success")
+    return [k for k in dataset.meta.features if k.startswith(own)]
+
+
+def _rewards(cfg: ExtractLatentsConfig, dataset, episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, dict]:
+    """Per-frame reward and done: the dataset's own columns when it has both, else ``cfg.rewards``' convention (always
+    for rollouts, with their success labels: the env's reward has another scale than the demos' convention). Also
+    where they came from, and the columns to add (the convention's, or none)."""
+    from lerobot.utils.constants import DONE, REWARD
+
+    from lerobot_rl2.data.rollouts import EPISODE_SUCCESS
+
     hf, features = dataset.hf_dataset, dataset.meta.features
-    if REWARD in features and DONE in features:
+    success = None
+    if rollout_columns(dataset) is not None:
+        success = np.asarray(hf[EPISODE_SUCCESS]).reshape(-1).astype(bool)
+    elif REWARD in features and DONE in features:
         reward = np.asarray(hf[REWARD], dtype=np.float32).reshape(-1)
         done = np.asarray(hf[DONE]).reshape(-1).astype(bool)
         return reward, done, "dataset", {}
-    reward, done = convention_rewards(episode_index, cfg.rewards)
+    reward, done = convention_rewards(episode_index, cfg.rewards, success)
     extra = {
         REWARD: (reward.reshape(-1, 1), {"dtype": "float32", "shape": [1], "names": None}),
         DONE: (done.reshape(-1, 1), {"dtype": "bool", "shape": [1], "names": None}),
     }
-    return reward, done, f"convention {asdict(cfg.rewards)}", extra
+    source = f"convention {asdict(cfg.rewards)}" + ("" if success is None else ", failed rollouts never terminal")
+    return reward, done, source, extra
 
 
 def _rl2_features(latents: np.ndarray, chunk: np.ndarray, targets: dict, latent_dim: int) -> dict:
@@ -230,8 +256,16 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
     repo_id = cfg.output_repo_id or f"{cfg.repo_id}_rl2_latents"
     cameras = [k for k, ft in dataset.meta.features.items() if ft.get("dtype") in ("image", "video")]
     dropped = [] if cfg.keep_images else cameras
+    own = rollout_columns(dataset)
+    if own:  # LeRobot adds no column a dataset has: leave the rollouts' own out first, in a dataset beside ``out``
+        plain = out.with_name(out.name + ".plain")
+        shutil.rmtree(plain, ignore_errors=True)
+        dataset = modify_features(dataset, remove_features=own + dropped, output_dir=plain, repo_id=repo_id)
+        dropped = []
     new_ds = modify_features(dataset, add_features=new_features, remove_features=dropped or None, output_dir=out,
                              repo_id=repo_id)  # fmt: skip
+    if own:
+        shutil.rmtree(plain)
     recompute_stats(new_ds)
     meta = {
         "identity": identity,
@@ -276,6 +310,11 @@ def run(cfg: ExtractLatentsConfig) -> Path:
         check_identity(stored, identity, out, "rl2 latents", ignore=BATCHING)
         print(f"{out} already complete (same inputs); nothing to do")
         return out
+    if rollout_columns(dataset) is not None and not any(
+        ft.get("dtype") in ("image", "video") for ft in dataset.meta.features.values()
+    ):
+        raise ExtractionError(f"{dataset.root} holds rollouts without camera frames: collect them with "
+                              "`rl2-collect-rollouts --keep_images=true` to extract their latents")  # fmt: skip
     check_compatibility(dataset.meta.features, base_cfg)
     device = cfg.device or str(state.device)
     policy, base_dir = load_base_policy(cfg.base_policy_path, cfg.base_policy_revision, device=device,

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 from lerobot_rl2.pipeline.config import DEMOS_REPO
@@ -43,10 +44,36 @@ def base(pipe: Pipeline) -> None:
             "--log_freq=50")  # fmt: skip
 
 
-def latents(pipe: Pipeline) -> None:
-    pipe.sh("latents", "rl2-extract-latents", f"--repo_id={DEMOS_REPO}", f"--root={pipe.demos}",
-            f"--base_policy_path={pipe.base_ckpt}", f"--output_dir={pipe.out / 'latents'}",
-            f"--horizon={pipe.s.steering_horizon}", "--keep_images=false", f"--device={pipe.cfg.device}")  # fmt: skip
+def latents(pipe: Pipeline) -> dict[str, Any]:
+    """The demos' latents; with ``--steering_data=demos+rollouts`` also the base's own rollouts on the in-domain tasks
+    (training-block seeds, kept frames), their latents, and both merged: the steering stage's dataset."""
+    s = pipe.s
+    pipe.sh("latents", *extract_argv(pipe, DEMOS_REPO, pipe.demos, pipe.out / "latents"))
+    if pipe.cfg.steering_data == "demos":
+        return {"steering_data": "demos"}
+    from lerobot_rl2.data.rollouts import env_seed
+
+    episodes, seeds = s.steering_rollout_episodes, s.steering_rollout_seeds
+    for seed in seeds:
+        pipe.blocks.require("train", env_seed(seed, 0), episodes, "the steering head's rollouts")
+    rollouts = pipe.out / "steering_rollouts"
+    pipe.sh("latents", "rl2-collect-rollouts", f"--policy.path={pipe.base_ckpt}", *pipe.env_args(s.in_domain[0]),
+            f"--tasks=[{','.join(s.in_domain)}]", f"--episodes_per_seed={episodes}",
+            f"--seeds=[{','.join(map(str, seeds))}]", f"--batch_size={s.env_batch}", f"--root={rollouts}",
+            "--repo_id=local/rl2_steering_rollouts", "--keep_images=true", f"--like={pipe.demos}",
+            f"--device={pipe.cfg.device}")  # fmt: skip
+    pipe.sh("latents", *extract_argv(pipe, "local/rl2_steering_rollouts", rollouts, pipe.out / "latents_rollouts"))
+    repo_id, mixed = pipe.steering_latents
+    pipe.sh("latents", "rl2-merge-latents", f"--inputs=[{pipe.out / 'latents'},{pipe.out / 'latents_rollouts'}]",
+            f"--output_dir={mixed}", f"--output_repo_id={repo_id}")  # fmt: skip
+    return {"steering_data": pipe.cfg.steering_data}
+
+
+def extract_argv(pipe: Pipeline, repo_id: str, root: Path, out: Path) -> list[str]:
+    """``rl2-extract-latents`` of one dataset with the run's base and horizon, without the cameras."""
+    return ["rl2-extract-latents", f"--repo_id={repo_id}", f"--root={root}", f"--base_policy_path={pipe.base_ckpt}",
+            f"--output_dir={out}", f"--horizon={pipe.s.steering_horizon}", "--keep_images=false",
+            f"--device={pipe.cfg.device}"]  # fmt: skip
 
 
 def steering(pipe: Pipeline) -> None:
@@ -57,8 +84,8 @@ def steering(pipe: Pipeline) -> None:
         pipe.sh("steering", "lerobot-train", f"--config_path={last}", "--resume=true")
         return
     pipe.sh("steering", "lerobot-train", "--policy.type=rl2", f"--policy.base_policy_path={pipe.base_ckpt}",
-            *pipe.head_args(), f"--dataset.repo_id={DEMOS_REPO}_rl2_latents",
-            f"--dataset.root={pipe.out / 'latents'}", f"--steps={s.steering_steps}",
+            *pipe.head_args(), f"--dataset.repo_id={pipe.steering_latents[0]}",
+            f"--dataset.root={pipe.steering_latents[1]}", f"--steps={s.steering_steps}",
             f"--batch_size={s.steering_batch}", f"--save_freq={max(1, s.steering_steps // 4)}", "--num_workers=0",
             "--policy.push_to_hub=false", f"--policy.device={pipe.cfg.device}", f"--output_dir={train_dir}",
             "--wandb.enable=false", "--log_freq=100")  # fmt: skip
