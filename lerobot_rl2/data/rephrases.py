@@ -1,6 +1,7 @@
 """Instruction rephrases (``--policy.rephrases_path``): a YAML or JSON file mapping each instruction to a
 list of rephrasings. The prompts of a replanning step are the current instruction (the previous step's
-winner) followed by the other rephrases of the episode's task."""
+winner) followed by the other rephrases of the episode's task. Also the reworded-tasks files of
+``rl2-collect-rollouts --reworded_tasks`` (env tasks told another instruction)."""
 
 from __future__ import annotations
 
@@ -83,3 +84,25 @@ def prompts_for(rephrases: dict[str, list[str]] | None, task: str, current: str,
             f"or lower --policy.sampling.num_prompts to {len(options) + 1}."
         )
     return [current, *options[: n - 1]]
+
+
+def load_reworded_tasks(path: str | Path) -> dict[str, tuple[str, str]]:
+    """``{name: {task: <env task>, instruction: <text>}}`` from a YAML file (``rl2-collect-rollouts --reworded_tasks``)
+    as ``{name: (env task, instruction)}``."""
+    import yaml
+
+    data = yaml.safe_load(resolve_table(path, "--reworded_tasks").read_text()) or {}
+    bad = [k for k, v in data.items() if not (isinstance(v, dict) and {"task", "instruction"} <= set(v))]
+    if bad:
+        raise RephraseError(f"{path}: entries {bad} need a `task` (the env task) and an `instruction`")
+    return {k: (str(v["task"]), str(v["instruction"])) for k, v in data.items()}
+
+
+def save_reworded_tasks(reworded: dict[str, tuple[str, str]], path: str | Path) -> Path:
+    """Write what :func:`load_reworded_tasks` reads back."""
+    import yaml
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(yaml.safe_dump({k: {"task": t, "instruction": i} for k, (t, i) in reworded.items()}, sort_keys=False))
+    return p

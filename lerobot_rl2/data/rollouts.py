@@ -272,30 +272,6 @@ def collect_rollouts(
     return rec.read()
 
 
-def load_reworded_tasks(path: str | Path) -> dict[str, tuple[str, str]]:
-    """``{name: {task: <env task>, instruction: <text>}}`` from a YAML file (``rl2-collect-rollouts --reworded_tasks``)
-    as ``{name: (env task, instruction)}``."""
-    import yaml
-
-    from lerobot_rl2.configs import resolve_table
-
-    data = yaml.safe_load(resolve_table(path, "--reworded_tasks").read_text()) or {}
-    bad = [k for k, v in data.items() if not (isinstance(v, dict) and {"task", "instruction"} <= set(v))]
-    if bad:
-        raise RolloutError(f"{path}: entries {bad} need a `task` (the env task) and an `instruction`")
-    return {k: (str(v["task"]), str(v["instruction"])) for k, v in data.items()}
-
-
-def save_reworded_tasks(reworded: dict[str, tuple[str, str]], path: str | Path) -> Path:
-    """Write what :func:`load_reworded_tasks` reads back."""
-    import yaml
-
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(yaml.safe_dump({k: {"task": t, "instruction": i} for k, (t, i) in reworded.items()}, sort_keys=False))
-    return p
-
-
 def _set_instruction(vec: Any, instruction: str) -> None:
     """Tell every sub-env of ``vec`` ``instruction`` instead of its own (what ``task_description`` answers)."""
     vec.set_attr("task_description", [instruction] * vec.num_envs)

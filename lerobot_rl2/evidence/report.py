@@ -3,7 +3,8 @@
 Success rates with 95 % Wilson intervals per (task, mode) and per split (the split's episodes pooled), paired
 comparisons of ``compose_adaptive`` (or another ``reference`` mode) against every other mode per split (episode by
 episode: the same task, eval seed and episode index are the same initial state; exact McNemar test), and how often
-the detector flagged ``compose_adaptive``'s episodes at the first replanning step. Writes ``results.md``,
+the detector flagged ``compose_adaptive``'s episodes at the first replanning step; with a baseline run's records, each
+mode against the same mode there (the effect of what the two runs differ in). Writes ``results.md``,
 ``results.json`` and ``results.png``. ``run.json`` beside the episodes file, when present, adds what the run chose
 before its test eval (α, verifier, the command) to the page; it changes no number.
 """
@@ -40,10 +41,28 @@ def _paired(a: dict[tuple, bool], b: dict[tuple, bool]) -> dict[str, Any] | None
             "difference": 100 * (only_a - only_b) / len(keys), "p": exact_mcnemar(only_a, only_b)}  # fmt: skip
 
 
-def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = None,
-                 reference: str = REFERENCE) -> dict[str, Any]:  # fmt: skip
+def against_baseline(records: list[dict[str, Any]], baseline: list[dict[str, Any]],
+                     tasks: dict[str, list[str]]) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Each mode of ``records`` against the same mode of another run's records (``baseline``, e.g. without a lever),
+    per split, over the episodes both ran from the same initial state (task and env seed)."""
+
+    def by_key(rs: list[dict[str, Any]], mode: str, ts: list[str]) -> dict[tuple, bool]:
+        return {(r["task"], r["env_seed"]): r["success"] for r in rs if r["mode"] == mode and r["task"] in ts}
+
+    modes = [m for m in dict.fromkeys(r["mode"] for r in records) if any(b["mode"] == m for b in baseline)]
+    out: dict[str, dict[str, Any]] = {}
+    for split, ts in tasks.items():
+        per = {m: p for m in modes if (p := _paired(by_key(records, m, ts), by_key(baseline, m, ts)))}
+        if per:
+            out[split] = per
+    return out
+
+
+def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = None, reference: str = REFERENCE,
+                 baseline: list[dict[str, Any]] | None = None) -> dict[str, Any]:  # fmt: skip
     """Every number of the report, from ``records`` (see :mod:`lerobot_rl2.evidence.records`); ``reference``: the
-    mode every other is compared with, episode by episode."""
+    mode every other is compared with, episode by episode; ``baseline``: another run's records, each mode compared
+    with its own there (:func:`against_baseline`)."""
     suites = sorted({r["suite"] for r in records})
     scales = sorted({r["scale"] for r in records})
     if len(suites) != 1 or len(scales) != 1:
@@ -73,7 +92,8 @@ def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = Non
     return {"suite": suites[0], "scale": scales[0], "modes": modes, "tasks": tasks,
             "seed_blocks": sorted({r["seed_block"] for r in records}), "seeds": sorted({r["seed"] for r in records}),
             "cells": cells, "averages": averages, "reference": reference, "paired": paired, "flagged": flagged,
-            "run": run or {}}  # fmt: skip
+            "run": run or {},
+            **({"baseline": against_baseline(records, baseline, tasks)} if baseline else {})}  # fmt: skip
 
 
 def _cell(c: dict[str, Any] | None) -> str:
@@ -105,6 +125,16 @@ def report_markdown(rep: dict[str, Any]) -> str:
                   f"| split | other mode | pairs | only `{ref}` | only other | difference (points) | p |",
                   "|---|---|---|---|---|---|---|"]  # fmt: skip
         for split, per in rep["paired"].items():
+            for m, c in per.items():
+                lines.append(f"| {split} | `{m}` | {c['pairs']} | {c['only_reference']} | {c['only_other']} | "
+                             f"{c['difference']:+.1f} | {_p(c['p'])} |")  # fmt: skip
+    if "baseline" in rep:
+        lines += ["", f"Against the baseline run (`{run.get('baseline', 'baseline')}`): each mode against the same "
+                  "mode there, episode by episode from the same initial state (task and env seed); exact McNemar "
+                  "test.", "",
+                  "| split | mode | pairs | only this run | only baseline | difference (points) | p |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for split, per in rep["baseline"].items():
             for m, c in per.items():
                 lines.append(f"| {split} | `{m}` | {c['pairs']} | {c['only_reference']} | {c['only_other']} | "
                              f"{c['difference']:+.1f} | {_p(c['p'])} |")  # fmt: skip
@@ -147,16 +177,23 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
     return lines
 
 
-def write_report(episodes: Path, output_dir: Path | None = None, reference: str = REFERENCE) -> Path:
-    """Compute the report of ``episodes`` (with ``run.json`` beside it, if any) and write ``results.md``,
-    ``results.json`` and ``results.png`` to ``output_dir`` (default: the episodes file's folder)."""
+def write_report(episodes: Path, output_dir: Path | None = None, reference: str = REFERENCE,
+                 baseline: Path | None = None) -> Path:  # fmt: skip
+    """Compute the report of ``episodes`` (with ``run.json`` beside it, if any; ``baseline``: another run's episodes
+    file, see :func:`against_baseline`) and write ``results.md``, ``results.json`` and ``results.png`` to
+    ``output_dir`` (default: the episodes file's folder)."""
     from lerobot_rl2.evidence.plotting import plot_report
 
     episodes = Path(episodes)
     out = Path(output_dir) if output_dir else episodes.parent
     out.mkdir(parents=True, exist_ok=True)
     info = episodes.parent / RUN_INFO
-    rep = build_report(load_episodes(episodes), json.loads(info.read_text()) if info.is_file() else None, reference)
+    run = json.loads(info.read_text()) if info.is_file() else {}
+    base = None
+    if baseline is not None:
+        base = load_episodes(Path(baseline))
+        run = {**run, "baseline": str(baseline)}
+    rep = build_report(load_episodes(episodes), run or None, reference, base)
     (out / "results.json").write_text(json.dumps(rep, indent=2) + "\n")
     (out / "results.md").write_text(report_markdown(rep))
     plot_report(rep, out / "results.png")

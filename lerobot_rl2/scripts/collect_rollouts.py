@@ -69,7 +69,8 @@ class CollectRolloutsConfig:
 def collect(cfg: CollectRolloutsConfig):
     from pathlib import Path
 
-    from lerobot_rl2.data.rollouts import collect_rollouts, load_reworded_tasks
+    from lerobot_rl2.data.rephrases import load_reworded_tasks
+    from lerobot_rl2.data.rollouts import collect_rollouts
     from lerobot_rl2.scripts.common import load_rl2_policy
 
     reworded = load_reworded_tasks(cfg.reworded_tasks) if cfg.reworded_tasks else None

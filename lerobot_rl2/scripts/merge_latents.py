@@ -10,7 +10,7 @@ the demos and the base's own rollouts at once::
 
 The rollouts' rewards follow the demos' convention with their success labels (a failed rollout is never terminal), so
 the critic sees failures that expert demos cannot show it. See
-:func:`~lerobot_rl2.data.extraction.merge_latent_datasets`.
+:mod:`lerobot_rl2.data.merging`.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ class MergeLatentsConfig:
 
 
 def run(cfg: MergeLatentsConfig) -> Path:
-    from lerobot_rl2.data.extraction import merge_latent_datasets
     from lerobot_rl2.data.inputs import check_writable
+    from lerobot_rl2.data.merging import merge_latent_datasets
 
     if not cfg.output_dir:
         raise SystemExit("rl2-merge-latents: give --output_dir=<folder for the merged dataset>")

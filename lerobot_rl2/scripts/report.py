@@ -1,6 +1,7 @@
 """``rl2-report``: success rates (95 % Wilson intervals) and paired tests of a run, from its episode records alone::
 
-    rl2-report --episodes=outputs/rl2_pipeline/episodes.jsonl [--output_dir=<folder>] [--reference=compose_always]
+    rl2-report --episodes=outputs/rl2_pipeline/episodes.jsonl [--output_dir=<folder>] [--reference=compose_always] \
+        [--baseline=<another run>/episodes.jsonl]
 
 Writes ``results.md``, ``results.json`` and ``results.png`` (default: beside the episodes file) and prints the page.
 ``run.json`` beside the episodes file (the pipeline writes it) adds the run's choices to the page. See
@@ -20,6 +21,8 @@ class ReportConfig:
     episodes: str = ""  # an episodes.jsonl (rl2-pipeline's <output_dir>/episodes.jsonl, or docs/results/*/)
     output_dir: str | None = None  # default: the episodes file's folder
     reference: str = "compose_adaptive"  # the mode every other is compared with, episode by episode
+    # another run's episodes.jsonl (e.g. without a lever): each mode against the same mode there, episode by episode
+    baseline: str | None = None
 
 
 def run(cfg: ReportConfig) -> Path:
@@ -29,7 +32,8 @@ def run(cfg: ReportConfig) -> Path:
     if not cfg.episodes:
         raise SystemExit("rl2-report: give --episodes=<path to episodes.jsonl>")
     try:
-        return write_report(Path(cfg.episodes), Path(cfg.output_dir) if cfg.output_dir else None, cfg.reference)
+        return write_report(Path(cfg.episodes), Path(cfg.output_dir) if cfg.output_dir else None, cfg.reference,
+                            Path(cfg.baseline) if cfg.baseline else None)  # fmt: skip
     except (RecordError, ValueError) as e:
         raise SystemExit(f"rl2-report: {e}") from None
 

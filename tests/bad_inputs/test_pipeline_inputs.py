@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_rl2.data.rollouts import load_reworded_tasks
+from lerobot_rl2.data.rephrases import load_reworded_tasks
 from lerobot_rl2.pipeline.stages import detector
 from lerobot_rl2.pipeline.wordings import unseen_wordings
 
@@ -94,6 +94,7 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     ({"suite": "libero"}, r"--suite='libero': choose one of \['metaworld', 'piperx'\]"),
     ({"verifier": "oracle"}, r"--verifier='oracle': choose one of \['contrastive', 'critic'\]"),
     ({"adaptive_fallback": "rl"}, r"--adaptive_fallback='rl': choose one of"),
+    ({"steering_data": "rollouts"}, r"--steering_data='rollouts': choose one of \['demos', 'demos\+rollouts'\]"),
     ({"stages": ["demos"], "redo": ["base"]}, r"--redo=\['base'\] names stages that --stages=\['demos'\] leaves out"),
 ])  # fmt: skip
 def test_bad_pipeline_options_are_refused_before_any_work(kwargs, message, tmp_path):

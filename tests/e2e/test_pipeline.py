@@ -350,3 +350,34 @@ def test_rephrase_fallback_collects_the_detectors_rollouts_in_rephrase_mode_with
     assert f"--policy.rephrases_path={p.cfg.rephrases_path} " in shlex.join(collect[0])  # the deployment's table
     vanilla = detector.collections(Pipeline(PipelineConfig(scale="smoke", output_dir=str(tmp_path / "v"))))[0]
     assert all("--policy.mode=vanilla" in argv for argv in vanilla)
+
+
+def test_steering_data_with_rollouts_trains_the_head_on_the_demos_and_the_bases_own_rollouts(smoke, tmp_path):
+    """--steering_data=demos+rollouts on a finished run: the latents stage is stale and runs again (the demos' latents
+    kept), collects the base's own rollouts on the in-domain tasks from training seeds, and the steering head trains
+    on the merge of both."""
+    import shutil
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos"))
+    demo_latents = (out / "latents" / "meta" / "info.json").stat().st_mtime_ns
+    mixed = PipelineConfig(scale="smoke", output_dir=str(out), steering_data="demos+rollouts")
+    assert Pipeline(mixed)._stale("latents")  # made for the demos only
+    _pipeline(out, "--steering_data=demos+rollouts", "--stages=[latents,steering]")
+    s = SCALES["smoke"]
+    assert (out / "latents" / "meta" / "info.json").stat().st_mtime_ns == demo_latents  # same inputs: kept
+    rollouts = LeRobotDatasetMetadata("local/r", root=out / "steering_rollouts")
+    assert rollouts.total_episodes == len(s.in_domain) * len(s.steering_rollout_seeds) * s.steering_rollout_episodes
+    parts = [LeRobotDatasetMetadata("local/p", root=out / p).total_frames for p in ("latents", "latents_rollouts")]
+    assert LeRobotDatasetMetadata("local/m", root=out / "latents_mixed").total_frames == sum(parts)
+    assert json.loads((out / "latents.done.json").read_text())["steering_data"] == "demos+rollouts"
+    train = json.loads((out / "steering/checkpoints/last/pretrained_model/train_config.json").read_text())
+    assert train["dataset"]["root"] == str(out / "latents_mixed") and train["steps"] == s.steering_steps
+    assert not (out / "verifier.done.json").exists()  # a later stage, of the demos-only head: stale
+    assert mixed.command() == f"rl2-pipeline --scale=smoke --steering_data=demos+rollouts --output_dir={out}"
+    assert not Pipeline(mixed)._stale("latents")
+    assert Pipeline(PipelineConfig(scale="smoke", output_dir=str(out)))._stale("latents")  # back to demos only

@@ -118,7 +118,7 @@ def test_a_resume_with_other_heads_is_refused_and_vanilla_rollouts_ignore_the_he
 def test_reworded_tasks_tell_the_env_another_instruction_and_nothing_else(rollouts_root, tiny_base_dirs, tmp_path):
     """``--reworded_tasks`` (how rollouts run Meta-World under other wordings): told its own instruction, a task
     gives the first collection's episodes bit for bit; told another, the same episodes record it and its latents."""
-    from lerobot_rl2.data.rollouts import save_reworded_tasks
+    from lerobot_rl2.data.rephrases import save_reworded_tasks
 
     _, first = rollouts_root
     told = {"same_words": (TASKS[0], "put the red cube on the towel"), "new_words": (TASKS[1], "plate up the carrot")}

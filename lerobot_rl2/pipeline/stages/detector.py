@@ -102,8 +102,7 @@ def collections(pipe: Pipeline) -> tuple[list[list[str]], list[Path]]:
             collect.append(pipe.rollouts_argv(list(specs), str(save_task_file(specs, path)), episodes, seeds,
                                                roots[-1], rephrases=reph))  # fmt: skip
         else:
-            from lerobot_rl2.data.rephrases import reworded
-            from lerobot_rl2.data.rollouts import save_reworded_tasks
+            from lerobot_rl2.data.rephrases import reworded, save_reworded_tasks
 
             told = reworded({task: pipe.instruction(task) for task in tasks}, table, suffix)
             save_reworded_tasks(told, path)

@@ -167,6 +167,34 @@ def test_another_reference_mode_is_compared_with_every_other_and_flags_stay_comp
         build_report(recs, reference="rephrase")
 
 
+def test_each_mode_is_compared_with_the_same_mode_of_a_baseline_run_from_the_same_initial_states(tmp_path):
+    t, f = True, False
+
+    def run(outcomes: dict[str, list[bool]], extra: int = 0) -> list[dict]:
+        recs = [_record(task="a_ood", split="ood", mode=m, episode_index=i, env_seed=10 + i, success=o)
+                for m, os_ in outcomes.items() for i, o in enumerate(os_)]  # fmt: skip
+        return recs + [_record(task="a_ood", split="ood", mode="compose_always", episode_index=99, env_seed=99 + k,
+                               success=True) for k in range(extra)]  # fmt: skip
+
+    this = run({"vanilla": [t, f, f, t, f], "compose_always": [t, t, f, f, t], "rephrase": [t, t, t, t, t]})
+    base = run({"vanilla": [t, f, f, t, f], "compose_always": [f, t, f, t, f]}, extra=1)  # one unpaired episode
+    rep = build_report(this, reference="compose_always", baseline=base)
+    assert set(rep["baseline"]["ood"]) == {"vanilla", "compose_always"}  # rephrase: not in the baseline
+    c = rep["baseline"]["ood"]["compose_always"]
+    assert (c["pairs"], c["only_reference"], c["only_other"], c["difference"]) == (5, 2, 1, 20.0)
+    assert c["p"] == pytest.approx(1.0)
+    v = rep["baseline"]["ood"]["vanilla"]
+    assert (v["pairs"], v["only_reference"], v["only_other"]) == (5, 0, 0)  # the same base: the same episodes
+    (tmp_path / "this").mkdir()
+    write_episodes(this, tmp_path / "this" / "episodes.jsonl")
+    write_episodes(base, tmp_path / "base.jsonl")
+    page = write_report(tmp_path / "this" / "episodes.jsonl", reference="compose_always",
+                        baseline=tmp_path / "base.jsonl").read_text()  # fmt: skip
+    assert f"Against the baseline run (`{tmp_path / 'base.jsonl'}`)" in page
+    assert "| ood | `compose_always` | 5 | 2 | 1 | +20.0 | 1.000 |" in page
+    assert "baseline" not in build_report(this, reference="compose_always")
+
+
 def test_write_report_is_deterministic_and_rl2_report_refuses_a_missing_file(tmp_path):
     recs = _records({("a", "vanilla"): [True, False], ("a", "compose_adaptive"): [True, True]}, flagged=[0, None])
     write_episodes(recs, tmp_path / "episodes.jsonl")
