@@ -11,7 +11,8 @@ in-domain tasks are screened beside them for reference. The episodes start at en
 
 Writes ``<run>/ood_screen/``: one lerobot-eval run per task, ``episodes.jsonl`` and ``screen.md``. A finished run of
 the same checkpoint, start seed and episode count is kept, so an interrupted screen resumes where it stopped.
-``--from_episodes=<dir>/episodes.jsonl`` writes ``<dir>/screen.md`` again from the records alone.
+``--from_episodes=<dir>/episodes.jsonl`` writes ``<dir>/screen.md`` again from the records alone. ``--verifier=critic``
+runs the steering head's checkpoint, its candidates ranked by its critic, in ``<run>/ood_screen_critic/`` instead.
 
 ``--pilot_modes=rephrase,compose_always`` then runs those modes on the kept tasks, ``--pilot_episodes`` each from the
 same seeds, and writes ``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla`` episodes and
@@ -51,6 +52,9 @@ def main() -> None:
     ap.add_argument("--pilot_modes", default=None, help="comma-separated modes to run on the kept tasks, e.g. "
                     "rephrase,compose_always (paired with the screen's vanilla episodes)")  # fmt: skip
     ap.add_argument("--pilot_episodes", type=int, default=50, help="episodes per kept task and pilot mode")
+    ap.add_argument("--verifier", default="contrastive", help="the run's verifier (rl2-pipeline --verifier): critic "
+                    "screens and pilots the steering head's checkpoint, ranked by its critic, in "
+                    "<run>/ood_screen_critic")  # fmt: skip
     ap.add_argument("--from_episodes", default=None, help="only write screen.md beside this episodes file")
     args = ap.parse_args()
     if args.from_episodes:
@@ -61,7 +65,8 @@ def main() -> None:
                          "the pilot's no more than the screen's (its episodes pair with the screen's)")  # fmt: skip
     if not args.output_dir:
         raise SystemExit("give --output_dir=<run> (a pipeline run), or --from_episodes=<episodes.jsonl>")
-    pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale, suite="piperx", jobs=args.jobs))
+    pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale, suite="piperx", jobs=args.jobs,
+                                   verifier=args.verifier))  # fmt: skip
     ckpt = pipe.verified_ckpt  # no mode run here uses the detector, so no need of the later stages
     if not (ckpt / "config.json").is_file():
         raise SystemExit(f"{ckpt} holds no rl2 checkpoint: run the pipeline up to its verifier stage first "
@@ -71,7 +76,7 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"--tasks names {unknown}, not PiperX tasks; choose from {list(TASKS)}")
     tasks = [*pipe.s.in_domain, *[t for t in ood if t not in pipe.s.in_domain]]
-    out = pipe.out / "ood_screen"
+    out = pipe.out / ("ood_screen" if args.verifier == "contrastive" else f"ood_screen_{args.verifier}")
     records = _evaluate(pipe, ckpt, "vanilla", tasks, args.episodes, out)
     print(write_screen(write_episodes(records, out / "episodes.jsonl")))
     if args.pilot_modes:
