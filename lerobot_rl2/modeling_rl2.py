@@ -62,6 +62,13 @@ class RL2Policy(PreTrainedPolicy):
     def __init__(self, config: RL2Config, dataset_stats: dict | None = None, dataset_meta: Any = None,
                  rl2_state: RL2State | None = None, **kwargs: Any):  # fmt: skip
         super().__init__(config)
+        # building draws its random initial weights from a fork of the caller's stream: what a mode samples after
+        # loading (lerobot-eval seeds first) does not depend on which heads the checkpoint holds
+        cuda = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=cuda):
+            self._build(config, dataset_meta, rl2_state)
+
+    def _build(self, config: RL2Config, dataset_meta: Any, rl2_state: RL2State | None) -> None:
         config.require_base()
         from lerobot_rl2.patches import install
 

@@ -132,3 +132,29 @@ def test_make_tiny_base_cli(tmp_path):
     assert (tmp_path / "b" / "model.safetensors").is_file()
     policy = RL2Policy(RL2Config(base_policy_path=str(tmp_path / "b"), push_to_hub=False))
     assert policy.config.chunk_size == 10
+
+
+def test_building_a_policy_draws_nothing_from_the_callers_random_stream(tiny_base_dirs):
+    """lerobot-eval seeds before it loads the policy: what a mode samples next must not depend on which heads the
+    checkpoint holds (a contrastive verifier, a detector), so that `vanilla` runs of two checkpoints of one base pair
+    episode for episode. The heads' initial weights still come from the caller's seed."""
+    from lerobot_rl2.configuration_rl2 import VerifierConfig
+    from lerobot_rl2.heads.calibration import RL2State
+
+    def build(seed: int, **kw) -> tuple[RL2Policy, torch.Tensor]:
+        torch.manual_seed(seed)
+        policy = RL2Policy(RL2Config(base_policy_path=str(tiny_base_dirs["smolvla"]), push_to_hub=False, **kw),
+                           **({"rl2_state": RL2State(contrastive_verifier=True)} if kw else {}))  # fmt: skip
+        return policy, torch.rand(4)
+
+    torch.manual_seed(0)
+    untouched = torch.rand(4)
+    plain, after_plain = build(0)
+    verified, after_verified = build(0, verifier=VerifierConfig(type="contrastive"))
+    torch.testing.assert_close(after_plain, untouched, rtol=0, atol=0)
+    torch.testing.assert_close(after_verified, untouched, rtol=0, atol=0)
+    assert hasattr(verified, "contrastive") and not hasattr(plain, "contrastive")
+    again, _ = build(0)
+    other, _ = build(1)
+    w = [next(p.steering.parameters()) for p in (plain, again, other)]
+    assert torch.equal(w[0], w[1]) and not torch.equal(w[0], w[2])

@@ -61,13 +61,19 @@ def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path):
     assert (tmp_path / "screen.md").read_text() == (SCREEN / "screen.md").read_text()
 
 
-def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path):
-    """The pilot's page is ``rl2-report --reference=compose_always`` of its committed episodes, byte for byte."""
-    pilot = SCREEN / "pilot"
+BASELINE = "--baseline=docs/results/piperx-small/ood_screen/pilot/episodes.jsonl"  # as given, from the repo root
+
+
+@pytest.mark.parametrize(("folder", "extra"), [("pilot", ()), ("pilot_rollouts", (BASELINE,)),
+                                             ("pilot_rollouts_critic", (BASELINE,))])
+def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path, folder, extra):
+    """A pilot's page is ``rl2-report --reference=compose_always`` of its committed episodes (a lever's pilot: with
+    ``--baseline`` the pilot without it), byte for byte."""
+    pilot = SCREEN / folder
     (tmp_path / "episodes.jsonl").write_bytes((pilot / "episodes.jsonl").read_bytes())
     cmd = [str(Path(sys.executable).parent / "rl2-report"), f"--episodes={tmp_path / 'episodes.jsonl'}",
-           "--reference=compose_always"]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+           "--reference=compose_always", *extra]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
     assert done.returncode == 0, done.stderr[-2000:]
     for name in ("results.md", "results.json"):
         assert (tmp_path / name).read_text() == (pilot / name).read_text(), name
