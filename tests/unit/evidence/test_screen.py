@@ -64,8 +64,9 @@ def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path):
 BASELINE = "--baseline=docs/results/piperx-small/ood_screen/pilot/episodes.jsonl"  # as given, from the repo root
 
 
-@pytest.mark.parametrize(("folder", "extra"), [("pilot", ()), ("pilot_rollouts", (BASELINE,)),
-                                             ("pilot_rollouts_critic", (BASELINE,))])
+@pytest.mark.parametrize(
+    ("folder", "extra"), [("pilot", ()), ("pilot_rollouts", (BASELINE,)), ("pilot_rollouts_critic", (BASELINE,))]
+)
 def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path, folder, extra):
     """A pilot's page is ``rl2-report --reference=compose_always`` of its committed episodes (a lever's pilot: with
     ``--baseline`` the pilot without it), byte for byte."""
