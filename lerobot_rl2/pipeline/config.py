@@ -205,6 +205,10 @@ class PipelineConfig:
     steering_data: str = "demos"
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
+    # the eval's OOD tasks and eval seeds, overriding the scale's (a published run with its own table, e.g. the
+    # OOD screen's kept tasks on eval seeds no earlier run read)
+    ood_tasks: list[str] | None = None
+    eval_seeds: list[int] | None = None
     # lerobot-eval runs (eval, alpha stages) and rollout collections (detector stage) made at a time, in processes
     # of their own; default: one per CPU core, at most 4 (an evaluation on CPU keeps about one core busy). 1: one
     # after another (lerobot-eval in this process). A run's result does not depend on it
@@ -218,6 +222,12 @@ class PipelineConfig:
             raise ValueError(f"--jobs={self.jobs}: give at least 1 (runs made at a time)")
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
+        if self.ood_tasks is not None and not self.ood_tasks:
+            raise ValueError("--ood_tasks is empty: name the eval's OOD tasks, or leave it out for the scale's")
+        if self.ood_tasks:
+            self._check_ood_tasks()
+        if self.eval_seeds is not None and (not self.eval_seeds or min(self.eval_seeds) < 0):
+            raise ValueError(f"--eval_seeds={self.eval_seeds}: give eval seeds >= 0, or leave it out for the scale's")
         if self.suite not in SUITES:
             raise ValueError(f"--suite={self.suite!r}: choose one of {sorted(SUITES)}")
         if self.scale not in SUITES[self.suite].scales:
@@ -251,6 +261,18 @@ class PipelineConfig:
 
         check_writable(self.output_dir, "--output_dir")
 
+    def _check_ood_tasks(self) -> None:
+        """``--ood_tasks`` must name tasks of the suite's env (PiperX: the sim's), none of them in-domain."""
+        trained = [t for t in self.ood_tasks if t in self.suite_spec.scales[self.scale].in_domain]
+        if trained:
+            raise ValueError(f"--ood_tasks names the in-domain tasks {trained}: the eval runs them as in-domain")
+        if self.suite_spec.env_type == "piperx":
+            from lerobot_rl2.sim.tasks import TASKS
+
+            unknown = [t for t in self.ood_tasks if t not in TASKS]
+            if unknown:
+                raise ValueError(f"--ood_tasks names {unknown}, not PiperX tasks; choose from {sorted(TASKS)}")
+
     @property
     def suite_spec(self) -> Suite:
         return SUITES[self.suite]
@@ -258,12 +280,15 @@ class PipelineConfig:
     @property
     def sizes(self) -> Scale:
         s = self.suite_spec.scales[self.scale]
-        return s if self.eval_episodes is None else replace(s, eval_episodes=self.eval_episodes)
+        given = {"eval_episodes": self.eval_episodes, "ood": self.ood_tasks, "eval_seeds": self.eval_seeds}
+        return replace(s, **{k: v for k, v in given.items() if v is not None})
 
     def command(self) -> str:
         """The rl2-pipeline command line of this run (for the report)."""
         extra = "" if self.suite == "piperx" else f" --suite={self.suite}"
         extra += "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
+        extra += "" if self.ood_tasks is None else f" --ood_tasks='[{','.join(self.ood_tasks)}]'"
+        extra += "" if self.eval_seeds is None else f" --eval_seeds='[{','.join(map(str, self.eval_seeds))}]'"
         extra += "" if self.verifier == "contrastive" else f" --verifier={self.verifier}"
         default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
         extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"

@@ -94,6 +94,10 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     ({"suite": "libero"}, r"--suite='libero': choose one of \['metaworld', 'piperx'\]"),
     ({"verifier": "oracle"}, r"--verifier='oracle': choose one of \['contrastive', 'critic'\]"),
     ({"adaptive_fallback": "rl"}, r"--adaptive_fallback='rl': choose one of"),
+    ({"ood_tasks": []}, r"--ood_tasks is empty: name the eval's OOD tasks"),
+    ({"ood_tasks": ["cube_in_toolbox"]}, r"--ood_tasks names the in-domain tasks \['cube_in_toolbox'\]"),
+    ({"ood_tasks": ["tape_in_tolbox"]}, r"--ood_tasks names \['tape_in_tolbox'\], not PiperX tasks; choose from"),
+    ({"eval_seeds": [-1]}, r"--eval_seeds=\[-1\]: give eval seeds >= 0"),
     ({"steering_data": "rollouts"}, r"--steering_data='rollouts': choose one of \['demos', 'demos\+rollouts'\]"),
     ({"stages": ["demos"], "redo": ["base"]}, r"--redo=\['base'\] names stages that --stages=\['demos'\] leaves out"),
 ])  # fmt: skip

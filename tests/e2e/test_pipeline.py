@@ -381,3 +381,18 @@ def test_steering_data_with_rollouts_trains_the_head_on_the_demos_and_the_bases_
     assert mixed.command() == f"rl2-pipeline --scale=smoke --steering_data=demos+rollouts --output_dir={out}"
     assert not Pipeline(mixed)._stale("latents")
     assert Pipeline(PipelineConfig(scale="smoke", output_dir=str(out)))._stale("latents")  # back to demos only
+
+
+def test_ood_tasks_and_eval_seeds_override_the_scales_and_the_command_records_them(tmp_path):
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    out = tmp_path / "run"
+    cfg = PipelineConfig(output_dir=str(out), ood_tasks=["tape_in_toolbox", "carrot_on_plate_dim_light"],
+                         eval_seeds=[6, 7], eval_episodes=67)  # fmt: skip
+    p = Pipeline(cfg)
+    small = SCALES["small"]
+    assert (p.s.ood, p.s.eval_seeds, p.s.eval_episodes) == (cfg.ood_tasks, [6, 7], 67)
+    assert p.s.in_domain == small.in_domain and p.s.base_steps == small.base_steps  # the rest: the scale's
+    assert {(t, k) for _, t, k in p.eval_runs()} == {(t, k) for t in [*small.in_domain, *cfg.ood_tasks] for k in (6, 7)}
+    assert cfg.command() == (f"rl2-pipeline --scale=small --eval_episodes=67 --ood_tasks='[tape_in_toolbox,"
+                             f"carrot_on_plate_dim_light]' --eval_seeds='[6,7]' --output_dir={out}")  # fmt: skip
