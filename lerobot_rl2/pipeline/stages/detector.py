@@ -34,7 +34,8 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
             f.write(f"\nno failure detector: {e}\n")
         return {"detector_problem": str(e), **fallback}
     pipe.sh("detector", "rl2-train-detector", f"--rollouts=[{','.join(map(str, roots))}]",
-            f"--policy.path={pipe.verified_ckpt}", f"--output_dir={pipe.out / 'detector'}",
+            f"--policy.path={pipe.verified_ckpt}", f"--policy.rephrases_path={pipe.cfg.rephrases_path}",
+            f"--output_dir={pipe.out / 'detector'}",
             f"--policy.sampling.adaptive_fallback={pipe.cfg.adaptive_fallback}",
             f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
             f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",
