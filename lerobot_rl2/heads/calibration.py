@@ -25,7 +25,6 @@ from lerobot_rl2.heads.conformal import COMBINED_BAND
 
 STATE_FILE = "rl2_state.json"
 FORMAT = 1
-MONOTONE_TOLERANCE = 1e-5  # a band may rise with α by float rounding only
 
 
 class CalibrationError(ValueError):
@@ -66,12 +65,6 @@ class DetectorCalibration:
                 if values.ndim != 1 or len(values) == 0 or np.isnan(values).any():
                     raise CalibrationError(f"{w}: detector.bands[{task!r}][{a}] must be a non-empty list of "
                                            "numbers, no NaN (a NaN band never flags: steering off)")  # fmt: skip
-            ordered = [np.asarray(per[a], dtype=np.float64) for a in alphas]
-            for lo, hi, a_lo, a_hi in zip(ordered, ordered[1:], alphas, alphas[1:], strict=False):
-                n = min(len(lo), len(hi))
-                if (hi[:n] > lo[:n] + MONOTONE_TOLERANCE * np.maximum(1.0, np.abs(lo[:n]))).any():
-                    raise CalibrationError(f"{w}: detector.bands[{task!r}] rises from α={a_lo} to α={a_hi}; a "
-                                           "conformal band narrows as α grows (1 - α coverage)")  # fmt: skip
         named = [("detector.alpha", self.alpha), ("detector.unseen_alpha", self.unseen_alpha),
                  *((f"detector.task_alphas[{t!r}]", a) for t, a in self.task_alphas.items())]  # fmt: skip
         for name, a in named:

@@ -6,7 +6,9 @@ length) are split into D1 (fits the mean curve μ_t and the modulation h_t) and 
 With k = ⌈(|D1| + 1)(1 − α)⌉, h_t is the pointwise max |s_i(t) − μ_t| over the D1 curves whose sup-deviation
 is at most the k-th smallest (all of D1 when k > |D1|). The bandwidth is the (1 − α) quantile of
 max_t (s_j(t) − μ_t)/h_t over D2, and the band is μ_t + bw·h_t: a fresh successful curve stays under it
-everywhere with probability ≈ 1 − α. A rollout is flagged at the first t with s(t) ≥ band(t).
+everywhere with probability ≈ 1 − α. A rollout is flagged at the first t with s(t) ≥ band(t). Each α's band is
+calibrated on its own (h_t and the bandwidth both depend on α), so the bands of two α need not be nested: a larger
+α's band may lie above a smaller one's at some steps.
 
 Bands are defined on inference (replanning) steps; :func:`band_at_env_step` reads one at env steps when the
 policy replans every ``n_action_steps`` (linear, as RL2-VLA's ``np.interp``). Past its end a band holds its last

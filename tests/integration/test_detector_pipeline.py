@@ -263,9 +263,10 @@ def test_calibrations_are_validated_by_name():
     nan = {"*": {0.1: np.array([np.nan, 1.0])}}
     with pytest.raises(CalibrationError, match=r"bands\['\*'\]\[0.1\] must be a non-empty list of numbers, no NaN"):
         _calibration(bands=nan)
+    # each α's band is calibrated on its own, so a larger α's may lie above a smaller one's (SAFE's bands are not
+    # nested): such a calibration is what rl2-train-detector writes, and it loads
     rising = {"*": {0.1: np.array([1.0, 1.0]), 0.2: np.array([1.0, 1.5])}}
-    with pytest.raises(CalibrationError, match=r"bands\['\*'\] rises from α=0.1 to α=0.2"):
-        _calibration(bands=rising)
+    assert _calibration(bands=rising).band("new task", alpha=0.2).tolist() == [1.0, 1.5]
     with pytest.raises(CalibrationError, match=r"bands\['a'\] has α \[0.1\], the others \[0.1, 0.2\]"):
         _calibration(bands={**_calibration().bands, "a": {0.1: np.ones(2)}})
     with pytest.raises(CalibrationError, match=r'needs the combined band "\*"'):
