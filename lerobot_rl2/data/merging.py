@@ -70,8 +70,9 @@ def merge_latent_datasets(roots: list[Path], out: Path, repo_id: str) -> Path:
     parts = [{"root": str(r), "fingerprint": dataset_fingerprint(r), "identity": m.get("identity"),
               "reward_source": m.get("reward_source"), "frames": lm.total_frames}
              for r, m, lm in zip(roots, metas, lmetas, strict=True)]  # fmt: skip
+    # of content, not of where the parts lie: a moved run keeps its merge
     identity = {"base_fingerprint": metas[0]["identity"]["base_fingerprint"],
-                "merged": [{k: p[k] for k in ("root", "fingerprint")} for p in parts]}  # fmt: skip
+                "merged": [p["fingerprint"] for p in parts]}  # fmt: skip
     done = out / "meta" / META_FILE
     if done.is_file():
         if json.loads(done.read_text()).get("identity") == identity:

@@ -87,6 +87,8 @@ class ExtractionError(ValueError):
 IDENTITY_FILE = "rl2_identity.json"  # in the work dir: what its batches were computed from
 # settings that change a batch's boundaries but not a finished dataset's values
 BATCHING = ("batch_size",)
+# where the base lies: its weights' fingerprint is compared instead, so a moved run (or base) keeps its latents
+LOCATION = ("base_policy_path",)
 
 
 def extraction_identity(cfg: ExtractLatentsConfig, dataset_root: Path, base_dir: Path) -> dict:
@@ -285,6 +287,20 @@ def assemble(cfg: ExtractLatentsConfig, dataset, work: Path, latent_dim: int, ou
     return out
 
 
+def _claim_work_dir(work: Path, identity: dict) -> Path:
+    """``work``, made or resumed for ``identity``: batches of other inputs, or of unknown origin, are refused."""
+    work.mkdir(parents=True, exist_ok=True)
+    if (work / IDENTITY_FILE).is_file():
+        stored = json.loads((work / IDENTITY_FILE).read_text())
+        check_identity(stored, identity, work, "latent batches", ignore=LOCATION)
+    elif any(work.glob("batch-*.safetensors")):
+        raise ExtractionError(f"{work} holds latent batches of unknown origin (no {IDENTITY_FILE}): delete it to "
+                              "start over, or give another --work_dir")  # fmt: skip
+    else:
+        (work / IDENTITY_FILE).write_text(json.dumps(identity, indent=2))
+    return work
+
+
 def run(cfg: ExtractLatentsConfig) -> Path:
     from accelerate import PartialState
 
@@ -307,7 +323,7 @@ def run(cfg: ExtractLatentsConfig) -> Path:
     identity = extraction_identity(cfg, Path(dataset.root), base_dir)
     if (out / "meta" / META_FILE).is_file():
         stored = json.loads((out / "meta" / META_FILE).read_text()).get("identity", {})
-        check_identity(stored, identity, out, "rl2 latents", ignore=BATCHING)
+        check_identity(stored, identity, out, "rl2 latents", ignore=BATCHING + LOCATION)
         print(f"{out} already complete (same inputs); nothing to do")
         return out
     if rollout_columns(dataset) is not None and not any(
@@ -321,15 +337,7 @@ def run(cfg: ExtractLatentsConfig) -> Path:
                                         dtype=cfg.base_dtype)  # fmt: skip
     pre, post = load_base_processors(base_dir)
     extractor = LatentExtractor(policy, pre, post, cfg.latent, seed=cfg.seed)
-    work = Path(cfg.work_dir or f"{out}.parts")
-    work.mkdir(parents=True, exist_ok=True)
-    if (work / IDENTITY_FILE).is_file():
-        check_identity(json.loads((work / IDENTITY_FILE).read_text()), identity, work, "latent batches")
-    elif any(work.glob("batch-*.safetensors")):
-        raise ExtractionError(f"{work} holds latent batches of unknown origin (no {IDENTITY_FILE}): delete it to "
-                              "start over, or give another --work_dir")  # fmt: skip
-    else:
-        (work / IDENTITY_FILE).write_text(json.dumps(identity, indent=2))
+    work = _claim_work_dir(Path(cfg.work_dir or f"{out}.parts"), identity)
     (work / "config.json").write_text(json.dumps(draccus.encode(cfg), indent=2, default=str))
     compute_batches(cfg, dataset, extractor, work)
     if state.is_main_process:

@@ -192,7 +192,9 @@ def test_a_finished_output_from_another_base_is_refused_naming_both(uninterrupte
               f"--output_dir={uninterrupted}", "--batch_size=4"], check=False)  # fmt: skip
     assert r.returncode != 0
     assert f"{uninterrupted} holds rl2 latents made from other inputs or settings" in r.stderr
-    assert "base_fingerprint: '" in r.stderr and "base_policy_path: " in r.stderr and "another --output_dir" in r.stderr
+    # the weights decide, not where they lie (a moved run keeps its latents): the fingerprints are named
+    assert "base_fingerprint: '" in r.stderr and "another --output_dir" in r.stderr
+    assert "base_policy_path: " not in r.stderr
     same = _cli(["--repo_id=local/toy", f"--root={toy_dataset}", f"--base_policy_path={tiny_base_dirs['pi0']}",
                  f"--output_dir={uninterrupted}", "--batch_size=8"])  # fmt: skip
     assert "already complete (same inputs)" in same.stdout  # the batch size does not change a finished dataset

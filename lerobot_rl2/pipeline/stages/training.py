@@ -4,11 +4,14 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
 from lerobot_rl2.pipeline.config import DEMOS_REPO
 from lerobot_rl2.pipeline.runner import Pipeline
+
+logger = logging.getLogger(__name__)
 
 
 def demos(pipe: Pipeline) -> None:
@@ -77,15 +80,22 @@ def extract_argv(pipe: Pipeline, repo_id: str, root: Path, out: Path) -> list[st
 
 
 def steering(pipe: Pipeline) -> None:
+    import shutil
+
     s = pipe.s
     train_dir = pipe.out / "steering"
+    repo_id, root = pipe.steering_latents
     last = train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.is_file():
-        pipe.sh("steering", "lerobot-train", f"--config_path={last}", "--resume=true")
-        return
+        made = json.loads(last.read_text())["dataset"]
+        if made.get("repo_id") == repo_id and Path(made.get("root") or "").name == root.name:
+            pipe.sh("steering", "lerobot-train", f"--config_path={last}", "--resume=true")  # interrupted: resume
+            return
+        logger.warning("%s trained on %s (now %s): training it again", train_dir, made.get("root"), root)
+        shutil.rmtree(train_dir)
     pipe.sh("steering", "lerobot-train", "--policy.type=rl2", f"--policy.base_policy_path={pipe.base_ckpt}",
-            *pipe.head_args(), f"--dataset.repo_id={pipe.steering_latents[0]}",
-            f"--dataset.root={pipe.steering_latents[1]}", f"--steps={s.steering_steps}",
+            *pipe.head_args(), f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}", f"--steps={s.steering_steps}",
             f"--batch_size={s.steering_batch}", f"--save_freq={max(1, s.steering_steps // 4)}", "--num_workers=0",
             "--policy.push_to_hub=false", f"--policy.device={pipe.cfg.device}", f"--output_dir={train_dir}",
             "--wandb.enable=false", "--log_freq=100")  # fmt: skip
