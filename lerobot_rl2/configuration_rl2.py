@@ -132,13 +132,16 @@ class DetectorConfig:
     # α of the combined band, for instructions without a band of their own (None: the checkpoint's)
     unseen_alpha: float | None = None
     band: str = "per_task"  # per_task (falls back to the combined band for unknown instructions) | combined
+    # also flag a whole episode whose first-step latent is novel at this α (lerobot_rl2.heads.novelty; None: SAFE alone)
+    novelty_alpha: float | None = None
 
     def __post_init__(self) -> None:
         _choice("detector.type", self.type, DETECTOR_TYPES)
         _choice("detector.band", self.band, ("per_task", "combined"))
         if self.step_agg is not None:
             LatentConfig(step_agg=self.step_agg)  # validates the spec
-        for name, a in (("alpha", self.alpha), ("unseen_alpha", self.unseen_alpha)):
+        for name in ("alpha", "unseen_alpha", "novelty_alpha"):
+            a = getattr(self, name)
             if a is not None and (isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a < 1.0):
                 raise RL2ConfigError(f"--policy.detector.{name} must be in (0, 1), got {a!r}.")
 

@@ -42,6 +42,7 @@ from lerobot_rl2.heads.contrastive import ContrastiveVerifierModel
 from lerobot_rl2.heads.detector import make_detector
 from lerobot_rl2.heads.host_memory import keep_freed_memory
 from lerobot_rl2.heads.networks import SteeringBatch, network_param_groups
+from lerobot_rl2.heads.novelty import NoveltyTest
 from lerobot_rl2.heads.verifiers import Verifier, make_verifier
 from lerobot_rl2.inference.planner import Planner, StepTelemetry
 from lerobot_rl2.inference.rtc import RTCGuidance, check_rtc_call, leftover_rows, make_rtc_processor
@@ -97,6 +98,7 @@ class RL2Policy(PreTrainedPolicy):
         object.__setattr__(self, "_batches", SteeringBatches(config, vla))
         planner = Planner(config, vla.generator(config, self.steering), self._make_verifier(), self.detector)
         object.__setattr__(self, "_planner", planner)
+        planner.novelty = self._novelty_test()
         if dataset_meta is not None and config.latent_source == "dataset":
             check_latent_columns(dataset_meta, config, vla.extractor.latent_dim, base_dir, vla.missing_latents_hint)
         self.init_rtc_processor()
@@ -114,6 +116,18 @@ class RL2Policy(PreTrainedPolicy):
             for name in ("alpha", "unseen_alpha"):
                 if getattr(config.detector, name) is not None:
                     calibration.check_alpha(getattr(config.detector, name), f"--policy.detector.{name}")
+
+    def _novelty_test(self) -> tuple[NoveltyTest, float] | None:
+        """(test, α) the gate runs with ``--policy.detector.novelty_alpha``; None without it (SAFE's band alone)."""
+        alpha, calibration = self.config.detector.novelty_alpha, self.rl2_state.detector
+        if alpha is None or self.config.mode != "compose_adaptive":
+            return None
+        if calibration is None or calibration.novelty is None:
+            raise ValueError(
+                "--policy.detector.novelty_alpha needs a novelty test in the checkpoint, and this one has none: "
+                "re-run rl2-train-detector with --novelty_rollouts=<in-domain rollouts>, or leave novelty_alpha unset."
+            )
+        return calibration.novelty, calibration.novelty.check_alpha(alpha, "--policy.detector.novelty_alpha")
 
     def _make_verifier(self) -> Verifier:
         """The verifier of ``--policy.verifier.type`` (the contrastive one's weights are a submodule: saved)."""
@@ -234,14 +248,18 @@ class RL2Policy(PreTrainedPolicy):
         self._planner.detector = self.detector
 
     def set_detector_bands(self, bands: dict[str, dict[float, Any]], alpha: float | None = None,
-                           replan_steps: int | None = None, unseen_alpha: float | None = None) -> None:  # fmt: skip
+                           replan_steps: int | None = None, unseen_alpha: float | None = None,
+                           novelty: NoveltyTest | None = None) -> None:  # fmt: skip
         """Install calibrated conformal bands ``{instruction or "*": {alpha: values on inference steps}}`` (every
         task with the same alphas; shorter bands are edge-padded) and the α that runs (``unseen_alpha``: for
-        instructions without a band of their own; see :mod:`lerobot_rl2.heads.calibration`). Run-time α overrides in the
-        config are cleared: they named the old bands' α."""
+        instructions without a band of their own; see :mod:`lerobot_rl2.heads.calibration`), and the first-step
+        ``novelty`` test when there is one. Run-time α overrides in the config are cleared: they named the old
+        bands' α."""
         calibration = make_calibration(bands, replan_steps or self.config.n_action_steps, alpha, unseen_alpha)
+        calibration.novelty = novelty
         self.rl2_state.detector = calibration
         self.config.detector.alpha = self.config.detector.unseen_alpha = None
+        self._planner.novelty = self._novelty_test()
 
     def set_detector_band(self, band: Any, alpha: float = 0.1) -> None:
         """One band for every task (the combined band only)."""

@@ -8,7 +8,7 @@ replans every ``replan_steps`` env steps (+inf never flags, -inf always does; Na
 of the instructions with a band of their own,
 ``task_alphas`` overrides it per instruction, ``unseen_alpha`` is the combined band's (all chosen by
 ``rl2-train-detector`` and ``rl2-pipeline``'s alpha stage; ``--policy.detector.alpha`` / ``unseen_alpha`` override
-them at run time).
+them at run time). ``novelty`` (optional) is the first-step novelty test (:mod:`lerobot_rl2.heads.novelty`).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_rl2.heads.conformal import COMBINED_BAND
+from lerobot_rl2.heads.novelty import NoveltyError, NoveltyTest
 
 STATE_FILE = "rl2_state.json"
 FORMAT = 1
@@ -46,6 +47,7 @@ class DetectorCalibration:
     alpha: float
     unseen_alpha: float | None = None
     task_alphas: dict[str, float] = field(default_factory=dict)
+    novelty: NoveltyTest | None = None  # the first-step novelty test (lerobot_rl2.heads.novelty), when calibrated
     where: str = "detector calibration"  # for errors: the file it came from
 
     def __post_init__(self) -> None:
@@ -114,10 +116,13 @@ class DetectorCalibration:
         return np.asarray(per[key], dtype=np.float32)
 
     def to_json(self) -> dict[str, Any]:
-        return {"replan_steps": self.replan_steps, "alpha": self.alpha, "unseen_alpha": self.unseen_alpha,
-                "task_alphas": dict(self.task_alphas),
-                "bands": {t: {repr(a): [float(x) for x in np.asarray(b).reshape(-1)] for a, b in sorted(per.items())}
-                          for t, per in self.bands.items()}}  # fmt: skip
+        out = {"replan_steps": self.replan_steps, "alpha": self.alpha, "unseen_alpha": self.unseen_alpha,
+               "task_alphas": dict(self.task_alphas),
+               "bands": {t: {repr(a): [float(x) for x in np.asarray(b).reshape(-1)] for a, b in sorted(per.items())}
+                         for t, per in self.bands.items()}}  # fmt: skip
+        if self.novelty is not None:
+            out["novelty"] = self.novelty.to_json()
+        return out
 
     @classmethod
     def from_json(cls, data: Any, where: str) -> DetectorCalibration:
@@ -144,8 +149,12 @@ class DetectorCalibration:
         task_alphas = data.get("task_alphas") or {}
         if not isinstance(task_alphas, dict):
             raise CalibrationError(f"{where}: detector.task_alphas must map instructions to α")
+        try:
+            novelty = None if data.get("novelty") is None else NoveltyTest.from_json(data["novelty"], where)
+        except NoveltyError as e:
+            raise CalibrationError(str(e)) from None
         return cls(bands=bands, replan_steps=data["replan_steps"], alpha=_alpha(data["alpha"], f"{where}: detector"
-                   ".alpha"), unseen_alpha=data.get("unseen_alpha"), task_alphas=dict(task_alphas),
+                   ".alpha"), unseen_alpha=data.get("unseen_alpha"), task_alphas=dict(task_alphas), novelty=novelty,
                    where=where)  # fmt: skip
 
 

@@ -7,7 +7,8 @@
 3. bands (:func:`lerobot_rl2.heads.conformal.calibrate_band`) are calibrated on the *successful* validation
    rollouts, per task and combined, for every α; balanced accuracy, TPR / TNR and the mean detection time are
    measured on all validation rollouts; :func:`lerobot_rl2.heads.conformal.select_alphas` keeps the top-k α. With
-   ``detect_by`` < 1 a failure counts as detected only when flagged early enough for steering to act.
+   ``detect_by`` < 1 a failure counts as detected only when flagged early enough for steering to act;
+4. optionally, the first-step novelty test is fitted on in-domain rollouts (:func:`fit_novelty_test`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from lerobot_rl2.heads.conformal import (
     select_alphas,
 )
 from lerobot_rl2.heads.detector import FailureDetector, detector_loss, make_detector
+from lerobot_rl2.heads.novelty import NoveltyTest, fit_novelty
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +142,18 @@ def split_rollouts(rollouts: list[Rollout], train_fraction: float = 0.6, seed: i
 def sequences(rollouts: list[Rollout], step_agg: str) -> list[torch.Tensor]:
     """Per rollout, the detector's latent at every inference step (T, D) with the given step aggregation."""
     return [step_aggregate(torch.from_numpy(r.per_step).transpose(0, 1), step_agg) for r in rollouts]
+
+
+def first_steps(rollouts: list[Rollout], step_agg: str) -> np.ndarray:
+    """(N, D): the detector's latent at each rollout's first replanning step."""
+    return np.stack([s[0].numpy() for s in sequences(rollouts, step_agg)])
+
+
+def fit_novelty_test(known: list[Rollout], step_agg: str, train_fraction: float = 0.6, seed: int = 0) -> NoveltyTest:
+    """The first-step novelty test (:mod:`lerobot_rl2.heads.novelty`) from in-domain rollouts, split as the
+    detector's are (stratified by task and outcome): the train part is the reference, the rest calibrates it."""
+    reference, calibration = split_rollouts(known, train_fraction, seed)
+    return fit_novelty(first_steps(reference, step_agg), first_steps(calibration, step_agg))
 
 
 def _pad(seqs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

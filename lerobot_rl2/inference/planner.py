@@ -10,7 +10,8 @@ Everything else is here, once. One replanning step (:meth:`Planner.plan`), for B
 2. the generator's *probe* gives the latents: the steering head's observation per prompt and the detector's
    (prompt 0) (line 1);
 3. the gate (:meth:`Planner.gate`, lines 2-3): in ``compose_adaptive`` the detector's score against the conformal
-   band at this step, per observation;
+   band at this step, per observation (and, with ``--policy.detector.novelty_alpha``, the first step's novelty
+   test, which flags a novel episode at every step);
 4. the generator's candidates (lines 4-14): the mode's, composed where the gate flags; an unflagged observation
    gets its fallback (``--policy.sampling.adaptive_fallback``: ``vanilla``, the base acting alone with no
    candidates and no verifier, or ``rephrase``'s candidates);
@@ -192,13 +193,17 @@ class Planner:
         self.verifier = verifier
         self.detector = detector
         self.last_latents: dict[str, Tensor] | None = None  # the last step's probe latents (Probe.latents)
+        # (test, α) of the first-step novelty test (lerobot_rl2.heads.novelty), or None: SAFE's band alone
+        self.novelty: tuple[Any, float] | None = None
+        self._novel: Tensor | None = None  # the episode's novelty flags, from its first step
 
     @property
     def mode(self) -> str:
         return self.cfg.mode
 
-    def gate(self, e_det: Tensor, band: Tensor | None, b: int) -> Gate:
-        """Lines 2-3: s_t = f_ψ(e_0:t) against the band δ_t, per observation (``compose_adaptive`` only)."""
+    def gate(self, e_det: Tensor, band: Tensor | None, b: int, step: int = 0) -> Gate:
+        """Lines 2-3: s_t = f_ψ(e_0:t) against the band δ_t, per observation (``compose_adaptive`` only); with a
+        novelty test (:attr:`novelty`), an episode whose first step is novel is flagged at every step."""
         if self.mode != "compose_adaptive":
             return Gate(torch.zeros(b, dtype=torch.bool), [self.mode] * b, [None] * b, [None] * b)
         if band is None:
@@ -206,6 +211,11 @@ class Planner:
         device = next(self.detector.parameters()).device
         score = self.detector.step(e_det.to(device)).cpu().reshape(b)
         flagged = score >= band.cpu().reshape(b)
+        if self.novelty is not None:
+            if step == 0 or self._novel is None or len(self._novel) != b:
+                test, alpha = self.novelty
+                self._novel = torch.from_numpy(test.flags(e_det.float().cpu().numpy(), alpha))
+            flagged = flagged | self._novel
         branch = ["compose" if f else self.cfg.sampling.adaptive_fallback for f in flagged.tolist()]
         return Gate(flagged, branch, [float(v) for v in score], [float(v) for v in band])
 
@@ -223,7 +233,7 @@ class Planner:
         b = len(prompts)
         probe = self.generator.probe(batch, prompts, p, s, guidance=guidance)
         self.last_latents = probe.latents
-        gate = self.gate(probe.latents["detector_latent"], band, b)
+        gate = self.gate(probe.latents["detector_latent"], band, b, step)
         chosen: list[Tensor | None] = [None] * b
         p_idx, s_idx, cands, weights = [0] * b, [0] * b, [None] * b, [None] * b
         for g in self.generator.candidates(batch, prompts, probe, gate.flagged):

@@ -38,6 +38,9 @@ class TrainDetectorConfig:
     # a failed validation rollout counts as detected when flagged within this fraction of its steps (1.0: anywhere,
     # the paper's rule, which favours late, sure detections; steering needs to start early enough to act)
     detect_by: float = 1.0
+    # in-domain rollouts (rl2-collect-rollouts roots) that fit the first-step novelty test (lerobot_rl2.heads.novelty);
+    # empty: no test (--policy.detector.novelty_alpha then has nothing to run)
+    novelty_rollouts: list[str] = field(default_factory=list)
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -89,21 +92,13 @@ def run(cfg: TrainDetectorConfig) -> dict:
 
     check_writable(cfg.output_dir, "--output_dir")
     from lerobot_rl2.data.inputs import dataset_fingerprint
-    from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
+    from lerobot_rl2.data.rollouts import RolloutError
     from lerobot_rl2.evidence.plotting import plot_detector
-    from lerobot_rl2.heads.detector_training import train_and_calibrate
+    from lerobot_rl2.heads.detector_training import fit_novelty_test, train_and_calibrate
     from lerobot_rl2.scripts.common import load_rl2_policy, rl2_config_from_path
 
-    rollouts, metas = [], []
-    for root in cfg.rollouts:
-        r, m = load_rollouts(root)
-        rollouts += r
-        metas.append(m)
-    for m in metas[1:]:
-        if (m["base_policy_path"], m["latent"], m["n_action_steps"]) != (
-            metas[0]["base_policy_path"], metas[0]["latent"], metas[0]["n_action_steps"]):  # fmt: skip
-            raise RolloutError("the rollout datasets were collected with different bases / latents / replanning rates")
-    meta = metas[0]
+    rollouts, meta = _load_all(cfg.rollouts)
+    known = _load_all(cfg.novelty_rollouts, meta)[0] if cfg.novelty_rollouts else None
     path = cfg._policy_path or meta["base_policy_path"]
     pcfg = rl2_config_from_path(path, [*cfg._policy_overrides, f"--device={cfg.device}"])
     _check_rollouts_base(pcfg, meta)
@@ -124,9 +119,11 @@ def run(cfg: TrainDetectorConfig) -> dict:
     policy = load_rl2_policy(pcfg)
     pcfg.detector.lr, pcfg.detector.lambda_reg, pcfg.detector.band = result.lr, result.lambda_reg, cfg.band
     policy.set_detector(result.model, step_agg=result.step_agg)
+    novelty = None if known is None else fit_novelty_test(known, result.step_agg, cfg.train_fraction)
     policy.set_detector_bands({t: {a: b.upper for a, b in per.items()} for t, per in result.bands.items()},
                               alpha=result.alpha, replan_steps=meta["n_action_steps"],
-                              unseen_alpha=result.unseen_alpha if cfg.band == "per_task" else None)  # fmt: skip
+                              unseen_alpha=result.unseen_alpha if cfg.band == "per_task" else None,
+                              novelty=novelty)  # fmt: skip
     out = Path(cfg.output_dir)
     ckpt = out / "pretrained_model"
     policy.rl2_state.provenance["detector_rollouts"] = [dataset_fingerprint(Path(r)) for r in cfg.rollouts]
@@ -135,10 +132,33 @@ def run(cfg: TrainDetectorConfig) -> dict:
         proc.save_pretrained(ckpt)
     report = result.report() | {"checkpoint": str(ckpt), "rollouts": cfg.rollouts, "n_rollouts": len(rollouts),
                                 "detect_by": cfg.detect_by}  # fmt: skip
+    if novelty is not None:
+        report["novelty"] = {"rollouts": cfg.novelty_rollouts, "n_reference": len(novelty.reference),
+                             "n_calibration": len(novelty.calibration), "k": novelty.k}  # fmt: skip
     report["plots"] = [str(p) for p in plot_detector(result, out / "plots", meta["n_action_steps"])]
     (out / "detector_report.json").write_text(json.dumps(report, indent=2))
     _print_summary(result, ckpt)
     return report
+
+
+def _load_all(roots: list[str], like: dict | None = None) -> tuple[list, dict]:
+    """The rollouts of every root, and the first one's metadata (``like``'s, when given): all must come from one base,
+    latent and replanning rate."""
+    from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
+
+    rollouts, metas = [], []
+    for root in roots:
+        r, m = load_rollouts(root)
+        rollouts += r
+        metas.append(m)
+    meta = like or metas[0]
+    for root, m in zip(roots, metas, strict=True):
+        if (m["base_policy_path"], m["latent"], m["n_action_steps"]) != (
+            meta["base_policy_path"], meta["latent"], meta["n_action_steps"]):  # fmt: skip
+            first = roots[0] if like is None else "--rollouts"
+            raise RolloutError(f"{root} was collected with another base, latent or replanning rate than {first}: "
+                               "give rollouts of one policy")  # fmt: skip
+    return rollouts, meta
 
 
 def _print_summary(result, ckpt: Path) -> None:

@@ -15,7 +15,13 @@ from lerobot_rl2.configs import bundled
 from lerobot_rl2.data.rollouts import Rollout, RolloutError, load_rollouts
 from lerobot_rl2.heads.calibration import CalibrationError
 from lerobot_rl2.heads.conformal import COMBINED_BAND
-from lerobot_rl2.heads.detector_training import DetectorGrid, check_labels, train_and_calibrate
+from lerobot_rl2.heads.detector_training import (
+    DetectorGrid,
+    check_labels,
+    first_steps,
+    fit_novelty_test,
+    train_and_calibrate,
+)
 
 TASK_FILE = str(bundled("piperx_detector_smoke_tasks.yaml"))
 TASKS = ["cube_on_towel_or_not", "carrot_on_plate_or_not"]
@@ -149,7 +155,8 @@ def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_pat
     out = tmp_path / "det"
     run_script("train_detector", f"--rollouts=[{root}]", f"--output_dir={out}", "--grid.lrs=[1e-3]",
                "--grid.lambda_regs=[1e-3,1e-1]", "--grid.step_aggs=[first,mean]", "--grid.seeds=[0,1]",
-               "--epochs=60", "--detector.hidden_dim=32", "--alphas=[0.05,0.1,0.2,0.3]")  # fmt: skip
+               "--epochs=60", "--detector.hidden_dim=32", "--alphas=[0.05,0.1,0.2,0.3]",
+               f"--novelty_rollouts=[{root}]")  # fmt: skip
     report = json.loads((out / "detector_report.json").read_text())
     assert len(report["grid"]) == 4 and all(len(g["val_auc"]) == 2 for g in report["grid"])
     best = max(report["grid"], key=lambda g: g["mean_val_auc"])
@@ -172,8 +179,16 @@ def test_train_detector_writes_checkpoint_bands_and_plots(rollouts_root, tmp_pat
     for task, per_alpha in report["bands"].items():  # the checkpoint holds exactly the calibrated bands
         stored = cal.bands[task][cal.alpha][: len(per_alpha[str(cal.alpha)])]
         np.testing.assert_allclose(stored, per_alpha[str(cal.alpha)], rtol=1e-6)
-    # and it runs adaptive steering under lerobot-eval on the same tasks
+    # the novelty test: fitted on the given rollouts' first steps, split as the detector's rollouts are
+    known = load_rollouts(root)[0]
+    again = fit_novelty_test(known, report["step_agg"])
+    assert len(cal.novelty.reference) + len(cal.novelty.calibration) == len(known) == 64
+    assert report["novelty"]["n_calibration"] == len(cal.novelty.calibration)
+    firsts = first_steps(known, report["step_agg"])
+    np.testing.assert_allclose(cal.novelty.p_value(firsts), again.p_value(firsts), rtol=1e-12)
+    # and it runs adaptive steering (SAFE's band and the novelty test) under lerobot-eval on the same tasks
     info = lerobot_eval(ckpt, tmp_path / "eval", "--policy.mode=compose_adaptive", "--policy.sampling.num_prompts=1",
+                        "--policy.detector.novelty_alpha=0.2",
                         "--policy.sampling.samples_per_prompt=2", f"--env.task_file={TASK_FILE}",
                         task=TASKS[0], episodes=2, episode_length=10)  # fmt: skip
     assert info["overall"]["n_episodes"] == 2

@@ -1,6 +1,7 @@
 """The ``detector`` stage: rollouts of the verified checkpoint in the mode ``compose_adaptive`` runs unflagged
 (``rl2-collect-rollouts``: in-domain tasks, their rephrases, unseen wordings, and other tasks of the suite), then the
-SAFE detector and its conformal bands (``rl2-train-detector``)."""
+SAFE detector and its conformal bands (``rl2-train-detector``), with the first-step novelty test fitted on the
+rollouts of the tasks in their own wording (used only with ``--policy.detector.novelty_alpha``)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
         return {"detector_problem": str(e), **fallback}
     pipe.sh("detector", "rl2-train-detector", f"--rollouts=[{','.join(map(str, roots))}]",
             f"--policy.path={pipe.verified_ckpt}", f"--policy.rephrases_path={pipe.cfg.rephrases_path}",
-            f"--output_dir={pipe.out / 'detector'}",
+            f"--output_dir={pipe.out / 'detector'}", f"--novelty_rollouts=[{roots[0]}]",
             f"--policy.sampling.adaptive_fallback={pipe.cfg.adaptive_fallback}",
             f"--epochs={s.detector_epochs}", f"--grid.seeds=[{','.join(map(str, s.detector_grid_seeds))}]",
             f"--grid.lambda_regs=[{','.join(map(str, s.detector_lambda_regs))}]",

@@ -13,8 +13,9 @@ from conftest import make_batch, placeholder_state
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.bases.latents import aggregate_latents
 from lerobot_rl2.configs import bundled
-from lerobot_rl2.configuration_rl2 import MODES
+from lerobot_rl2.configuration_rl2 import MODES, DetectorConfig, RL2ConfigError
 from lerobot_rl2.data.rephrases import RephraseError, load_rephrases
+from lerobot_rl2.heads.novelty import NoveltyError, NoveltyTest
 from lerobot_rl2.inference.flow import composed_velocity
 from lerobot_rl2.inference.planner import gripper_vote, select
 
@@ -112,6 +113,47 @@ def test_adaptive_vanilla_fallback_is_the_base_alone_where_nothing_is_flagged(pi
     assert not torch.allclose(van[0], van[1], atol=1e-3)  # each step has noise of its own
     assert {br for t in ada.telemetry for br in t.branch} == {"vanilla"}
     assert all(t.prompt == [TASK, TASK] for t in ada.telemetry)
+
+
+def _novelty(policy, novel: bool) -> NoveltyTest:
+    """A test whose every latent is novel (a reference far away, calibration scores 0: p = 1/5) or none is (infinite
+    calibration scores: p = 1)."""
+    d = policy.detector.lstm.input_size
+    return NoveltyTest(center=np.zeros(d), scale=np.ones(d), reference=np.full((4, d), 1e6),
+                       calibration=np.full(4, 0.0 if novel else np.inf), k=1)  # fmt: skip
+
+
+def test_a_novel_first_step_steers_the_whole_episode_and_is_tested_once(pi0, rephrases_file):
+    """Band +∞ (SAFE never flags): with a first step the novelty test flags, every step is ``compose_always``'s; the
+    test runs once per episode, at its first step. Nothing novel: the base alone, as without the test."""
+    always = _policy(pi0, "compose_always", rephrases_file)
+    ada = _policy(pi0, "compose_adaptive", rephrases_file)
+    ada.config.sampling.adaptive_fallback = "vanilla"
+    ada.config.detector.novelty_alpha = 0.25
+    ada.load_state_dict(always.state_dict(), strict=False)
+    test, calls = _novelty(ada, novel=True), []
+    flags = test.flags
+    test.flags = lambda x, a: (calls.append(len(x)), flags(x, a))[1]
+    ada.set_detector_bands({"*": {0.1: np.full(5, np.inf)}}, novelty=test)
+    assert torch.equal(_rollout(ada, steps=3), _rollout(always, steps=3))
+    assert {br for t in ada.telemetry for br in t.branch} == {"compose"} and calls == [2]
+    ada.set_detector_bands({"*": {0.1: np.full(5, np.inf)}}, novelty=_novelty(ada, novel=False))
+    torch.testing.assert_close(_rollout(ada, steps=3), _rollout(_policy(pi0, "vanilla"), steps=3), atol=1e-5, rtol=0)
+    assert {br for t in ada.telemetry for br in t.branch} == {"vanilla"}
+
+
+def test_novelty_alpha_needs_a_test_that_can_flag_at_it(pi0, rephrases_file):
+    cfg = RL2Config(base_policy_path=str(pi0), mode="compose_adaptive", rephrases_path=rephrases_file,
+                    push_to_hub=False)  # fmt: skip
+    cfg.detector.novelty_alpha = 0.1
+    with pytest.raises(ValueError, match=r"needs a novelty test in the checkpoint.*--novelty_rollouts"):
+        RL2Policy(cfg, rl2_state=placeholder_state())
+    ada = _policy(pi0, "compose_adaptive", rephrases_file)
+    ada.config.detector.novelty_alpha = 0.1  # below 1/5, the smallest p-value of a test calibrated on 4 rollouts
+    with pytest.raises(NoveltyError, match=r"novelty_alpha=0\.1 can never flag"):
+        ada.set_detector_bands({"*": {0.1: np.full(5, np.inf)}}, novelty=_novelty(ada, novel=True))
+    with pytest.raises(RL2ConfigError, match=r"--policy.detector.novelty_alpha must be in \(0, 1\), got 1.5"):
+        DetectorConfig(novelty_alpha=1.5)
 
 
 @pytest.mark.parametrize("mode", [m for m in MODES if m != "vanilla"])
