@@ -3,8 +3,9 @@
 Success rates with 95 % Wilson intervals per (task, mode) and per split (the split's episodes pooled), paired
 comparisons of ``compose_adaptive`` (or another ``reference`` mode) against every other mode per split (episode by
 episode: the same task, eval seed and episode index are the same initial state; exact McNemar test), and how often
-the detector flagged ``compose_adaptive``'s episodes at the first replanning step; with a baseline run's records, each
-mode against the same mode there (the effect of what the two runs differ in). Writes ``results.md``,
+the detector flagged ``compose_adaptive``'s episodes at the first replanning step, how far the run is from each of
+the method's targets (:mod:`lerobot_rl2.evidence.targets`); with a baseline run's records, each mode against the
+same mode there (the effect of what the two runs differ in). Writes ``results.md``,
 ``results.json`` and ``results.png``. ``run.json`` beside the episodes file, when present, adds what the run chose
 before its test eval (α, verifier, the command) to the page; it changes no number.
 """
@@ -18,6 +19,7 @@ from typing import Any
 from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.evidence.records import SPLITS, load_episodes
 from lerobot_rl2.evidence.stats import exact_mcnemar, wilson_interval
+from lerobot_rl2.evidence.targets import method_targets, targets_markdown
 
 REFERENCE = "compose_adaptive"  # the mode every other is compared with, episode by episode (default)
 ADAPTIVE = "compose_adaptive"  # the mode whose detector flags are counted
@@ -89,11 +91,13 @@ def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = Non
             steps = [r["first_flagged_step"] for r in adaptive]
             flagged[split] = {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
                               "ever": sum(s is not None for s in steps)}  # fmt: skip
-    return {"suite": suites[0], "scale": scales[0], "modes": modes, "tasks": tasks,
-            "seed_blocks": sorted({r["seed_block"] for r in records}), "seeds": sorted({r["seed"] for r in records}),
-            "cells": cells, "averages": averages, "reference": reference, "paired": paired, "flagged": flagged,
-            "run": run or {},
-            **({"baseline": against_baseline(records, baseline, tasks)} if baseline else {})}  # fmt: skip
+    rep = {"suite": suites[0], "scale": scales[0], "modes": modes, "tasks": tasks,
+           "seed_blocks": sorted({r["seed_block"] for r in records}), "seeds": sorted({r["seed"] for r in records}),
+           "cells": cells, "averages": averages, "reference": reference, "paired": paired, "flagged": flagged,
+           "run": run or {},
+           **({"baseline": against_baseline(records, baseline, tasks)} if baseline else {})}  # fmt: skip
+    targets = method_targets(rep)
+    return {**rep, "targets": targets} if targets else rep
 
 
 def _cell(c: dict[str, Any] | None) -> str:
@@ -142,6 +146,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
         parts = [f"{split}: {f['at_first_step']} of {f['episodes']} at the first replanning step, {f['ever']} ever"
                  for split, f in rep["flagged"].items()]  # fmt: skip
         lines += ["", f"Episodes of `{ADAPTIVE}` the detector flagged (steering on): " + "; ".join(parts) + "."]
+    lines += targets_markdown(rep.get("targets", []))
     for mode, why in run.get("not_evaluated", {}).items():
         lines += ["", f"`{mode}` was not evaluated ({why})."]
     lines += _choices_lines(run)

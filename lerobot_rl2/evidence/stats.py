@@ -1,4 +1,5 @@
-"""The statistics of the report: Wilson intervals for success rates, the exact McNemar test for paired episodes."""
+"""The statistics of the report: Wilson intervals for success rates, the exact McNemar test for paired episodes, and
+an interval for the difference of paired rates."""
 
 from __future__ import annotations
 
@@ -29,3 +30,15 @@ def exact_mcnemar(only_a: int, only_b: int) -> float:
     k = min(only_a, only_b)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
     return min(1.0, 2 * tail)
+
+
+def paired_difference_interval(only_a: int, only_b: int, pairs: int, z: float = Z95) -> tuple[float, float]:
+    """95 % interval of the difference of two paired success rates, A − B, as fractions: the Wald interval with
+    Agresti and Min's adjustment (half an episode added to each cell of the 2 × 2 table), from the discordant
+    counts ``only_a`` / ``only_b`` among ``pairs`` pairs."""
+    if pairs < 1 or only_a < 0 or only_b < 0 or only_a + only_b > pairs:
+        raise ValueError(f"paired_difference_interval({only_a}, {only_b}, {pairs}): need 0 <= only_a + only_b <= pairs")
+    b, c, n = only_a + 0.5, only_b + 0.5, pairs + 2.0
+    d = (b - c) / n
+    half = z * math.sqrt(max(0.0, (b + c) - (b - c) ** 2 / n)) / n
+    return max(-1.0, d - half), min(1.0, d + half)

@@ -20,7 +20,7 @@ from lerobot_rl2.evidence.records import (
 )
 from lerobot_rl2.evidence.report import build_report, report_markdown, write_report
 from lerobot_rl2.evidence.seeds import seed_blocks
-from lerobot_rl2.evidence.stats import exact_mcnemar, wilson_interval
+from lerobot_rl2.evidence.stats import exact_mcnemar, paired_difference_interval, wilson_interval
 
 REPO = Path(__file__).resolve().parents[3]
 RESULTS = REPO / "docs" / "results"
@@ -44,6 +44,14 @@ def test_exact_mcnemar_known_answers_and_scipy():
         for b in range(0, 30, 4):
             if a + b:
                 assert exact_mcnemar(a, b) == pytest.approx(binomtest(a, a + b, 0.5).pvalue, rel=1e-9), (a, b)
+
+
+def test_paired_difference_interval_known_answer_and_bad_counts():
+    # Agresti-Min: b' = 10.5, c' = 2.5, n' = 52; d = 8/52; half = z * sqrt(13 - 64/52) / 52
+    assert paired_difference_interval(10, 2, 50) == pytest.approx((0.024540, 0.283152), abs=5e-6)
+    assert paired_difference_interval(0, 0, 10) == pytest.approx((-1.959964 / 12, 1.959964 / 12), abs=5e-6)
+    with pytest.raises(ValueError, match=r"need 0 <= only_a \+ only_b <= pairs"):
+        paired_difference_interval(6, 5, 10)
 
 
 # ------------------------------------------------------------------------------------------------ seed blocks
@@ -153,12 +161,31 @@ def test_report_known_answers():
         build_report([*recs, _record(suite="metaworld", episode_index=99)])
 
 
+def test_the_targets_are_judged_from_the_report_with_how_far_each_falls_short():
+    t, f = True, False
+    recs = _records({("a_ood", "vanilla"): [f] * 20, ("a_ood", "repeated"): [t] * 3 + [f] * 17,
+                     ("a_ood", "rephrase"): [t] * 4 + [f] * 16, ("a_ood", "compose_always"): [t] * 17 + [f] * 3,
+                     ("a_ood", "compose_adaptive"): [t] * 16 + [f] * 4,
+                     ("b", "vanilla"): [t] * 5 + [f] * 5, ("b", "compose_adaptive"): [t] * 5 + [f] * 5})  # fmt: skip
+    rows = build_report(recs)["targets"]
+    # OOD: rephrase (20 %) is the better plain mode; adaptive alone solved episodes 4-15: +60 points, p = 2 / 2^12
+    assert rows[0]["measured"] == "+60.0 points against `rephrase`, p = 0.000488" and rows[0]["met"]
+    # in-domain: no discordant pair among 10: the interval is ±z/12, far wider than the 1-point margin
+    assert rows[1]["measured"] == "+0.0 points [-16.3, +16.3]" and rows[1]["short_by"] == pytest.approx(15.3)
+    assert rows[2]["measured"].startswith("-5.0 points") and rows[2]["short_by"] == 5.0  # behind compose_always
+    assert [(r["measured"], r["short_by"]) for r in rows[3:]] == [("10 episodes", 190), ("1 tasks", 1),
+                                                                ("1 tasks", 5)]  # fmt: skip
+    page = report_markdown(build_report(recs))
+    assert "| OOD: `compose_adaptive` not behind `compose_always` | -5.0 points, p = 1 | no | 5 |" in page
+
+
 def test_another_reference_mode_is_compared_with_every_other_and_flags_stay_compose_adaptives():
     t, f = True, False
     recs = _records({("a_ood", "vanilla"): [f, f, t, f], ("a_ood", "compose_always"): [t, t, t, f],
                      ("a_ood", "compose_adaptive"): [t, f, f, f]}, flagged=[0, None, 1, None])  # fmt: skip
     rep = build_report(recs, reference="compose_always")
     assert set(rep["paired"]["ood"]) == {"vanilla", "compose_adaptive"} and rep["reference"] == "compose_always"
+    assert "targets" not in rep  # the targets judge compose_adaptive as the reference only
     p = rep["paired"]["ood"]["vanilla"]
     assert (p["pairs"], p["only_reference"], p["only_other"]) == (4, 2, 0)
     assert rep["flagged"]["ood"] == {"episodes": 4, "at_first_step": 1, "ever": 2}
