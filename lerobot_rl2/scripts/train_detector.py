@@ -142,8 +142,8 @@ def run(cfg: TrainDetectorConfig) -> dict:
 
 
 def _load_all(roots: list[str], like: dict | None = None) -> tuple[list, dict]:
-    """The rollouts of every root, and the first one's metadata (``like``'s, when given): all must come from one base,
-    latent and replanning rate."""
+    """The rollouts of every root, and the first one's metadata (``like``'s, when given): all must come from one base
+    (path and weights), latent and replanning rate."""
     from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
 
     rollouts, metas = [], []
@@ -152,12 +152,13 @@ def _load_all(roots: list[str], like: dict | None = None) -> tuple[list, dict]:
         rollouts += r
         metas.append(m)
     meta = like or metas[0]
+    keys = ("base_policy_path", "base_weights", "latent", "n_action_steps")
     for root, m in zip(roots, metas, strict=True):
-        if (m["base_policy_path"], m["latent"], m["n_action_steps"]) != (
-            meta["base_policy_path"], meta["latent"], meta["n_action_steps"]):  # fmt: skip
+        differ = [k for k in keys if m.get(k) != meta.get(k)]
+        if differ:
             first = roots[0] if like is None else "--rollouts"
-            raise RolloutError(f"{root} was collected with another base, latent or replanning rate than {first}: "
-                               "give rollouts of one policy")  # fmt: skip
+            raise RolloutError(f"{root} was collected with another {', '.join(differ)} than {first}: give rollouts "
+                               "of one policy")  # fmt: skip
     return rollouts, meta
 
 

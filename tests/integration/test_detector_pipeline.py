@@ -97,6 +97,11 @@ def test_a_resume_with_other_base_weights_at_the_same_path_is_refused_and_so_is_
         _collect_one(base, root, "--episodes_per_seed=2")
     with pytest.raises(RolloutError, match=rf"weights fingerprint is {before}, and {base} now has {after}"):
         run_script("train_detector", f"--rollouts=[{root}]", f"--output_dir={tmp_path / 'det'}")
+    # the novelty test's in-domain rollouts must come from the same base as --rollouts
+    _collect_one(base, tmp_path / "ds2")
+    with pytest.raises(RolloutError, match=rf"{root} was collected with another base_weights than --rollouts"):
+        run_script("train_detector", f"--rollouts=[{tmp_path / 'ds2'}]", f"--novelty_rollouts=[{root}]",
+                   f"--output_dir={tmp_path / 'det'}")  # fmt: skip
 
 
 def test_a_resume_with_other_heads_is_refused_and_vanilla_rollouts_ignore_the_heads(tiny_base_dirs, tmp_path):
