@@ -130,15 +130,23 @@ def plot_telemetry(steps: list[Any], path: str | Path, n_action_steps: int = 1, 
     return path
 
 
+REPORT_COLUMNS = 6  # panels per row of rl2-report's figure
+
+
 def plot_report(rep: dict[str, Any], path: str | Path) -> Path:
     """``rl2-report``'s figure: success rate per mode with its 95 % Wilson interval, one panel per task plus the
-    in-domain and OOD averages (:func:`lerobot_rl2.evidence.report.build_report`)."""
+    in-domain and OOD averages (:func:`lerobot_rl2.evidence.report.build_report`), at most
+    :data:`REPORT_COLUMNS` panels per row."""
     modes = rep["modes"]
     panels = [(t, rep["cells"][t]) for ts in rep["tasks"].values() for t in ts]
     panels += [(f"average ({split})", avg) for split, avg in rep["averages"].items()]
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.4), sharey=True, squeeze=False)
+    cols = min(len(panels), REPORT_COLUMNS)
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.4 * rows), sharey=True, squeeze=False)
     colors = plt.cm.tab10(np.arange(len(modes)))
-    for ax, (title, cells) in zip(axes[0], panels, strict=True):
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    for ax, (title, cells) in zip(axes.flat, panels):
         rate = np.array([cells[m]["rate"] if m in cells else np.nan for m in modes], dtype=float)
         lo = np.array([cells[m]["ci"][0] if m in cells else np.nan for m in modes], dtype=float)
         hi = np.array([cells[m]["ci"][1] if m in cells else np.nan for m in modes], dtype=float)
@@ -147,7 +155,8 @@ def plot_report(rep: dict[str, Any], path: str | Path) -> Path:
         ax.set_xticks(np.arange(len(modes)), modes, rotation=60, ha="right", fontsize=7)
         ax.set_title(title, fontsize=8)
         ax.set_ylim(0, 100)
-    axes[0][0].set_ylabel("success rate (%), 95 % Wilson interval")
+    for row in axes:
+        row[0].set_ylabel("success rate (%), 95 % Wilson interval")
     fig.suptitle(f"RL² on {rep['run'].get('suite_title', rep['suite'])}, --scale={rep['scale']}", fontsize=9)
     fig.tight_layout()
     path = Path(path)
