@@ -261,10 +261,10 @@ def test_rl2_report_reproduces_the_committed_results(run, tmp_path):
 
 def test_the_readme_table_is_the_committed_report():
     readme = (REPO / "README.md").read_text()
-    begin, end = "<!-- results: docs/results/piperx-small/results.md -->\n", "<!-- /results -->"
+    begin, end = "<!-- results: docs/results/piperx-small-kept/results.md -->\n", "<!-- /results -->"
     assert begin in readme and end in readme
     block = readme.split(begin, 1)[1].split(end, 1)[0]
-    page = (RESULTS / "piperx-small" / "results.md").read_text()
+    page = (RESULTS / "piperx-small-kept" / "results.md").read_text()
     assert block == page.split("\n", 2)[2]  # the page less its title line and the blank line after it
 
 
