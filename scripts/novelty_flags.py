@@ -23,21 +23,27 @@ import numpy as np
 import torch
 
 
-def first_step_flags(ckpt: Path, root: Path, alphas: list[float], bands: Path | None = None) -> dict:
-    """The gate's first-step decisions on every rollout of ``root`` (see the module doc), with the novelty scores;
-    ``bands``: a checkpoint of the same detector whose α choices SAFE's band runs at (default: ``ckpt``'s)."""
+def load_gate(ckpt: Path, bands: Path | None = None) -> tuple:
+    """The detector checkpoint as a policy, its novelty test, and the calibration SAFE's band runs at (``bands``: a
+    checkpoint of the same detector whose α choices to use; default: ``ckpt``'s)."""
     from lerobot_rl2 import RL2Policy
-    from lerobot_rl2.data.rollouts import load_rollouts
     from lerobot_rl2.heads.calibration import RL2State
-    from lerobot_rl2.heads.detector_training import first_steps
 
     policy = RL2Policy.from_pretrained(ckpt).eval()
-    cal, dc = policy.rl2_state.detector, policy.config.detector
+    cal = policy.rl2_state.detector
     if cal is None or cal.novelty is None:
         raise SystemExit(f"{ckpt} has no novelty test: make it with rl2-train-detector --novelty_rollouts=<in-domain>")
-    novelty = cal.novelty
-    if bands is not None:
-        cal = RL2State.load(bands).detector
+    return policy, cal.novelty, cal if bands is None else RL2State.load(bands).detector
+
+
+def first_step_flags(gate: tuple, root: Path, alphas: list[float]) -> dict:
+    """The gate's first-step decisions on every rollout of ``root`` (see the module doc), with the novelty scores;
+    ``gate``: :func:`load_gate`'s."""
+    from lerobot_rl2.data.rollouts import load_rollouts
+    from lerobot_rl2.heads.detector_training import first_steps
+
+    policy, novelty, cal = gate
+    dc = policy.config.detector
     rollouts = load_rollouts(root)[0]
     firsts = first_steps(rollouts, dc.step_agg)
     with torch.no_grad():
@@ -84,7 +90,8 @@ def main() -> None:
     args = ap.parse_args()
     sets = dict(item.split("=", 1) for item in args.rollouts.split(","))
     alphas = [float(a) for a in args.alphas.split(",")]
-    result = {name: first_step_flags(args.detector, Path(root), alphas, args.bands) for name, root in sets.items()}
+    gate = load_gate(args.detector, args.bands)
+    result = {name: first_step_flags(gate, Path(root), alphas) for name, root in sets.items()}
     scores = {name: r.pop("novelty_score") for name, r in result.items()}
     ref = next(iter(sets))
     for name, r in result.items():
