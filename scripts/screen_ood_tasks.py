@@ -15,8 +15,9 @@ the same checkpoint, start seed and episode count is kept, so an interrupted scr
 runs the steering head's checkpoint, its candidates ranked by its critic, in ``<run>/ood_screen_critic/`` instead.
 
 ``--pilot_modes=rephrase,compose_always`` then runs those modes on the kept tasks, ``--pilot_episodes`` each from the
-same seeds, and writes ``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla`` episodes and
-``rl2-report``'s page of them, every mode compared with the last pilot mode
+same seeds (``compose_adaptive`` with the run's detector and α, so after its alpha stage), and writes
+``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla`` episodes and ``rl2-report``'s page
+of them, every mode compared with the last pilot mode
 (``rl2-report --episodes=<run>/ood_screen/pilot/episodes.jsonl --reference=compose_always`` writes it again).
 """
 
@@ -83,9 +84,23 @@ def main() -> None:
         kept = kept_tasks(records)
         pilot = [r for r in records if r["task"] in kept and r["episode_index"] < args.pilot_episodes]
         for mode in args.pilot_modes.split(","):
-            pilot += _evaluate(pipe, ckpt, mode, kept, args.pilot_episodes, out / "pilot" / mode)
+            pilot += _evaluate(pipe, _pilot_ckpt(pipe, mode), mode, kept, args.pilot_episodes, out / "pilot" / mode)
         episodes = write_episodes(pilot, out / "pilot" / "episodes.jsonl")
         print(write_report(episodes, reference=args.pilot_modes.split(",")[-1]).read_text())
+
+
+def _pilot_ckpt(pipe: Pipeline, mode: str) -> Path:
+    """The checkpoint a pilot mode runs: ``compose_adaptive`` needs the alpha stage's (its detector, bands and α),
+    every other mode the verifier stage's."""
+    if mode != "compose_adaptive":
+        return pipe.verified_ckpt
+    if pipe.detector_problem:
+        raise SystemExit(f"{pipe.out}: its detector stage trained no detector ({pipe.detector_problem})")
+    if not pipe.done_file("alpha").is_file():
+        raise SystemExit(f"--pilot_modes=compose_adaptive runs the detector and α of {pipe.out}, and its alpha stage "
+                         f"has not run: rl2-pipeline --scale={pipe.cfg.scale} --output_dir={pipe.out} "
+                         "--stages='[detector,alpha]' first")  # fmt: skip
+    return pipe.final_ckpt
 
 
 def _evaluate(pipe: Pipeline, ckpt: Path, mode: str, tasks: list[str], episodes: int, out: Path) -> list[dict]:
