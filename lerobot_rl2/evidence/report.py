@@ -19,10 +19,9 @@ from typing import Any
 from lerobot_rl2.configuration_rl2 import MODES
 from lerobot_rl2.evidence.records import SPLITS, load_episodes
 from lerobot_rl2.evidence.stats import exact_mcnemar, wilson_interval
-from lerobot_rl2.evidence.targets import method_targets, targets_markdown
+from lerobot_rl2.evidence.targets import ADAPTIVE, method_targets, targets_markdown
 
 REFERENCE = "compose_adaptive"  # the mode every other is compared with, episode by episode (default)
-ADAPTIVE = "compose_adaptive"  # the mode whose detector flags are counted
 RUN_INFO = "run.json"
 
 

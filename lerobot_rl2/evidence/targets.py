@@ -19,7 +19,7 @@ from typing import Any
 
 from lerobot_rl2.evidence.stats import paired_difference_interval
 
-ADAPTIVE = "compose_adaptive"
+ADAPTIVE = "compose_adaptive"  # the method's mode: the one the targets judge and whose detector flags are counted
 OOD_GAIN_POINTS = 10.0
 OOD_GAIN_P = 0.01
 IN_DOMAIN_MARGIN_POINTS = 1.0
