@@ -19,8 +19,9 @@ CELL = ("task", "mode", "seed_block")
 def compare_reruns(rerun: list[dict[str, Any]], published: list[dict[str, Any]]) -> dict[str, Any]:
     """Per cell (task, mode, seed block) of the episodes both hold: how many, how many reproduced (same success
     and length), how many changed outcome, and each side's successes; totals over all cells; and per mode whether
-    the two were made from checkpoints of the same fingerprint. Raises :class:`RecordError` when they share no
-    episode, or when a file holds one episode twice."""
+    the two were made from checkpoints of the same fingerprint (it covers the checkpoint's config, which names the
+    base by its path: a rerun in another output dir has another fingerprint even where its weights are the same).
+    Raises :class:`RecordError` when they share no episode, or when a file holds one episode twice."""
     theirs = _by_key(published, "the published records")
     cells: dict[tuple, dict[str, int]] = {}
     fingerprints: dict[str, dict[str, set[str]]] = {}
@@ -45,7 +46,7 @@ def compare_reruns(rerun: list[dict[str, Any]], published: list[dict[str, Any]])
     return {
         "cells": [{**dict(zip(CELL, key)), **c} for key, c in sorted(cells.items())],
         "total": total,
-        "same_checkpoint": {m: f["rerun"] == f["published"] for m, f in sorted(fingerprints.items())},
+        "same_fingerprint": {m: f["rerun"] == f["published"] for m, f in sorted(fingerprints.items())},
     }
 
 
@@ -58,8 +59,9 @@ def reruns_markdown(comparison: dict[str, Any]) -> str:
         lines.append(f"| {c['task']} | {c['mode']} | {c['seed_block']} | {n} | {c['reproduced']} | "
                      f"{c['outcome_changed']} | {100 * c['rerun_successes'] / n:.1f} % | "
                      f"{100 * c['published_successes'] / n:.1f} % |")  # fmt: skip
-    same = ", ".join(f"`{m}` {'yes' if s else 'no'}" for m, s in comparison["same_checkpoint"].items())
-    return "\n".join([*lines, "", f"Same checkpoint fingerprint: {same}.", ""])
+    same = ", ".join(f"`{m}` {'yes' if s else 'no'}" for m, s in comparison["same_fingerprint"].items())
+    note = "(it covers the checkpoint's config, which names the base by its path)"
+    return "\n".join([*lines, "", f"Same checkpoint fingerprint {note}: {same}.", ""])
 
 
 def _by_key(records: list[dict[str, Any]], what: str) -> dict[tuple, dict[str, Any]]:

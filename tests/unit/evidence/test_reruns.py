@@ -44,7 +44,7 @@ def test_counts_reproduced_changed_and_each_sides_success():
     assert cells["carrot", "rephrase"]["reproduced"] == 3 and cells["carrot", "rephrase"]["rerun_successes"] == 3
     assert comparison["total"] == {"episodes": 10, "reproduced": 7, "outcome_changed": 2, "rerun_successes": 5,
                                    "published_successes": 5}  # fmt: skip
-    assert comparison["same_checkpoint"] == {"rephrase": False, "vanilla": True}
+    assert comparison["same_fingerprint"] == {"rephrase": False, "vanilla": True}
     table = reruns_markdown(comparison)
     assert "| cube | vanilla | validation | 6 | 4 | 1 | 33.3 % | 50.0 % |" in table
     assert "| **all** |  |  | 10 | 7 | 2 | 50.0 % | 50.0 % |" in table
