@@ -5,7 +5,9 @@
 
 Prints a table per cell (task, mode, seed block): the episodes both hold, how many came out the same (success and
 length), how many changed outcome, and each side's success rate (``lerobot_rl2/evidence/reruns.py``). With
-``--output`` it writes the comparison as JSON and the table beside it (``.md``).
+``--output`` it writes the comparison as JSON, with both files' paths as given, and the table beside it (``.md``);
+``tests/unit/evidence/test_reruns.py`` checks that every committed ``docs/results/*/reruns.json`` is what its files
+give.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ def main() -> None:
     print(table)
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps(comparison, indent=1) + "\n")
+        files = {"rerun": str(args.rerun), "published": str(args.published)}  # as given: run it from the repo's root
+        args.output.write_text(json.dumps({**files, **comparison}, indent=1) + "\n")
         args.output.with_suffix(".md").write_text(table)
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_rl2.evidence.records import RecordError, write_episodes
+from lerobot_rl2.evidence.records import RecordError, load_episodes, write_episodes
 from lerobot_rl2.evidence.reruns import compare_reruns, reruns_markdown
 
 REPO = Path(__file__).resolve().parents[3]
@@ -70,5 +70,22 @@ def test_the_script_writes_the_comparison_and_its_table(tmp_path):
     run = subprocess.run([sys.executable, str(REPO / "scripts" / "compare_reruns.py"), f"--rerun={rerun}",
                           f"--published={published}", f"--output={out}"], capture_output=True, text=True)  # fmt: skip
     assert run.returncode == 0, run.stderr
-    assert json.loads(out.read_text())["total"]["reproduced"] == 3
+    written = json.loads(out.read_text())
+    assert (
+        written["total"]["reproduced"] == 3
+        and written["rerun"] == str(rerun)
+        and written["published"] == str(published)
+    )
     assert out.with_suffix(".md").read_text() == run.stdout.rstrip("\n") + "\n"
+
+
+COMMITTED = sorted((REPO / "docs" / "results").glob("*/reruns.json"))
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=[p.parent.name for p in COMMITTED])
+def test_committed_comparisons_are_what_their_episodes_give(path):
+    written = json.loads(path.read_text())
+    rerun, published = (load_episodes(REPO / written.pop(k)) for k in ("rerun", "published"))
+    comparison = compare_reruns(rerun, published)
+    assert written == json.loads(json.dumps(comparison))
+    assert path.with_suffix(".md").read_text() == reruns_markdown(comparison)
