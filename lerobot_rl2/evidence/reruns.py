@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from lerobot_rl2.evidence.records import RecordError
+from lerobot_rl2.evidence.report import against_baseline
 
 KEY = ("task", "mode", "seed_block", "env_seed")
 CELL = ("task", "mode", "seed_block")
@@ -18,7 +19,8 @@ CELL = ("task", "mode", "seed_block")
 
 def compare_reruns(rerun: list[dict[str, Any]], published: list[dict[str, Any]]) -> dict[str, Any]:
     """Per cell (task, mode, seed block) of the episodes both hold: how many, how many reproduced (same success
-    and length), how many changed outcome, and each side's successes; totals over all cells; and per mode whether
+    and length), how many changed outcome, and each side's successes; totals over all cells; per split and mode the
+    paired difference in success with its exact McNemar test (:func:`against_baseline`); and per mode whether
     the two were made from checkpoints of the same fingerprint (it covers the checkpoint's config, which names the
     base by its path: a rerun in another output dir has another fingerprint even where its weights are the same).
     Raises :class:`RecordError` when they share no episode, or when a file holds one episode twice."""
@@ -43,9 +45,14 @@ def compare_reruns(rerun: list[dict[str, Any]], published: list[dict[str, Any]])
         raise RecordError("the rerun and the published records share no episode (task, mode, seed block, env seed): "
                           "rerun the published run's command on its seeds")  # fmt: skip
     total = {k: sum(c[k] for c in cells.values()) for k in next(iter(cells.values()))}
+    splits: dict[str, list[str]] = {}
+    for r in rerun:
+        if r["task"] not in splits.setdefault(r["split"], []):
+            splits[r["split"]].append(r["task"])
     return {
         "cells": [{**dict(zip(CELL, key)), **c} for key, c in sorted(cells.items())],
         "total": total,
+        "by_split": against_baseline(rerun, published, dict(sorted(splits.items()))),
         "same_fingerprint": {m: f["rerun"] == f["published"] for m, f in sorted(fingerprints.items())},
     }
 
@@ -59,6 +66,13 @@ def reruns_markdown(comparison: dict[str, Any]) -> str:
         lines.append(f"| {c['task']} | {c['mode']} | {c['seed_block']} | {n} | {c['reproduced']} | "
                      f"{c['outcome_changed']} | {100 * c['rerun_successes'] / n:.1f} % | "
                      f"{100 * c['published_successes'] / n:.1f} % |")  # fmt: skip
+    lines += ["", "Per split and mode, the rerun against the published run on the same initial states (exact McNemar "
+              "test):", "", "| split | mode | pairs | only the rerun solved | only the published run | difference "
+              "(points) | p |", "|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for split, per in comparison["by_split"].items():
+        for m, c in per.items():
+            lines.append(f"| {split} | {m} | {c['pairs']} | {c['only_reference']} | {c['only_other']} | "
+                         f"{c['difference']:+.1f} | {c['p']:.3g} |")  # fmt: skip
     same = ", ".join(f"`{m}` {'yes' if s else 'no'}" for m, s in comparison["same_fingerprint"].items())
     note = "(it covers the checkpoint's config, which names the base by its path)"
     return "\n".join([*lines, "", f"Same checkpoint fingerprint {note}: {same}.", ""])

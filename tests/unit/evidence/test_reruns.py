@@ -45,10 +45,16 @@ def test_counts_reproduced_changed_and_each_sides_success():
     assert comparison["total"] == {"episodes": 10, "reproduced": 7, "outcome_changed": 2, "rerun_successes": 5,
                                    "published_successes": 5}  # fmt: skip
     assert comparison["same_fingerprint"] == {"rephrase": False, "vanilla": True}
+    by_mode = comparison["by_split"]["in_domain"]
+    assert (by_mode["vanilla"]["pairs"], by_mode["vanilla"]["only_reference"], by_mode["vanilla"]["only_other"]) == (
+        6, 0, 1)  # fmt: skip
+    assert by_mode["vanilla"]["difference"] == pytest.approx(-100 / 6) and by_mode["vanilla"]["p"] == 1.0
+    assert by_mode["rephrase"]["difference"] == pytest.approx(25.0)
     table = reruns_markdown(comparison)
     assert "| cube | vanilla | validation | 6 | 4 | 1 | 33.3 % | 50.0 % |" in table
     assert "| **all** |  |  | 10 | 7 | 2 | 50.0 % | 50.0 % |" in table
     assert "`rephrase` no, `vanilla` yes" in table
+    assert "| in_domain | vanilla | 6 | 0 | 1 | -16.7 | 1 |" in table
 
 
 def test_records_that_cannot_be_compared_are_refused():
