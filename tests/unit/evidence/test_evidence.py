@@ -237,14 +237,15 @@ def test_write_report_is_deterministic_and_rl2_report_refuses_a_missing_file(tmp
 
 
 # ------------------------------------------------------------------------------------------------ committed results
-PUBLISHED = sorted(p.parent for p in RESULTS.glob("*/episodes.jsonl"))
+# a published run: a folder with its records and its run.json (pilots and screens have no run.json)
+PUBLISHED = sorted(p.parent for p in RESULTS.rglob("run.json") if (p.parent / "episodes.jsonl").is_file())
 
 
 def test_results_are_published():
     assert [p.name for p in PUBLISHED] >= ["piperx-small"]
 
 
-@pytest.mark.parametrize("run", PUBLISHED, ids=[p.name for p in PUBLISHED])
+@pytest.mark.parametrize("run", PUBLISHED, ids=[str(p.relative_to(RESULTS)) for p in PUBLISHED])
 def test_rl2_report_reproduces_the_committed_results(run, tmp_path):
     import shutil
 
