@@ -85,3 +85,25 @@ def test_the_screen_refuses_a_pilot_longer_than_the_screen():
            "--pilot_episodes=50"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode != 0 and "the pilot's no more than the screen's" in done.stderr
+
+
+def test_a_compose_adaptive_pilot_runs_the_final_checkpoint_and_needs_the_alpha_stage(tmp_path):
+    import importlib.util
+    import json
+
+    from lerobot_rl2.pipeline.config import PipelineConfig
+    from lerobot_rl2.pipeline.runner import Pipeline
+
+    spec = importlib.util.spec_from_file_location("screen_ood_tasks", REPO / "scripts" / "screen_ood_tasks.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    pipe = Pipeline(PipelineConfig(output_dir=str(tmp_path), scale="small", suite="piperx"))
+    assert script._pilot_ckpt(pipe, "rephrase") == pipe.verified_ckpt
+    with pytest.raises(SystemExit, match=r"has not run: rl2-pipeline .* --stages='\[detector,alpha\]' first"):
+        script._pilot_ckpt(pipe, "compose_adaptive")
+    (tmp_path / "detector.done.json").write_text(json.dumps({"stage": "detector"}))
+    (tmp_path / "alpha.done.json").write_text(json.dumps({"stage": "alpha", "alpha": 0.2}))
+    assert script._pilot_ckpt(pipe, "compose_adaptive") == tmp_path / "alpha" / "pretrained_model"
+    (tmp_path / "detector.done.json").write_text(json.dumps({"detector_problem": "too few failures"}))
+    with pytest.raises(SystemExit, match="trained no detector"):
+        script._pilot_ckpt(pipe, "compose_adaptive")
