@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from lerobot_rl2.evidence.records import RecordError
+from lerobot_rl2.evidence.records import SPLITS, RecordError
 from lerobot_rl2.evidence.report import against_baseline
 
 KEY = ("task", "mode", "seed_block", "env_seed")
@@ -45,14 +45,11 @@ def compare_reruns(rerun: list[dict[str, Any]], published: list[dict[str, Any]])
         raise RecordError("the rerun and the published records share no episode (task, mode, seed block, env seed): "
                           "rerun the published run's command on its seeds")  # fmt: skip
     total = {k: sum(c[k] for c in cells.values()) for k in next(iter(cells.values()))}
-    splits: dict[str, list[str]] = {}
-    for r in rerun:
-        if r["task"] not in splits.setdefault(r["split"], []):
-            splits[r["split"]].append(r["task"])
+    splits = {s: list(dict.fromkeys(r["task"] for r in rerun if r["split"] == s)) for s in SPLITS}  # as report.py
     return {
         "cells": [{**dict(zip(CELL, key)), **c} for key, c in sorted(cells.items())],
         "total": total,
-        "by_split": against_baseline(rerun, published, dict(sorted(splits.items()))),
+        "by_split": against_baseline(rerun, published, splits),
         "same_fingerprint": {m: f["rerun"] == f["published"] for m, f in sorted(fingerprints.items())},
     }
 
