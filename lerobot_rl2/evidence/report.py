@@ -13,6 +13,7 @@ before its test eval (α, verifier, the command) to the page; it changes no numb
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,19 @@ def _paired(a: dict[tuple, bool], b: dict[tuple, bool]) -> dict[str, Any] | None
     only_b = sum(b[k] and not a[k] for k in keys)
     return {"pairs": len(keys), "only_reference": only_a, "only_other": only_b,
             "difference": 100 * (only_a - only_b) / len(keys), "p": exact_mcnemar(only_a, only_b)}  # fmt: skip
+
+
+def _flag_counts(adaptive: list[dict[str, Any]]) -> dict[str, Any]:
+    """How often and how early the detector flagged these ``compose_adaptive`` episodes: at the first replanning
+    step, ever, and split by outcome (a detector that flags the failures only late leaves the steering nothing to
+    rescue): failures flagged with the median first flagged replanning step among them, successes flagged."""
+    steps = [r["first_flagged_step"] for r in adaptive]
+    failed = [r["first_flagged_step"] for r in adaptive if not r["success"]]
+    failed_flagged = [s for s in failed if s is not None]
+    return {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
+            "ever": sum(s is not None for s in steps), "failures": len(failed), "failures_flagged": len(failed_flagged),
+            "failures_median_first_step": statistics.median(failed_flagged) if failed_flagged else None,
+            "successes_flagged": sum(s is not None for s in steps) - len(failed_flagged)}  # fmt: skip
 
 
 def against_baseline(records: list[dict[str, Any]], baseline: list[dict[str, Any]],
@@ -87,9 +101,7 @@ def build_report(records: list[dict[str, Any]], run: dict[str, Any] | None = Non
             paired[split] = {m: p for m in modes if m != reference and (p := _paired(ref, outcome[m]))}
         adaptive = [r for r in records if r["mode"] == ADAPTIVE and r["task"] in ts]
         if adaptive:
-            steps = [r["first_flagged_step"] for r in adaptive]
-            flagged[split] = {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
-                              "ever": sum(s is not None for s in steps)}  # fmt: skip
+            flagged[split] = _flag_counts(adaptive)
     rep = {"suite": suites[0], "scale": scales[0], "modes": modes, "tasks": tasks,
            "seed_blocks": sorted({r["seed_block"] for r in records}), "seeds": sorted({r["seed"] for r in records}),
            "cells": cells, "averages": averages, "reference": reference, "paired": paired, "flagged": flagged,
@@ -142,9 +154,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
                 lines.append(f"| {split} | `{m}` | {c['pairs']} | {c['only_reference']} | {c['only_other']} | "
                              f"{c['difference']:+.1f} | {_p(c['p'])} |")  # fmt: skip
     if rep["flagged"]:
-        parts = [f"{split}: {f['at_first_step']} of {f['episodes']} at the first replanning step, {f['ever']} ever"
-                 for split, f in rep["flagged"].items()]  # fmt: skip
-        lines += ["", f"Episodes of `{ADAPTIVE}` the detector flagged (steering on): " + "; ".join(parts) + "."]
+        lines += ["", f"Episodes of `{ADAPTIVE}` the detector flagged (steering on): "
+                  + "; ".join(_flags_text(split, f) for split, f in rep["flagged"].items()) + "."]  # fmt: skip
     lines += targets_markdown(rep.get("targets", []))
     for mode, why in run.get("not_evaluated", {}).items():
         lines += ["", f"`{mode}` was not evaluated ({why})."]
@@ -179,6 +190,16 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
         dirty = " with uncommitted changes" if code.get("uncommitted_changes") else ""
         lines += ["", f"Code: commit `{code['commit'][:12]}`{dirty}."]
     return lines
+
+
+def _flags_text(split: str, f: dict[str, Any]) -> str:
+    median = f["failures_median_first_step"]
+    when = "" if median is None else f", from replanning step {median:g} (median)"
+    return (
+        f"{split}: {f['at_first_step']} of {f['episodes']} at the first replanning step, {f['ever']} ever: "
+        f"{f['failures_flagged']} of its {f['failures']} failures{when}, {f['successes_flagged']} of its "
+        f"{f['episodes'] - f['failures']} successes"
+    )
 
 
 def write_report(episodes: Path, output_dir: Path | None = None, reference: str = REFERENCE,

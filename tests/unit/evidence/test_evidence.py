@@ -152,13 +152,36 @@ def test_report_known_answers():
     assert p["difference"] == pytest.approx(60.0) and p["p"] == pytest.approx(exact_mcnemar(7, 1))
     assert rep["averages"]["in_domain"]["compose_adaptive"]["successes"] == 3
     # flags (episode i of each task: flagged[i]): OOD 0,1,4,7,8 at the first step; in-domain episodes 0-3
-    assert rep["flagged"]["ood"] == {"episodes": 10, "at_first_step": 5, "ever": 7}
-    assert rep["flagged"]["in_domain"] == {"episodes": 4, "at_first_step": 2, "ever": 3}
+    # OOD failures (episodes 5, 9) unflagged: all 7 flags fell on successes; in-domain failure 2 flagged at step 1
+    assert rep["flagged"]["ood"] == {"episodes": 10, "at_first_step": 5, "ever": 7, "failures": 2,
+                                     "failures_flagged": 0, "failures_median_first_step": None,
+                                     "successes_flagged": 7}  # fmt: skip
+    assert rep["flagged"]["in_domain"] == {"episodes": 4, "at_first_step": 2, "ever": 3, "failures": 1,
+                                           "failures_flagged": 1, "failures_median_first_step": 1,
+                                           "successes_flagged": 2}  # fmt: skip
     page = report_markdown(rep)
     assert "| a_ood | ood | 20.0 [5.7, 51.0] | 80.0 [49.0, 94.3] |" in page
     assert "| ood | `vanilla` | 10 | 7 | 1 | +60.0 | 0.070 |" in page
     with pytest.raises(ValueError, match="mix suites"):
         build_report([*recs, _record(suite="metaworld", episode_index=99)])
+
+
+def test_the_flags_are_counted_by_outcome_with_the_failures_median_first_flagged_step():
+    t, f = True, False
+    recs = _records({("a_ood", "vanilla"): [f] * 6, ("a_ood", "compose_adaptive"): [t, t, f, f, f, f]},
+                    flagged=[None, 2, 6, None, 4, 7])  # fmt: skip
+    rep = build_report(recs)
+    # failures: episodes 2-5, flagged at 6, 4, 7 (median 6); one of the two successes flagged
+    assert rep["flagged"]["ood"] == {"episodes": 6, "at_first_step": 0, "ever": 4, "failures": 4,
+                                     "failures_flagged": 3, "failures_median_first_step": 6,
+                                     "successes_flagged": 1}  # fmt: skip
+    recs[-1]["first_flagged_step"] = None  # failures flagged at 6 and 4: the median of an even count is their mean
+    rep = build_report(recs)
+    assert rep["flagged"]["ood"]["failures_median_first_step"] == 5
+    assert (
+        "ood: 0 of 6 at the first replanning step, 3 ever: 2 of its 4 failures, from replanning step 5 "
+        "(median), 1 of its 2 successes."
+    ) in report_markdown(rep)
 
 
 def test_the_targets_are_judged_from_the_report_with_how_far_each_falls_short():
@@ -188,7 +211,9 @@ def test_another_reference_mode_is_compared_with_every_other_and_flags_stay_comp
     assert "targets" not in rep  # the targets judge compose_adaptive as the reference only
     p = rep["paired"]["ood"]["vanilla"]
     assert (p["pairs"], p["only_reference"], p["only_other"]) == (4, 2, 0)
-    assert rep["flagged"]["ood"] == {"episodes": 4, "at_first_step": 1, "ever": 2}
+    assert rep["flagged"]["ood"] == {"episodes": 4, "at_first_step": 1, "ever": 2, "failures": 3,
+                                     "failures_flagged": 1, "failures_median_first_step": 1,
+                                     "successes_flagged": 1}  # fmt: skip
     assert "| split | other mode | pairs | only `compose_always` | only other |" in report_markdown(rep)
     with pytest.raises(ValueError, match=r"reference mode 'rephrase' has no episodes here; the episodes hold"):
         build_report(recs, reference="rephrase")
