@@ -13,7 +13,8 @@ from lerobot_rl2.evidence.records import RecordError, write_episodes
 from lerobot_rl2.evidence.screen import KEEP, kept_tasks, screen_table
 
 REPO = Path(__file__).resolve().parents[3]
-SCREEN = REPO / "docs" / "results" / "piperx-small" / "ood_screen"
+RESULTS = REPO / "docs" / "results"
+SCREENS = ["piperx-small/ood_screen", "piperx-small-kept/ood_screen"]  # each run's screen, of its own base
 
 
 def _records(outcomes: dict[str, tuple[str, int, int]], **kw) -> list[dict]:
@@ -47,10 +48,12 @@ def test_the_screen_reads_the_base_alone_on_validation_seeds_only(tmp_path, fiel
         screen_table(write_episodes(recs, tmp_path / "episodes.jsonl"))
 
 
-def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path):
+@pytest.mark.parametrize("screen", SCREENS)
+def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path, screen):
     """``scripts/screen_ood_tasks.py --from_episodes`` on a copy of the committed episodes writes the committed
     screen.md, byte for byte."""
-    (tmp_path / "episodes.jsonl").write_bytes((SCREEN / "episodes.jsonl").read_bytes())
+    screen = RESULTS / screen
+    (tmp_path / "episodes.jsonl").write_bytes((screen / "episodes.jsonl").read_bytes())
     cmd = [
         sys.executable,
         str(REPO / "scripts" / "screen_ood_tasks.py"),
@@ -58,22 +61,28 @@ def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path):
     ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert (tmp_path / "screen.md").read_text() == (SCREEN / "screen.md").read_text()
+    assert (tmp_path / "screen.md").read_text() == (screen / "screen.md").read_text()
 
 
 BASELINE = "--baseline=docs/results/piperx-small/ood_screen/pilot/episodes.jsonl"  # as given, from the repo root
+KEPT_BASELINE = "--baseline=docs/results/piperx-small-kept/ood_screen/pilot/episodes.jsonl"
+PILOTS = [  # (folder, the mode every other is compared with, more rl2-report arguments)
+    ("piperx-small/ood_screen/pilot", "compose_always", ()),
+    ("piperx-small/ood_screen/pilot_rollouts", "compose_always", (BASELINE,)),
+    ("piperx-small/ood_screen/pilot_rollouts_critic", "compose_always", (BASELINE,)),
+    ("piperx-small-kept/ood_screen/pilot", "compose_adaptive", ()),
+    ("piperx-small-kept/ood_screen/pilot_rephrase_fallback", "compose_adaptive", (KEPT_BASELINE,)),
+]
 
 
-@pytest.mark.parametrize(
-    ("folder", "extra"), [("pilot", ()), ("pilot_rollouts", (BASELINE,)), ("pilot_rollouts_critic", (BASELINE,))]
-)
-def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path, folder, extra):
-    """A pilot's page is ``rl2-report --reference=compose_always`` of its committed episodes (a lever's pilot: with
-    ``--baseline`` the pilot without it), byte for byte."""
-    pilot = SCREEN / folder
+@pytest.mark.parametrize(("folder", "reference", "extra"), PILOTS, ids=[p[0] for p in PILOTS])
+def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path, folder, reference, extra):
+    """A pilot's page is ``rl2-report --reference=<its last pilot mode>`` of its committed episodes (a lever's pilot:
+    with ``--baseline`` the pilot without it), byte for byte."""
+    pilot = RESULTS / folder
     (tmp_path / "episodes.jsonl").write_bytes((pilot / "episodes.jsonl").read_bytes())
     cmd = [str(Path(sys.executable).parent / "rl2-report"), f"--episodes={tmp_path / 'episodes.jsonl'}",
-           "--reference=compose_always", *extra]  # fmt: skip
+           f"--reference={reference}", *extra]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
     assert done.returncode == 0, done.stderr[-2000:]
     for name in ("results.md", "results.json"):
