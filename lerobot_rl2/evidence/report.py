@@ -3,11 +3,11 @@
 Success rates with 95 % Wilson intervals per (task, mode) and per split (the split's episodes pooled), paired
 comparisons of ``compose_adaptive`` (or another ``reference`` mode) against every other mode per split (episode by
 episode: the same task, eval seed and episode index are the same initial state; exact McNemar test), and how often
-the detector flagged ``compose_adaptive``'s episodes at the first replanning step, how far the run is from each of
-the method's targets (:mod:`lerobot_rl2.evidence.targets`); with a baseline run's records, each mode against the
-same mode there (the effect of what the two runs differ in). Writes ``results.md``,
-``results.json`` and ``results.png``. ``run.json`` beside the episodes file, when present, adds what the run chose
-before its test eval (α, verifier, the command) to the page; it changes no number.
+the detector flagged ``compose_adaptive``'s episodes (at the first replanning step, ever, and how early it caught
+the failures), how far the run is from each of the method's targets (:mod:`lerobot_rl2.evidence.targets`); with a
+baseline run's records, each mode against the same mode there (the effect of what the two runs differ in). Writes
+``results.md``, ``results.json`` and ``results.png``. ``run.json`` beside the episodes file, when present, adds
+what the run chose before its test eval (α, verifier, the command) to the page; it changes no number.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from lerobot_rl2.evidence.screen import KEEP, kept_tasks, screen_table
 
 REPO = Path(__file__).resolve().parents[3]
 RESULTS = REPO / "docs" / "results"
-SCREENS = ["piperx-small/ood_screen", "piperx-small-kept/ood_screen"]  # each run's screen, of its own base
+SCREENS = ["piperx-small/older_expert/ood_screen", "piperx-small-kept/ood_screen"]  # each run's screen, of its own base
 
 
 def _records(outcomes: dict[str, tuple[str, int, int]], **kw) -> list[dict]:
@@ -64,12 +64,13 @@ def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path, screen):
     assert (tmp_path / "screen.md").read_text() == (screen / "screen.md").read_text()
 
 
-BASELINE = "--baseline=docs/results/piperx-small/ood_screen/pilot/episodes.jsonl"  # as given, from the repo root
+# as given, from the repo root
+BASELINE = "--baseline=docs/results/piperx-small/older_expert/ood_screen/pilot/episodes.jsonl"
 KEPT_BASELINE = "--baseline=docs/results/piperx-small-kept/ood_screen/pilot/episodes.jsonl"
 PILOTS = [  # (folder, the mode every other is compared with, more rl2-report arguments)
-    ("piperx-small/ood_screen/pilot", "compose_always", ()),
-    ("piperx-small/ood_screen/pilot_rollouts", "compose_always", (BASELINE,)),
-    ("piperx-small/ood_screen/pilot_rollouts_critic", "compose_always", (BASELINE,)),
+    ("piperx-small/older_expert/ood_screen/pilot", "compose_always", ()),
+    ("piperx-small/older_expert/ood_screen/pilot_rollouts", "compose_always", (BASELINE,)),
+    ("piperx-small/older_expert/ood_screen/pilot_rollouts_critic", "compose_always", (BASELINE,)),
     ("piperx-small-kept/ood_screen/pilot", "compose_adaptive", ()),
     ("piperx-small-kept/ood_screen/pilot_rephrase_fallback", "compose_adaptive", (KEPT_BASELINE,)),
 ]
