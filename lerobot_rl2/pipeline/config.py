@@ -203,6 +203,9 @@ class PipelineConfig:
     # what the steering head learns from: "demos" (expert demos only) or "demos+rollouts" (also the base's own
     # rollouts on the in-domain tasks, Scale.steering_rollout_*: failures give its critic what demos cannot)
     steering_data: str = "demos"
+    # the first-step novelty test beside SAFE's band in compose_adaptive's gate (--policy.detector.novelty_alpha):
+    # None, SAFE alone; an α in (0, 1), set in the final checkpoint and on during the alpha stage's sweep
+    novelty_alpha: float | None = None
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
     # the eval's OOD tasks and eval seeds, overriding the scale's (a published run with its own table, e.g. the
@@ -251,6 +254,9 @@ class PipelineConfig:
         if self.steering_data != "demos" and self.sizes.steering_rollout_episodes < 1:
             raise ValueError(f"--steering_data={self.steering_data}: the scale {self.scale!r} sets no "
                              "steering_rollout_episodes in its suite table")  # fmt: skip
+        if self.novelty_alpha is not None and not 0 < self.novelty_alpha < 1:
+            raise ValueError(f"--novelty_alpha={self.novelty_alpha}: give an α in (0, 1), e.g. 0.1, or leave it out "
+                             "for SAFE's band alone")  # fmt: skip
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
         if bad:
             raise ValueError(f"unknown --stages / --redo {bad}; stages are {list(STAGES)}")
@@ -293,4 +299,5 @@ class PipelineConfig:
         default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
         extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"
         extra += "" if self.steering_data == "demos" else f" --steering_data={self.steering_data}"
+        extra += "" if self.novelty_alpha is None else f" --novelty_alpha={self.novelty_alpha}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"

@@ -195,7 +195,8 @@ class Pipeline:
     def _stale(self, stage: str) -> bool:
         """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
         (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
-        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, a
+        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or swept
+        with another ``--novelty_alpha``, a
         detector stage whose rollouts ran another ``--adaptive_fallback``, or a latents stage made for another
         ``--steering_data``."""
         if stage == "latents":  # made for the other --steering_data
@@ -206,7 +207,8 @@ class Pipeline:
             return info.get("adaptive_fallback", "vanilla") != self.cfg.adaptive_fallback
         if stage == "alpha":
             info = json.loads(self.done_file(stage).read_text())
-            return info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
+            unswept = info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
+            return unswept or info.get("novelty_alpha") != self.cfg.novelty_alpha
         if stage != "eval":
             return False
         fingerprints = self.eval_fingerprints()
@@ -335,6 +337,7 @@ class Pipeline:
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
                 "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,
                 "adaptive_fallback": self.cfg.adaptive_fallback, "steering_data": self.cfg.steering_data,
+                **({"novelty_alpha": self.cfg.novelty_alpha} if self.cfg.novelty_alpha is not None else {}),
                 "alpha": {k: sweep[k] for k in keys if k in sweep},
                 "seed_blocks": {name: list(getattr(self.blocks, name)) for name in ("train", "validation", "test")},
                 "eval_seeds": list(self.s.eval_seeds), "episodes_per_seed": self.s.eval_episodes,

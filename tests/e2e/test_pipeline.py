@@ -290,6 +290,35 @@ def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_o
     assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept: done
 
 
+def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluated_checkpoint(smoke, tmp_path):
+    """``--novelty_alpha`` makes a finished alpha stage stale; run again, its ``compose_adaptive`` runs have the
+    novelty test on (in folders of their own), the base's and the head's reference runs are kept, and the final
+    checkpoint carries the test, so its fingerprint (and the eval runs it makes stale) changes."""
+    import shutil
+
+    from lerobot_rl2 import RL2Config
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos"))
+    assert Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1))._stale("alpha")
+    assert not Pipeline(PipelineConfig(output_dir=str(out), scale="smoke"))._stale("alpha")
+    kept = sorted((out / "alpha" / "vanilla").rglob("eval_info.json"))
+    before = {f: f.stat().st_mtime_ns for f in kept}
+    old_fp = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke")).ckpt_fingerprint(mode="compose_adaptive")
+    _pipeline(out, "--novelty_alpha=0.1", "--stages=[alpha]")
+    done = json.loads((out / "alpha.done.json").read_text())
+    assert done["novelty_alpha"] == 0.1 and done["chosen"]
+    assert [f.stat().st_mtime_ns for f in kept] == [before[f] for f in kept]  # the references are not run again
+    gated = sorted(p.name for p in (out / "alpha").iterdir() if p.name.endswith("_novelty0.1"))
+    assert gated == sorted(f"alpha{a}_novelty0.1" for a in {a for r in done["ranked"].values() for a in r})
+    assert "--policy.detector.novelty_alpha=0.1" in (out / "logs" / "alpha.log").read_text()
+    assert RL2Config.from_pretrained(out / "alpha" / "pretrained_model").detector.novelty_alpha == 0.1
+    pipe = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1))
+    assert not pipe._stale("alpha") and pipe.ckpt_fingerprint(mode="compose_adaptive") != old_fp
+    assert pipe.cfg.command().endswith(f"--novelty_alpha=0.1 --output_dir={out}")
+
+
 def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_detects(tmp_path):
     import torch
     from safetensors.torch import save_file

@@ -24,11 +24,10 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     """The paper's α heuristic, second half: per task for the in-domain tasks (their own bands,
     ``rl2_state.json``'s ``detector.task_alphas``), pooled for instructions without a band (the combined band,
     ``detector.unseen_alpha``), as :func:`~lerobot_rl2.heads.conformal.alpha_groups` says. Each candidate α runs
-    ``compose_adaptive`` on its
-    group's tasks from the validation seed block, and so do ``vanilla`` and ``compose_always`` (the base alone,
-    the steering alone). The best mean success wins, a tie broken as
-    :func:`~lerobot_rl2.heads.conformal.select_swept_alpha` says. The choices go into ``alpha/pretrained_model``, the
-    checkpoint the eval stage then uses."""
+    ``compose_adaptive`` on its group's tasks from the validation seed block (with ``--novelty_alpha``, the
+    first-step novelty test on), and so do ``vanilla`` and ``compose_always`` (the base alone, the steering alone).
+    The best mean success wins, a tie broken as :func:`~lerobot_rl2.heads.conformal.select_swept_alpha` says. The
+    choices (and ``--novelty_alpha``) go into ``alpha/pretrained_model``, the checkpoint the eval stage then uses."""
     import shutil
 
     report = pipe.out / "detector" / "detector_report.json"
@@ -39,6 +38,11 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     runs = sweep_tasks(pipe)
     det = json.loads(report.read_text())
     if not runs or len(det["top_alphas"]) < 2:
+        if pipe.cfg.novelty_alpha is not None:  # the test is set in the checkpoint this stage writes
+            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty_alpha}: this run's alpha stage sweeps nothing "
+                             f"(detector's top α {det['top_alphas']}, {len(runs)} sweep tasks), so no checkpoint "
+                             "carries the test; leave --novelty_alpha out, or give the scale alpha-sweep "
+                             "episodes")  # fmt: skip
         return {"alpha": None, "alphas": det["top_alphas"]}
     src = pipe.detector_ckpt
     state = RL2State.load(src)
@@ -54,10 +58,23 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     state.detector.task_alphas, state.detector.unseen_alpha = task_alphas, unseen
     state.detector.__post_init__()  # validates the choices against the stored bands
     state.save(final)
+    if pipe.cfg.novelty_alpha is not None:
+        set_novelty_alpha(final, pipe.cfg.novelty_alpha)
     logger.info("alpha sweep: %s -> task alphas %s, unseen_alpha %s", success, task_alphas, unseen)
     return {"alpha": state.detector.alpha, "task_alphas": task_alphas, "unseen_alpha": unseen,
             "chosen": chosen, "ranked": ranked, "success": success, "steering_beats_base": beats,
-            "seed": pipe.blocks.validation_start()}  # fmt: skip
+            "seed": pipe.blocks.validation_start(), "novelty_alpha": pipe.cfg.novelty_alpha}  # fmt: skip
+
+
+def set_novelty_alpha(ckpt: Path, novelty_alpha: float) -> None:
+    """Turn the first-step novelty test on in ``ckpt``'s config (``detector.novelty_alpha``), so every later use of
+    the checkpoint (the eval stage, ``--policy.path``) runs it; refused when the detector was fitted without one."""
+    if RL2State.load(ckpt).detector.novelty is None:
+        raise ValueError(f"--novelty_alpha: {ckpt}'s detector has no novelty test; its detector stage fits one on "
+                         "the in-domain rollouts (rl2-pipeline --redo='[detector]')")  # fmt: skip
+    config = json.loads((ckpt / "config.json").read_text())
+    config["detector"]["novelty_alpha"] = novelty_alpha
+    (ckpt / "config.json").write_text(json.dumps(config, indent=4) + "\n")
 
 
 def sweep_tasks(pipe: Pipeline) -> list[tuple[str, str, str | None, int]]:
@@ -88,21 +105,28 @@ def sweep(pipe: Pipeline, runs: list[tuple[str, str, str | None, int]], group: d
     tables = [pipe.cfg.alpha_wordings_path] if pipe.cfg.alpha_wordings_path else []
     rephrases = wording_rephrases(pipe, tables, pipe.out / "alpha" / "rephrases.yaml")
     # (label, mode, extra --policy args, task, task file, episodes); a label's runs live in alpha/<label>/<task>
+    novelty = pipe.cfg.novelty_alpha
+    gate = () if novelty is None else (f"--policy.detector.novelty_alpha={novelty}",)
     sweep = []
     for _, task, task_file, episodes in runs:
         for a in ranked[group[task]]:
-            extra = (f"--policy.detector.alpha={a}", f"--policy.detector.unseen_alpha={a}")
+            extra = (f"--policy.detector.alpha={a}", f"--policy.detector.unseen_alpha={a}", *gate)
             sweep.append((f"alpha{a}", "compose_adaptive", extra, task, task_file, episodes))
         sweep += [(mode, mode, (), task, task_file, episodes) for mode in ALPHA_SWEEP_REFERENCE_MODES]
+
+    def where(label: str, task: str) -> Path:  # the gate with the novelty test runs apart from SAFE's alone
+        test = novelty is not None and label.startswith("alpha")
+        return pipe.out / "alpha" / (f"{label}_novelty{novelty}" if test else label) / task
+
     todo = []
     for label, mode, extra, task, task_file, episodes in sweep:
-        out = pipe.out / "alpha" / label / task
+        out = where(label, task)
         if finished_overall(out, fingerprint, start, episodes) is None:
             argv = pipe.eval_argv(src, mode, task, episodes, start, out, task_file, rephrases, extra)
             todo.append((argv, out, start, fingerprint))
     pipe.evaluate_runs("alpha", todo, src, block="validation")
     rates: dict[str, dict[str, list[float]]] = {}
     for label, _, _, task, _, episodes in sweep:
-        overall = finished_overall(pipe.out / "alpha" / label / task, fingerprint, start, episodes)
+        overall = finished_overall(where(label, task), fingerprint, start, episodes)
         rates.setdefault(group[task], {}).setdefault(label, []).append(float(overall["pc_success"]))
     return {g: {label: float(np.mean(r)) for label, r in per.items()} for g, per in rates.items()}
