@@ -14,10 +14,10 @@ the same checkpoint, start seed and episode count is kept, so an interrupted scr
 ``--from_episodes=<dir>/episodes.jsonl`` writes ``<dir>/screen.md`` again from the records alone. ``--verifier=critic``
 runs the steering head's checkpoint, its candidates ranked by its critic, in ``<run>/ood_screen_critic/`` instead.
 
-``--pilot_modes=rephrase,compose_always`` then runs those modes on the kept tasks, ``--pilot_episodes`` each from the
-same seeds (``compose_adaptive`` with the run's detector and α, so after its alpha stage), and writes
-``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla`` episodes and ``rl2-report``'s page
-of them, every mode compared with the last pilot mode
+``--pilot_modes=rephrase,compose_always`` then runs those modes on the kept tasks (or on ``--pilot_tasks``, screened
+ones), ``--pilot_episodes`` each from the same seeds (``compose_adaptive`` with the run's detector and α, so after
+its alpha stage), and writes ``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla``
+episodes and ``rl2-report``'s page of them, every mode compared with the last pilot mode
 (``rl2-report --episodes=<run>/ood_screen/pilot/episodes.jsonl --reference=compose_always`` writes it again).
 """
 
@@ -53,6 +53,8 @@ def main() -> None:
     ap.add_argument("--pilot_modes", default=None, help="comma-separated modes to run on the kept tasks, e.g. "
                     "rephrase,compose_always (paired with the screen's vanilla episodes)")  # fmt: skip
     ap.add_argument("--pilot_episodes", type=int, default=50, help="episodes per kept task and pilot mode")
+    ap.add_argument("--pilot_tasks", default=None, help="comma-separated screened tasks the pilot runs instead of the "
+                    "kept ones (e.g. a run's own eval tasks, in-domain ones too)")  # fmt: skip
     ap.add_argument("--verifier", default="contrastive", help="the run's verifier (rl2-pipeline --verifier): critic "
                     "screens and pilots the steering head's checkpoint, ranked by its critic, in "
                     "<run>/ood_screen_critic")  # fmt: skip
@@ -77,16 +79,28 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"--tasks names {unknown}, not PiperX tasks; choose from {list(TASKS)}")
     tasks = [*pipe.s.in_domain, *[t for t in ood if t not in pipe.s.in_domain]]
+    named = pilot_tasks(args.pilot_tasks, tasks) if args.pilot_tasks else None  # refused before any episode runs
     out = pipe.out / ("ood_screen" if args.verifier == "contrastive" else f"ood_screen_{args.verifier}")
     records = _evaluate(pipe, ckpt, "vanilla", tasks, args.episodes, out)
     print(write_screen(write_episodes(records, out / "episodes.jsonl")))
     if args.pilot_modes:
-        kept = kept_tasks(records)
+        kept = named or kept_tasks(records)
         pilot = [r for r in records if r["task"] in kept and r["episode_index"] < args.pilot_episodes]
         for mode in args.pilot_modes.split(","):
             pilot += _evaluate(pipe, _pilot_ckpt(pipe, mode), mode, kept, args.pilot_episodes, out / "pilot" / mode)
         episodes = write_episodes(pilot, out / "pilot" / "episodes.jsonl")
         print(write_report(episodes, reference=args.pilot_modes.split(",")[-1]).read_text())
+
+
+def pilot_tasks(named: str, screened: list[str]) -> list[str]:
+    """``--pilot_tasks``: each must be screened (an in-domain task, or one of ``--tasks``), so that its pilot episodes
+    pair with the screen's ``vanilla`` ones."""
+    tasks = named.split(",")
+    unscreened = [t for t in tasks if t not in screened]
+    if unscreened:
+        raise SystemExit(f"--pilot_tasks names {unscreened}, which this screen does not run; screen them too "
+                         f"(--tasks=...), or choose from {screened}")  # fmt: skip
+    return tasks
 
 
 def _pilot_ckpt(pipe: Pipeline, mode: str) -> Path:

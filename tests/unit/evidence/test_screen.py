@@ -117,3 +117,16 @@ def test_a_compose_adaptive_pilot_runs_the_final_checkpoint_and_needs_the_alpha_
     (tmp_path / "detector.done.json").write_text(json.dumps({"detector_problem": "too few failures"}))
     with pytest.raises(SystemExit, match="trained no detector"):
         script._pilot_ckpt(pipe, "compose_adaptive")
+
+
+def test_pilot_tasks_must_be_screened_so_their_episodes_pair_with_the_screens():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("screen_ood_tasks", REPO / "scripts" / "screen_ood_tasks.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    screened = ["cube_in_toolbox", "carrot_on_plate", "cube_in_toolbox_ood_prompt"]
+    assert script.pilot_tasks("cube_in_toolbox,cube_in_toolbox_ood_prompt", screened) == [
+        "cube_in_toolbox", "cube_in_toolbox_ood_prompt"]  # fmt: skip
+    with pytest.raises(SystemExit, match=r"--pilot_tasks names \['tape_in_toolbox'\], which this screen does not run"):
+        script.pilot_tasks("cube_in_toolbox,tape_in_toolbox", screened)
