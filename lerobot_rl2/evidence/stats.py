@@ -9,14 +9,15 @@ Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """The Wilson score interval of a success rate ``successes / n`` (95 % by default), as fractions in [0, 1]."""
+    """The Wilson score interval of a success rate ``successes / n`` (95 % by default), as fractions in [0, 1]; it
+    always holds the rate itself (exactly 0 below at no success, 1 above at all, where rounding would miss them)."""
     if n < 1 or not 0 <= successes <= n:
         raise ValueError(f"wilson_interval({successes}, {n}): need n >= 1 and 0 <= successes <= n")
     p = successes / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    return min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))
 
 
 def exact_mcnemar(only_a: int, only_b: int) -> float:

@@ -34,6 +34,20 @@ def test_wilson_interval_known_answers(k, n, lo, hi):
     assert wilson_interval(k, n) == pytest.approx((lo, hi), abs=5e-5)
 
 
+@pytest.mark.parametrize("n", [7, 60, 100, 201])
+def test_wilson_interval_holds_the_rate_exactly_at_its_edges(n):
+    # rounding put the lower bound at none of n a hair above 0 (3.5e-18 for n = 100): the figure then refused it
+    assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+    assert all(lo <= k / n <= hi for k in range(n + 1) for lo, hi in [wilson_interval(k, n)])
+
+
+def test_the_report_figure_draws_a_task_no_episode_solved(tmp_path):
+    from lerobot_rl2.evidence.plotting import plot_report
+
+    rep = build_report(_records({("a_ood", "vanilla"): [False] * 100, ("a_ood", "compose_adaptive"): [True] * 100}))
+    assert plot_report(rep, tmp_path / "results.png").stat().st_size > 0
+
+
 def test_exact_mcnemar_known_answers_and_scipy():
     from scipy.stats import binomtest
 
