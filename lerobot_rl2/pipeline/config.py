@@ -295,6 +295,7 @@ class PipelineConfig:
         extra += "" if self.eval_episodes is None else f" --eval_episodes={self.eval_episodes}"
         extra += "" if self.ood_tasks is None else f" --ood_tasks='[{','.join(self.ood_tasks)}]'"
         extra += "" if self.eval_seeds is None else f" --eval_seeds='[{','.join(map(str, self.eval_seeds))}]'"
+        extra += "" if self.modes == list(MODES) else f" --modes='[{','.join(self.modes)}]'"
         extra += "" if self.verifier == "contrastive" else f" --verifier={self.verifier}"
         default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
         extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"

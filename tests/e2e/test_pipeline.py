@@ -425,3 +425,6 @@ def test_ood_tasks_and_eval_seeds_override_the_scales_and_the_command_records_th
     assert {(t, k) for _, t, k in p.eval_runs()} == {(t, k) for t in [*small.in_domain, *cfg.ood_tasks] for k in (6, 7)}
     assert cfg.command() == (f"rl2-pipeline --scale=small --eval_episodes=67 --ood_tasks='[tape_in_toolbox,"
                              f"carrot_on_plate_dim_light]' --eval_seeds='[6,7]' --output_dir={out}")  # fmt: skip
+    some = PipelineConfig(output_dir=str(out), eval_seeds=[9], modes=["vanilla", "compose_adaptive"])
+    assert some.command() == f"rl2-pipeline --scale=small --eval_seeds='[9]' --modes='[vanilla,compose_adaptive]' " \
+                             f"--output_dir={out}"  # a table of some modes names them  # fmt: skip

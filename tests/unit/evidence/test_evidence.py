@@ -299,6 +299,20 @@ def test_rl2_report_reproduces_the_committed_results(run, tmp_path):
     assert all(set(rec) == set(FIELDS) and rec["seed_block"] == "test" for rec in load_episodes(run / "episodes.jsonl"))
 
 
+# (run, its baseline run, the folder of the page comparing them): rl2-report --baseline, from the repo root
+AGAINST = [("piperx-small-novelty", "piperx-small-novelty/safe_alone", "piperx-small-novelty/against_safe_alone")]
+
+
+@pytest.mark.parametrize(("run", "baseline", "page"), AGAINST, ids=[a[2] for a in AGAINST])
+def test_a_committed_run_against_its_baseline_is_reproduced(run, baseline, page, tmp_path):
+    cmd = [str(BIN / "rl2-report"), f"--episodes=docs/results/{run}/episodes.jsonl",
+           f"--baseline=docs/results/{baseline}/episodes.jsonl", f"--output_dir={tmp_path}"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for name in ("results.md", "results.json"):
+        assert (tmp_path / name).read_text() == (RESULTS / page / name).read_text(), name
+
+
 def test_the_readme_table_is_the_committed_report():
     readme = (REPO / "README.md").read_text()
     begin, end = "<!-- results: docs/results/piperx-small-kept/results.md -->\n", "<!-- /results -->"
