@@ -319,6 +319,22 @@ def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluate
     assert pipe.cfg.command().endswith(f"--novelty_alpha=0.1 --output_dir={out}")
 
 
+def test_novelty_alpha_without_a_fitted_test_is_refused_before_the_sweep_runs(smoke, tmp_path):
+    import shutil
+
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos", "alpha", "eval"))
+    state = out / "detector" / "pretrained_model" / "rl2_state.json"
+    data = json.loads(state.read_text())
+    assert data["detector"].pop("novelty") is not None  # the smoke detector stage fitted one
+    state.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"--novelty_alpha: .*'s detector has no novelty test; its detector stage"):
+        alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1)))
+    assert not list((out / "alpha").rglob("eval_info.json"))  # no sweep run started
+
+
 def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_detects(tmp_path):
     import torch
     from safetensors.torch import save_file

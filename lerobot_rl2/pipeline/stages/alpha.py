@@ -46,6 +46,9 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
         return {"alpha": None, "alphas": det["top_alphas"]}
     src = pipe.detector_ckpt
     state = RL2State.load(src)
+    if pipe.cfg.novelty_alpha is not None and state.detector.novelty is None:  # before any sweep run
+        raise ValueError(f"--novelty_alpha: {src}'s detector has no novelty test; its detector stage fits one on "
+                         "the in-domain rollouts (rl2-pipeline --redo='[detector]')")  # fmt: skip
     tasks = {task: pipe.instruction(task) if split == "in_domain" else None for split, task, _, _ in runs}
     group, ranked = alpha_groups(tasks, det, state.detector.instructions)
     success = sweep(pipe, runs, group, ranked, src)
@@ -68,10 +71,7 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
 
 def set_novelty_alpha(ckpt: Path, novelty_alpha: float) -> None:
     """Turn the first-step novelty test on in ``ckpt``'s config (``detector.novelty_alpha``), so every later use of
-    the checkpoint (the eval stage, ``--policy.path``) runs it; refused when the detector was fitted without one."""
-    if RL2State.load(ckpt).detector.novelty is None:
-        raise ValueError(f"--novelty_alpha: {ckpt}'s detector has no novelty test; its detector stage fits one on "
-                         "the in-domain rollouts (rl2-pipeline --redo='[detector]')")  # fmt: skip
+    the checkpoint (the eval stage, ``--policy.path``) runs it."""
     config = json.loads((ckpt / "config.json").read_text())
     config["detector"]["novelty_alpha"] = novelty_alpha
     (ckpt / "config.json").write_text(json.dumps(config, indent=4) + "\n")
