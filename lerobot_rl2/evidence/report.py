@@ -48,12 +48,13 @@ def _flag_counts(adaptive: list[dict[str, Any]]) -> dict[str, Any]:
     step, ever, and split by outcome (a detector that flags the failures only late leaves the steering nothing to
     rescue): failures flagged with the median first flagged replanning step among them, successes flagged."""
     steps = [r["first_flagged_step"] for r in adaptive]
+    ever = sum(s is not None for s in steps)
     failed = [r["first_flagged_step"] for r in adaptive if not r["success"]]
     failed_flagged = [s for s in failed if s is not None]
-    return {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps),
-            "ever": sum(s is not None for s in steps), "failures": len(failed), "failures_flagged": len(failed_flagged),
+    return {"episodes": len(adaptive), "at_first_step": sum(s == 0 for s in steps), "ever": ever,
+            "failures": len(failed), "failures_flagged": len(failed_flagged),
             "failures_median_first_step": statistics.median(failed_flagged) if failed_flagged else None,
-            "successes_flagged": sum(s is not None for s in steps) - len(failed_flagged)}  # fmt: skip
+            "successes_flagged": ever - len(failed_flagged)}  # fmt: skip
 
 
 def against_baseline(records: list[dict[str, Any]], baseline: list[dict[str, Any]],

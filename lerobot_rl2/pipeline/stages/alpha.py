@@ -46,9 +46,11 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
         return {"alpha": None, "alphas": det["top_alphas"]}
     src = pipe.detector_ckpt
     state = RL2State.load(src)
-    if pipe.cfg.novelty_alpha is not None and state.detector.novelty is None:  # before any sweep run
-        raise ValueError(f"--novelty_alpha: {src}'s detector has no novelty test; its detector stage fits one on "
-                         "the in-domain rollouts (rl2-pipeline --redo='[detector]')")  # fmt: skip
+    if pipe.cfg.novelty_alpha is not None:  # before any sweep run: the policy's own checks, once
+        if state.detector.novelty is None:
+            raise ValueError(f"--novelty_alpha: {src}'s detector has no novelty test; its detector stage fits one "
+                             "on the in-domain rollouts (rl2-pipeline --redo='[detector]')")  # fmt: skip
+        state.detector.novelty.check_alpha(pipe.cfg.novelty_alpha, "--novelty_alpha")
     tasks = {task: pipe.instruction(task) if split == "in_domain" else None for split, task, _, _ in runs}
     group, ranked = alpha_groups(tasks, det, state.detector.instructions)
     success = sweep(pipe, runs, group, ranked, src)

@@ -101,16 +101,23 @@ def test_the_screen_refuses_a_pilot_longer_than_the_screen():
     assert done.returncode != 0 and "the pilot's no more than the screen's" in done.stderr
 
 
-def test_a_compose_adaptive_pilot_runs_the_final_checkpoint_and_needs_the_alpha_stage(tmp_path):
+def _screen_script():
+    """``scripts/screen_ood_tasks.py`` as a module (scripts are not a package)."""
     import importlib.util
+
+    spec = importlib.util.spec_from_file_location("screen_ood_tasks", REPO / "scripts" / "screen_ood_tasks.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
+def test_a_compose_adaptive_pilot_runs_the_final_checkpoint_and_needs_the_alpha_stage(tmp_path):
     import json
 
     from lerobot_rl2.pipeline.config import PipelineConfig
     from lerobot_rl2.pipeline.runner import Pipeline
 
-    spec = importlib.util.spec_from_file_location("screen_ood_tasks", REPO / "scripts" / "screen_ood_tasks.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _screen_script()
     pipe = Pipeline(PipelineConfig(output_dir=str(tmp_path), scale="small", suite="piperx"))
     assert script._pilot_ckpt(pipe, "rephrase") == pipe.verified_ckpt
     with pytest.raises(SystemExit, match=r"has not run: rl2-pipeline .* --stages='\[detector,alpha\]' first"):
@@ -124,11 +131,7 @@ def test_a_compose_adaptive_pilot_runs_the_final_checkpoint_and_needs_the_alpha_
 
 
 def test_pilot_tasks_must_be_screened_so_their_episodes_pair_with_the_screens():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("screen_ood_tasks", REPO / "scripts" / "screen_ood_tasks.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _screen_script()
     screened = ["cube_in_toolbox", "carrot_on_plate", "cube_in_toolbox_ood_prompt"]
     assert script.pilot_tasks("cube_in_toolbox,cube_in_toolbox_ood_prompt", screened) == [
         "cube_in_toolbox", "cube_in_toolbox_ood_prompt"]  # fmt: skip
