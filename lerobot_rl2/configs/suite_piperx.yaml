@@ -80,7 +80,9 @@ scales:
     detector_grid_seeds: [0]
     detector_lambda_regs: [1.0e-3, 1.0e-2]
     eval_episodes: 20
-    eval_seeds: [3, 4, 5]  # eval seeds 0-2 are spent: choices were made after their results were seen (docs/results/)
+    # eval seeds 0-5 are spent: choices were made after their results were seen; 9-11 are the test seeds of the
+    # novelty test's configuration, run once after its validation pilot (docs/results/README.md)
+    eval_seeds: [9, 10, 11]
     episode_length: 80
     num_prompts: 4
     samples_per_prompt: 3
@@ -90,6 +92,9 @@ scales:
     detector_wording_episodes: 10
     alpha_sweep_episodes: 10
     alpha_sweep_wording_episodes: 5
+    # the first-step novelty test on beside SAFE's band: chosen by its validation pilot (docs/results/README.md,
+    # "The novelty test in the default run")
+    novelty_alpha: 0.1
   # for a GPU
   paper:
     demos_per_task: 200

@@ -113,6 +113,9 @@ class Scale:
     # seeds other than the detector's) that the steering head learns from beside the demos, with their failures
     steering_rollout_episodes: int = 0
     steering_rollout_seeds: list[int] = field(default_factory=lambda: [10])
+    # the first-step novelty test's α beside SAFE's band in compose_adaptive's gate (--novelty_alpha); 0: SAFE's
+    # band alone. Needs an alpha stage that sweeps (the test is set in the checkpoint it writes)
+    novelty_alpha: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -203,8 +206,9 @@ class PipelineConfig:
     # what the steering head learns from: "demos" (expert demos only) or "demos+rollouts" (also the base's own
     # rollouts on the in-domain tasks, Scale.steering_rollout_*: failures give its critic what demos cannot)
     steering_data: str = "demos"
-    # the first-step novelty test beside SAFE's band in compose_adaptive's gate (--policy.detector.novelty_alpha):
-    # None, SAFE alone; an α in (0, 1), set in the final checkpoint and on during the alpha stage's sweep
+    # the first-step novelty test beside SAFE's band in compose_adaptive's gate (--policy.detector.novelty_alpha),
+    # overriding the scale's (Scale.novelty_alpha): an α in (0, 1), set in the final checkpoint and on during the
+    # alpha stage's sweep; 0: SAFE's band alone
     novelty_alpha: float | None = None
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
@@ -254,9 +258,9 @@ class PipelineConfig:
         if self.steering_data != "demos" and self.sizes.steering_rollout_episodes < 1:
             raise ValueError(f"--steering_data={self.steering_data}: the scale {self.scale!r} sets no "
                              "steering_rollout_episodes in its suite table")  # fmt: skip
-        if self.novelty_alpha is not None and not 0 < self.novelty_alpha < 1:
-            raise ValueError(f"--novelty_alpha={self.novelty_alpha}: give an α in (0, 1), e.g. 0.1, or leave it out "
-                             "for SAFE's band alone")  # fmt: skip
+        if self.novelty_alpha is not None and not 0 <= self.novelty_alpha < 1:
+            raise ValueError(f"--novelty_alpha={self.novelty_alpha}: give an α in (0, 1), e.g. 0.1, or 0 for SAFE's "
+                             "band alone")  # fmt: skip
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
         if bad:
             raise ValueError(f"unknown --stages / --redo {bad}; stages are {list(STAGES)}")
@@ -286,8 +290,14 @@ class PipelineConfig:
     @property
     def sizes(self) -> Scale:
         s = self.suite_spec.scales[self.scale]
-        given = {"eval_episodes": self.eval_episodes, "ood": self.ood_tasks, "eval_seeds": self.eval_seeds}
+        given = {"eval_episodes": self.eval_episodes, "ood": self.ood_tasks, "eval_seeds": self.eval_seeds,
+                 "novelty_alpha": self.novelty_alpha}  # fmt: skip
         return replace(s, **{k: v for k, v in given.items() if v is not None})
+
+    @property
+    def novelty(self) -> float | None:
+        """The novelty test's α this run asks for: ``--novelty_alpha``, else the scale's; None when it is 0 (off)."""
+        return self.sizes.novelty_alpha or None
 
     def command(self) -> str:
         """The rl2-pipeline command line of this run (for the report)."""
@@ -300,5 +310,5 @@ class PipelineConfig:
         default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
         extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"
         extra += "" if self.steering_data == "demos" else f" --steering_data={self.steering_data}"
-        extra += "" if self.novelty_alpha is None else f" --novelty_alpha={self.novelty_alpha}"
+        extra += "" if self.novelty_alpha is None else f" --novelty_alpha={self.novelty_alpha:g}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"

@@ -208,7 +208,8 @@ class Pipeline:
         if stage == "alpha":
             info = json.loads(self.done_file(stage).read_text())
             unswept = info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
-            return unswept or info.get("novelty_alpha") != self.cfg.novelty_alpha
+            swept = info.get("alpha") is not None  # a stage that swept nothing set no test either
+            return unswept or (swept and info.get("novelty_alpha") != self.cfg.novelty)
         if stage != "eval":
             return False
         fingerprints = self.eval_fingerprints()
@@ -333,11 +334,12 @@ class Pipeline:
         modes left out and why) and its command; ``rl2-report`` shows it beside the numbers."""
         done = self.done_file("alpha")
         sweep = json.loads(done.read_text()) if done.is_file() else {}
+        novelty = json.loads((self.final_ckpt / "config.json").read_text())["detector"].get("novelty_alpha")
         keys = ("alpha", "task_alphas", "unseen_alpha", "chosen", "ranked", "success", "steering_beats_base", "seed")
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
                 "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,
                 "adaptive_fallback": self.cfg.adaptive_fallback, "steering_data": self.cfg.steering_data,
-                **({"novelty_alpha": self.cfg.novelty_alpha} if self.cfg.novelty_alpha is not None else {}),
+                **({"novelty_alpha": novelty} if novelty is not None else {}),
                 "alpha": {k: sweep[k] for k in keys if k in sweep},
                 "seed_blocks": {name: list(getattr(self.blocks, name)) for name in ("train", "validation", "test")},
                 "eval_seeds": list(self.s.eval_seeds), "episodes_per_seed": self.s.eval_episodes,

@@ -99,7 +99,8 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     ({"ood_tasks": ["tape_in_tolbox"]}, r"--ood_tasks names \['tape_in_tolbox'\], not PiperX tasks; choose from"),
     ({"eval_seeds": [-1]}, r"--eval_seeds=\[-1\]: give eval seeds >= 0"),
     ({"steering_data": "rollouts"}, r"--steering_data='rollouts': choose one of \['demos', 'demos\+rollouts'\]"),
-    ({"novelty_alpha": 1.0}, r"--novelty_alpha=1.0: give an α in \(0, 1\), e.g. 0.1, or leave it out"),
+    ({"novelty_alpha": 1.0}, r"--novelty_alpha=1.0: give an α in \(0, 1\), e.g. 0.1, or 0 for SAFE's band alone"),
+    ({"novelty_alpha": -0.1}, r"--novelty_alpha=-0.1: give an α in \(0, 1\), e.g. 0.1, or 0 for SAFE's band"),
     ({"stages": ["demos"], "redo": ["base"]}, r"--redo=\['base'\] names stages that --stages=\['demos'\] leaves out"),
 ])  # fmt: skip
 def test_bad_pipeline_options_are_refused_before_any_work(kwargs, message, tmp_path):

@@ -286,8 +286,11 @@ def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_o
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", **skipped}))
     assert not without._stale("alpha")  # still not asked for: nothing to sweep
     assert Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # now it is: sweep
-    without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3}))
-    assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept: done
+    without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3, "novelty_alpha": 0.1}))
+    assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept, with the scale's novelty test: done
+    assert Pipeline(PipelineConfig(output_dir=out, novelty_alpha=0))._stale("alpha")  # swept with the test on
+    without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": None, "alphas": [0.3]}))
+    assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept nothing: no test to set either
 
 
 def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluated_checkpoint(smoke, tmp_path):
@@ -317,6 +320,8 @@ def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluate
     pipe = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1))
     assert not pipe._stale("alpha") and pipe.ckpt_fingerprint(mode="compose_adaptive") != old_fp
     assert pipe.cfg.command().endswith(f"--novelty_alpha=0.1 --output_dir={out}")
+    assert pipe.write_run_info()["novelty_alpha"] == 0.1  # read from the evaluated checkpoint
+    assert Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0))._stale("alpha")
 
 
 def test_novelty_alpha_without_a_fitted_test_is_refused_before_the_sweep_runs(smoke, tmp_path):
@@ -330,7 +335,7 @@ def test_novelty_alpha_without_a_fitted_test_is_refused_before_the_sweep_runs(sm
     data = json.loads(state.read_text())
     assert data["detector"].pop("novelty") is not None  # the smoke detector stage fitted one
     state.write_text(json.dumps(data))
-    with pytest.raises(ValueError, match=r"--novelty_alpha: .*'s detector has no novelty test; its detector stage"):
+    with pytest.raises(ValueError, match=r"--novelty_alpha=0.1: .*'s detector has no novelty test; its detector"):
         alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1)))
     assert not list((out / "alpha").rglob("eval_info.json"))  # no sweep run started
 
@@ -444,3 +449,19 @@ def test_ood_tasks_and_eval_seeds_override_the_scales_and_the_command_records_th
     some = PipelineConfig(output_dir=str(out), eval_seeds=[9], modes=["vanilla", "compose_adaptive"])
     assert some.command() == f"rl2-pipeline --scale=small --eval_seeds='[9]' --modes='[vanilla,compose_adaptive]' " \
                              f"--output_dir={out}"  # a table of some modes names them  # fmt: skip
+
+
+def test_novelty_alpha_defaults_to_the_scales_and_zero_turns_it_off_in_the_command_too(tmp_path):
+    """The default run gates with the novelty test its suite table sets; ``--novelty_alpha=0`` is SAFE's band
+    alone, and the command says so, so that it still gives that run once the table's default moves."""
+    from lerobot_rl2.pipeline import PipelineConfig
+
+    out = tmp_path / "run"
+    assert SCALES["small"].novelty_alpha == 0.1 and SCALES["smoke"].novelty_alpha == 0.0
+    default, off = PipelineConfig(output_dir=str(out)), PipelineConfig(output_dir=str(out), novelty_alpha=0)
+    smoke = PipelineConfig(output_dir=str(out), scale="smoke")
+    assert (default.novelty, off.novelty, smoke.novelty) == (0.1, None, None)
+    assert default.command() == f"rl2-pipeline --scale=small --output_dir={out}"
+    assert off.command() == f"rl2-pipeline --scale=small --novelty_alpha=0 --output_dir={out}"
+    on = PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.25)
+    assert (on.novelty, on.command()) == (0.25, f"rl2-pipeline --scale=smoke --novelty_alpha=0.25 --output_dir={out}")

@@ -38,19 +38,22 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     runs = sweep_tasks(pipe)
     det = json.loads(report.read_text())
     if not runs or len(det["top_alphas"]) < 2:
-        if pipe.cfg.novelty_alpha is not None:  # the test is set in the checkpoint this stage writes
-            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty_alpha}: this run's alpha stage sweeps nothing "
-                             f"(detector's top α {det['top_alphas']}, {len(runs)} sweep tasks), so no checkpoint "
-                             "carries the test; leave --novelty_alpha out, or give the scale alpha-sweep "
-                             "episodes")  # fmt: skip
+        unswept = (f"this run's alpha stage sweeps nothing (detector's top α {det['top_alphas']}, {len(runs)} sweep "
+                   "tasks), so no checkpoint carries the novelty test")  # fmt: skip
+        if pipe.cfg.novelty_alpha:  # asked for on the command line; the test is set in the checkpoint written here
+            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty_alpha}: {unswept}; give --novelty_alpha=0, or "
+                             "the scale alpha-sweep episodes")  # fmt: skip
+        if pipe.cfg.novelty:  # the scale's default: evaluated with SAFE's band alone, as run.json then says
+            logger.warning("the scale's novelty_alpha=%s is not used: %s", pipe.cfg.novelty, unswept)
         return {"alpha": None, "alphas": det["top_alphas"]}
     src = pipe.detector_ckpt
     state = RL2State.load(src)
-    if pipe.cfg.novelty_alpha is not None:  # before any sweep run: the policy's own checks, once
+    if pipe.cfg.novelty is not None:  # before any sweep run: the policy's own checks, once
         if state.detector.novelty is None:
-            raise ValueError(f"--novelty_alpha: {src}'s detector has no novelty test; its detector stage fits one "
-                             "on the in-domain rollouts (rl2-pipeline --redo='[detector]')")  # fmt: skip
-        state.detector.novelty.check_alpha(pipe.cfg.novelty_alpha, "--novelty_alpha")
+            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty}: {src}'s detector has no novelty test; its "
+                             "detector stage fits one on the in-domain rollouts (rl2-pipeline --redo='[detector]'), "
+                             "or give --novelty_alpha=0 for SAFE's band alone")  # fmt: skip
+        state.detector.novelty.check_alpha(pipe.cfg.novelty, "--novelty_alpha")
     tasks = {task: pipe.instruction(task) if split == "in_domain" else None for split, task, _, _ in runs}
     group, ranked = alpha_groups(tasks, det, state.detector.instructions)
     success = sweep(pipe, runs, group, ranked, src)
@@ -63,12 +66,12 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     state.detector.task_alphas, state.detector.unseen_alpha = task_alphas, unseen
     state.detector.__post_init__()  # validates the choices against the stored bands
     state.save(final)
-    if pipe.cfg.novelty_alpha is not None:
-        set_novelty_alpha(final, pipe.cfg.novelty_alpha)
+    if pipe.cfg.novelty is not None:
+        set_novelty_alpha(final, pipe.cfg.novelty)
     logger.info("alpha sweep: %s -> task alphas %s, unseen_alpha %s", success, task_alphas, unseen)
     return {"alpha": state.detector.alpha, "task_alphas": task_alphas, "unseen_alpha": unseen,
             "chosen": chosen, "ranked": ranked, "success": success, "steering_beats_base": beats,
-            "seed": pipe.blocks.validation_start(), "novelty_alpha": pipe.cfg.novelty_alpha}  # fmt: skip
+            "seed": pipe.blocks.validation_start(), "novelty_alpha": pipe.cfg.novelty}  # fmt: skip
 
 
 def set_novelty_alpha(ckpt: Path, novelty_alpha: float) -> None:
@@ -107,7 +110,7 @@ def sweep(pipe: Pipeline, runs: list[tuple[str, str, str | None, int]], group: d
     tables = [pipe.cfg.alpha_wordings_path] if pipe.cfg.alpha_wordings_path else []
     rephrases = wording_rephrases(pipe, tables, pipe.out / "alpha" / "rephrases.yaml")
     # (label, mode, extra --policy args, task, task file, episodes); a label's runs live in alpha/<label>/<task>
-    novelty = pipe.cfg.novelty_alpha
+    novelty = pipe.cfg.novelty
     gate = () if novelty is None else (f"--policy.detector.novelty_alpha={novelty}",)
     sweep = []
     for _, task, task_file, episodes in runs:
