@@ -150,6 +150,9 @@ def _scale(values: dict[str, Any], where: str) -> Scale:
         scale = Scale(**values)
     except TypeError as e:
         raise ValueError(f"{where}: {e}") from None
+    if not 0 <= scale.novelty_alpha < 1:
+        raise ValueError(f"{where}.novelty_alpha={scale.novelty_alpha}: give an α in (0, 1), e.g. 0.1, or 0 for "
+                         "SAFE's band alone")  # fmt: skip
     if scale.detector_task_file:  # rl2:<name> or a path, as everywhere a table is taken
         path = resolve_table(scale.detector_task_file, f"{where}.detector_task_file")
         scale = replace(scale, detector_task_file=str(path))
@@ -293,6 +296,12 @@ class PipelineConfig:
         given = {"eval_episodes": self.eval_episodes, "ood": self.ood_tasks, "eval_seeds": self.eval_seeds,
                  "novelty_alpha": self.novelty_alpha}  # fmt: skip
         return replace(s, **{k: v for k, v in given.items() if v is not None})
+
+    def novelty_source(self) -> str:
+        """Where :attr:`novelty` comes from, for errors (``<source>=<α>``): the flag, or the scale's table."""
+        if self.novelty_alpha is not None:
+            return "--novelty_alpha"
+        return f"lerobot_rl2/configs/suite_{self.suite}.yaml: scales.{self.scale}.novelty_alpha"
 
     @property
     def novelty(self) -> float | None:

@@ -208,8 +208,9 @@ class Pipeline:
         if stage == "alpha":
             info = json.loads(self.done_file(stage).read_text())
             unswept = info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
-            swept = info.get("alpha") is not None  # a stage that swept nothing set no test either
-            return unswept or (swept and info.get("novelty_alpha") != self.cfg.novelty)
+            if info.get("alpha") is None:  # swept nothing, so set no test: again only to refuse --novelty_alpha
+                return unswept or bool(self.cfg.novelty_alpha)
+            return info.get("novelty_alpha") != self.cfg.novelty
         if stage != "eval":
             return False
         fingerprints = self.eval_fingerprints()
@@ -334,7 +335,7 @@ class Pipeline:
         modes left out and why) and its command; ``rl2-report`` shows it beside the numbers."""
         done = self.done_file("alpha")
         sweep = json.loads(done.read_text()) if done.is_file() else {}
-        novelty = json.loads((self.final_ckpt / "config.json").read_text())["detector"].get("novelty_alpha")
+        novelty = json.loads((self.final_ckpt / "config.json").read_text()).get("detector", {}).get("novelty_alpha")
         keys = ("alpha", "task_alphas", "unseen_alpha", "chosen", "ranked", "success", "steering_beats_base", "seed")
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
                 "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,

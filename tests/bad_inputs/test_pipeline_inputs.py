@@ -114,6 +114,7 @@ def test_bad_pipeline_options_are_refused_before_any_work(kwargs, message, tmp_p
 @pytest.mark.parametrize(("edit", "message"), [
     (lambda t: t["scales"]["smoke"].update(demos_per_tusk=3), r"scales.smoke: unknown Scale fields \['demos_per_t"),
     (lambda t: t["scales"]["small"].pop("eval_seeds"), r"scales.small: .*missing 1 required .*'eval_seeds'"),
+    (lambda t: t["scales"]["small"].update(novelty_alpha=1.5), r"scales.small.novelty_alpha=1.5: give an α in \(0, "),
     (lambda t: t["scales"]["smoke"].update(detector_task_file="rl2:no.yaml"),
      r"scales.smoke.detector_task_file='rl2:no.yaml': the package ships no table"),
 ])  # fmt: skip

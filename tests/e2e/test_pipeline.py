@@ -289,8 +289,29 @@ def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_o
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3, "novelty_alpha": 0.1}))
     assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept, with the scale's novelty test: done
     assert Pipeline(PipelineConfig(output_dir=out, novelty_alpha=0))._stale("alpha")  # swept with the test on
+    without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3}))  # swept without the test
+    assert Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # the scale's default now has it
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": None, "alphas": [0.3]}))
     assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept nothing: no test to set either
+    assert Pipeline(PipelineConfig(output_dir=out, novelty_alpha=0.1))._stale("alpha")  # again, to refuse it
+
+
+def test_an_alpha_stage_that_sweeps_nothing_refuses_a_given_novelty_alpha_and_warns_of_the_scales(tmp_path, caplog):
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    out = tmp_path / "run"
+    (out / "detector").mkdir(parents=True)
+    (out / "detector" / "detector_report.json").write_text(json.dumps({"top_alphas": [0.2]}))
+    refused = r"--novelty_alpha=0.2: this run's alpha stage sweeps nothing \(the detector kept 1 α \(\[0.2\]\), fewer"
+    with pytest.raises(ValueError, match=refused):
+        alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), novelty_alpha=0.2)))
+    with caplog.at_level("WARNING", logger=alpha.__name__):
+        assert alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out)))) == {"alpha": None, "alphas": [0.2]}
+    assert "lerobot_rl2/configs/suite_piperx.yaml: scales.small.novelty_alpha=0.1 is not used: " in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger=alpha.__name__):
+        alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), novelty_alpha=0)))
+    assert "is not used" not in caplog.text
 
 
 def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluated_checkpoint(smoke, tmp_path):
@@ -309,6 +330,8 @@ def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluate
     kept = sorted((out / "alpha" / "vanilla").rglob("eval_info.json"))
     before = {f: f.stat().st_mtime_ns for f in kept}
     old_fp = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke")).ckpt_fingerprint(mode="compose_adaptive")
+    asked = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1))
+    assert "novelty_alpha" not in asked.write_run_info()  # what the evaluated checkpoint runs, not what is asked
     _pipeline(out, "--novelty_alpha=0.1", "--stages=[alpha]")
     done = json.loads((out / "alpha.done.json").read_text())
     assert done["novelty_alpha"] == 0.1 and done["chosen"]
@@ -454,6 +477,8 @@ def test_ood_tasks_and_eval_seeds_override_the_scales_and_the_command_records_th
 def test_novelty_alpha_defaults_to_the_scales_and_zero_turns_it_off_in_the_command_too(tmp_path):
     """The default run gates with the novelty test its suite table sets; ``--novelty_alpha=0`` is SAFE's band
     alone, and the command says so, so that it still gives that run once the table's default moves."""
+    import draccus
+
     from lerobot_rl2.pipeline import PipelineConfig
 
     out = tmp_path / "run"
@@ -463,5 +488,7 @@ def test_novelty_alpha_defaults_to_the_scales_and_zero_turns_it_off_in_the_comma
     assert (default.novelty, off.novelty, smoke.novelty) == (0.1, None, None)
     assert default.command() == f"rl2-pipeline --scale=small --output_dir={out}"
     assert off.command() == f"rl2-pipeline --scale=small --novelty_alpha=0 --output_dir={out}"
+    parsed = draccus.parse(PipelineConfig, args=["--novelty_alpha=0", f"--output_dir={out}"])
+    assert (parsed.novelty_alpha, parsed.novelty, parsed.command()) == (0.0, None, off.command())
     on = PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.25)
     assert (on.novelty, on.command()) == (0.25, f"rl2-pipeline --scale=smoke --novelty_alpha=0.25 --output_dir={out}")

@@ -38,22 +38,23 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     runs = sweep_tasks(pipe)
     det = json.loads(report.read_text())
     if not runs or len(det["top_alphas"]) < 2:
-        unswept = (f"this run's alpha stage sweeps nothing (detector's top α {det['top_alphas']}, {len(runs)} sweep "
-                   "tasks), so no checkpoint carries the novelty test")  # fmt: skip
+        why = (f"the detector kept {len(det['top_alphas'])} α ({det['top_alphas']}), fewer than 2 to sweep" if runs
+               else f"the scale {pipe.cfg.scale} sets no alpha_sweep_episodes in its suite table")  # fmt: skip
+        unswept = f"this run's alpha stage sweeps nothing ({why}), so no checkpoint carries the novelty test"
         if pipe.cfg.novelty_alpha:  # asked for on the command line; the test is set in the checkpoint written here
-            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty_alpha}: {unswept}; give --novelty_alpha=0, or "
-                             "the scale alpha-sweep episodes")  # fmt: skip
+            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty_alpha:g}: {unswept}; give --novelty_alpha=0 "
+                             "for SAFE's band alone")  # fmt: skip
         if pipe.cfg.novelty:  # the scale's default: evaluated with SAFE's band alone, as run.json then says
-            logger.warning("the scale's novelty_alpha=%s is not used: %s", pipe.cfg.novelty, unswept)
+            logger.warning("%s=%g is not used: %s", pipe.cfg.novelty_source(), pipe.cfg.novelty, unswept)
         return {"alpha": None, "alphas": det["top_alphas"]}
     src = pipe.detector_ckpt
     state = RL2State.load(src)
     if pipe.cfg.novelty is not None:  # before any sweep run: the policy's own checks, once
         if state.detector.novelty is None:
-            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty}: {src}'s detector has no novelty test; its "
-                             "detector stage fits one on the in-domain rollouts (rl2-pipeline --redo='[detector]'), "
-                             "or give --novelty_alpha=0 for SAFE's band alone")  # fmt: skip
-        state.detector.novelty.check_alpha(pipe.cfg.novelty, "--novelty_alpha")
+            raise ValueError(f"{pipe.cfg.novelty_source()}={pipe.cfg.novelty:g}: {src}'s detector has no novelty "
+                             "test; its detector stage fits one on the in-domain rollouts (rl2-pipeline "
+                             "--redo='[detector]'), or give --novelty_alpha=0 for SAFE's band alone")  # fmt: skip
+        state.detector.novelty.check_alpha(pipe.cfg.novelty, pipe.cfg.novelty_source())
     tasks = {task: pipe.instruction(task) if split == "in_domain" else None for split, task, _, _ in runs}
     group, ranked = alpha_groups(tasks, det, state.detector.instructions)
     success = sweep(pipe, runs, group, ranked, src)
