@@ -74,8 +74,9 @@ def _size(rep: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def method_targets(rep: dict[str, Any]) -> list[dict[str, Any]]:
-    """The rows of every target the report can judge (none unless ``compose_adaptive`` is its reference)."""
-    if rep["reference"] != ADAPTIVE or ADAPTIVE not in rep["modes"]:
+    """The rows of every target the report can judge: none unless ``compose_adaptive`` is its reference and every
+    episode is of the test seed block (a pilot on validation seeds decides a choice; it is not the method's result)."""
+    if rep["reference"] != ADAPTIVE or ADAPTIVE not in rep["modes"] or rep["seed_blocks"] != ["test"]:
         return []
     rows = [r for r in (_ood_gain(rep), _in_domain_cost(rep), _steering_kept(rep)) if r is not None]
     return rows + _size(rep)

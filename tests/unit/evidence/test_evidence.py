@@ -214,6 +214,9 @@ def test_the_targets_are_judged_from_the_report_with_how_far_each_falls_short():
                                                                 ("1 tasks", 5)]  # fmt: skip
     page = report_markdown(build_report(recs))
     assert "| OOD: `compose_adaptive` not behind `compose_always` | -5.0 points, p = 1 | no | 5 |" in page
+    pilot = [{**r, "seed_block": "validation"} for r in recs]  # a pilot decides a choice: no targets
+    assert "targets" not in build_report(pilot) and "Targets" not in report_markdown(build_report(pilot))
+    assert "targets" not in build_report([*recs, _record(task="c", seed_block="validation")])
 
 
 def test_another_reference_mode_is_compared_with_every_other_and_flags_stay_compose_adaptives():
