@@ -303,7 +303,10 @@ def test_rl2_report_reproduces_the_committed_results(run, tmp_path):
 
 
 # (run, its baseline run, the folder of the page comparing them): rl2-report --baseline, from the repo root
-AGAINST = [("piperx-small-novelty", "piperx-small-novelty/safe_alone", "piperx-small-novelty/against_safe_alone")]
+AGAINST = [
+    ("piperx-small-novelty", "piperx-small-novelty/safe_alone", "piperx-small-novelty/against_safe_alone"),
+    ("piperx-small-kept/novelty", "piperx-small-kept", "piperx-small-kept/novelty/against_safe_alone"),
+]
 
 
 @pytest.mark.parametrize(("run", "baseline", "page"), AGAINST, ids=[a[2] for a in AGAINST])
