@@ -71,7 +71,7 @@ def reruns_markdown(comparison: dict[str, Any]) -> str:
             lines.append(f"| {split} | {m} | {c['pairs']} | {c['only_reference']} | {c['only_other']} | "
                          f"{c['difference']:+.1f} | {c['p']:.3g} |")  # fmt: skip
     same = ", ".join(f"`{m}` {'yes' if s else 'no'}" for m, s in comparison["same_fingerprint"].items())
-    note = "(it covers the checkpoint's config, which names the base by its path)"
+    note = "(as the records hold it; those of older code also cover the base's path)"
     return "\n".join([*lines, "", f"Same checkpoint fingerprint {note}: {same}.", ""])
 
 

@@ -24,6 +24,7 @@ def checkpoint_fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | N
     config.pop("pretrained_path", None)
     state_file = ckpt / STATE_FILE
     state = json.loads(state_file.read_text()) if state_file.is_file() else {}
+    config = _located_by_content(config, state)
     tensors = safetensors_parts(ckpt / "model.safetensors")
     out = {}
     for mode in modes:
@@ -40,6 +41,21 @@ def checkpoint_fingerprints(ckpt: Path, modes: list[str | None]) -> dict[str | N
                 h.update(tensors[name][1])
         out[mode] = h.hexdigest()[:16]
     return out
+
+
+def _located_by_content(config: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
+    """``config`` with its paths replaced by what they hold, so that a checkpoint's identity does not depend on
+    where its run dir lies (a copy, a moved dir, another clone): the base by the weights fingerprint its
+    ``rl2_state.json`` provenance records (kept as a path where it records none), a rephrases table by its bytes."""
+    import hashlib
+
+    config = dict(config)
+    if (state.get("provenance") or {}).get("base_weights"):  # the state's provenance covers the base's weights
+        config.pop("base_policy_path", None)
+    table = Path(config.get("rephrases_path") or "")
+    if config.get("rephrases_path") and table.is_file():
+        config["rephrases_path"] = hashlib.sha256(table.read_bytes()).hexdigest()
+    return config
 
 
 def finished_overall(out: Path, fingerprint: str, start_seed: int, episodes: int) -> dict[str, Any] | None:

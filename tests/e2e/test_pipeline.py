@@ -403,6 +403,39 @@ def test_a_new_detector_or_alpha_invalidates_only_the_runs_of_the_mode_that_dete
         assert all(other[m] != a[m] for m in a)
 
 
+def test_a_checkpoint_is_the_same_wherever_its_run_dir_lies_and_changes_with_its_base_or_tables(tmp_path):
+    """The fingerprint names the base by the weights fingerprint of the state's provenance and a rephrases table by
+    its bytes, not by their paths: a copied or moved run dir keeps its finished runs; another base or table does
+    not. Without that provenance the base's path still counts."""
+    import torch
+    from safetensors.torch import save_file
+
+    from lerobot_rl2.pipeline.fingerprints import checkpoint_fingerprints
+
+    table = tmp_path / "a" / "rephrases.yaml"
+    table.parent.mkdir()
+    table.write_text("t: [x]\n")
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "rephrases.yaml").write_text("t: [x]\n")
+
+    def fingerprint(base: str, rephrases: Path, base_weights: str | None = "7d91") -> str:
+        ckpt = tmp_path / f"ckpt{len(list(tmp_path.iterdir()))}"
+        ckpt.mkdir()
+        save_file({"steering.w": torch.zeros(3)}, str(ckpt / "model.safetensors"))
+        config = {"type": "rl2", "base_policy_path": base, "rephrases_path": str(rephrases)}
+        (ckpt / "config.json").write_text(json.dumps(config))
+        state = {"format": 1, "provenance": {"base_weights": base_weights} if base_weights else {}}
+        (ckpt / "rl2_state.json").write_text(json.dumps(state))
+        return checkpoint_fingerprints(ckpt, ["vanilla"])["vanilla"]
+
+    here = fingerprint("/runs/a/base", table)
+    assert fingerprint("/runs/b/base", tmp_path / "b" / "rephrases.yaml") == here  # a copy elsewhere
+    assert fingerprint("/runs/a/base", table, base_weights="8e02") != here  # another base
+    (tmp_path / "b" / "rephrases.yaml").write_text("t: [y]\n")
+    assert fingerprint("/runs/a/base", tmp_path / "b" / "rephrases.yaml") != here  # another table
+    assert fingerprint("/runs/a/base", table, None) != fingerprint("/runs/b/base", table, None)  # no provenance
+
+
 def test_rephrase_fallback_collects_the_detectors_rollouts_in_rephrase_mode_with_rephrases_for_every_wording(tmp_path):
     """--adaptive_fallback=rephrase: every collection runs the policy in rephrase mode, and those under reworded
     instructions get a rephrases table in which each of their instructions has enough rephrases of its own."""
