@@ -140,6 +140,12 @@ def _suite_table(name: str) -> dict[str, Any]:
     return yaml.safe_load(resources.files("lerobot_rl2.configs").joinpath(f"suite_{name}.yaml").read_text())
 
 
+def check_novelty_alpha(alpha: float, name: str) -> None:
+    """A novelty test's α for the pipeline (``name``: where it was given): in (0, 1), or 0 for SAFE's band alone."""
+    if not 0 <= alpha < 1:
+        raise ValueError(f"{name}={alpha}: give an α in (0, 1), e.g. 0.1, or 0 for SAFE's band alone")
+
+
 def _scale(values: dict[str, Any], where: str) -> Scale:
     """A :class:`Scale` from a table's fields, refusing unknown or missing ones (named with ``where``)."""
     known = {f.name for f in fields(Scale)}
@@ -150,9 +156,7 @@ def _scale(values: dict[str, Any], where: str) -> Scale:
         scale = Scale(**values)
     except TypeError as e:
         raise ValueError(f"{where}: {e}") from None
-    if not 0 <= scale.novelty_alpha < 1:
-        raise ValueError(f"{where}.novelty_alpha={scale.novelty_alpha}: give an α in (0, 1), e.g. 0.1, or 0 for "
-                         "SAFE's band alone")  # fmt: skip
+    check_novelty_alpha(scale.novelty_alpha, f"{where}.novelty_alpha")
     if scale.detector_task_file:  # rl2:<name> or a path, as everywhere a table is taken
         path = resolve_table(scale.detector_task_file, f"{where}.detector_task_file")
         scale = replace(scale, detector_task_file=str(path))
@@ -261,9 +265,8 @@ class PipelineConfig:
         if self.steering_data != "demos" and self.sizes.steering_rollout_episodes < 1:
             raise ValueError(f"--steering_data={self.steering_data}: the scale {self.scale!r} sets no "
                              "steering_rollout_episodes in its suite table")  # fmt: skip
-        if self.novelty_alpha is not None and not 0 <= self.novelty_alpha < 1:
-            raise ValueError(f"--novelty_alpha={self.novelty_alpha}: give an α in (0, 1), e.g. 0.1, or 0 for SAFE's "
-                             "band alone")  # fmt: skip
+        if self.novelty_alpha is not None:
+            check_novelty_alpha(self.novelty_alpha, "--novelty_alpha")
         bad = [s for s in [*self.stages, *self.redo] if s not in STAGES]
         if bad:
             raise ValueError(f"unknown --stages / --redo {bad}; stages are {list(STAGES)}")

@@ -52,9 +52,9 @@ def _located_by_content(config: dict[str, Any], state: dict[str, Any]) -> dict[s
     config = dict(config)
     if (state.get("provenance") or {}).get("base_weights"):  # the state's provenance covers the base's weights
         config.pop("base_policy_path", None)
-    table = Path(config.get("rephrases_path") or "")
-    if config.get("rephrases_path") and table.is_file():
-        config["rephrases_path"] = hashlib.sha256(table.read_bytes()).hexdigest()
+    table = config.get("rephrases_path")
+    if table and Path(table).is_file():
+        config["rephrases_path"] = hashlib.sha256(Path(table).read_bytes()).hexdigest()
     return config
 
 
