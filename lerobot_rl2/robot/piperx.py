@@ -301,12 +301,17 @@ class PiperXRobot(Robot):
         effort = round(min(max(cfg.gripper_effort, 0.0), 5.0) * 1000)
         self._sdk.GripperCtrl(round(cmd[6] * 1e6), effort, 0x01, 0)
 
-    def _hold(self) -> None:
-        """Command the measured position (no motion): what the arm does when commands stop."""
+    def _hold(self) -> np.ndarray:
+        """Command the measured position (no motion): what the arm does when commands stop. Returns the command.
+
+        The arm lags its target, so this command may sit more than one limiter step from the previous one; it is
+        where the arm is, and the next ``send_action`` moves at most one step from it."""
         with self._lock:
             q = self._measured()
-            self._command(np.r_[np.clip(q[:6], *self.joint_limits.T), np.clip(q[6], 0.0, GRIPPER_STROKE)])
+            cmd = np.r_[np.clip(q[:6], *self.joint_limits.T), np.clip(q[6], 0.0, GRIPPER_STROKE)]
+            self._command(cmd)
             self._held = True
+        return cmd
 
     def _watch(self) -> None:
         cfg = self.config
@@ -317,8 +322,8 @@ class PiperXRobot(Robot):
             if self._feedback_age() > cfg.feedback_timeout_s:
                 self._latch(PiperXError(
                     f"CAN feedback from the arm on {cfg.can_channel!r} stopped (none for {self._feedback_age():.2f} s "
-                    f"> {cfg.feedback_timeout_s} s): cable, power or adapter lost. Holding the last target; reconnect "
-                    "once the bus is back."
+                    f"> {cfg.feedback_timeout_s} s): cable, power or adapter lost. Holding the last measured position; "
+                    "reconnect once the bus is back."
                 ))  # fmt: skip
                 continue
             fault = self._check_arm_status()

@@ -6,7 +6,9 @@
    ``max_gripper_step`` (m), so the commanded trajectory can never jump, whatever the policy outputs.
 
 The reference target starts at the measured position on connect, and is reset to the measured position after
-a watchdog hold, so the first command after either can only move one step from where the arm is.
+a watchdog hold, so the first command after either can only move one step from where the arm is. A hold is the
+driver's own command, not the policy's: it commands the measured position, which may lie more than one step from
+the last target while the arm lags it (``PiperXRobot._hold``).
 """
 
 from __future__ import annotations

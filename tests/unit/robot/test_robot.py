@@ -3,6 +3,7 @@ round trip, no motion on connect, fuzzed safety, watchdog, CAN loss, faults, ler
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import logging
@@ -56,6 +57,38 @@ def _vec(d: dict) -> np.ndarray:
 
 def _act(v) -> dict:
     return {f"{m}.pos": float(x) for m, x in zip(MOTORS, v, strict=True)}
+
+
+# The simulated arm steps its physics in real time on cores that CI shares with other test workers: the rollouts
+# below give the CAN-loss timeout headroom (its own test above runs it at the default), so a late physics tick is not
+# taken for a lost bus. The watchdog keeps its default: its holds are accounted for by _assert_limited.
+SHARED_CPU = "--robot.feedback_timeout_s=5"
+
+
+@contextlib.contextmanager
+def _recording_holds():
+    """Yield the joint commands of the driver's own holds (a watchdog hold, the disconnect's), in order."""
+    holds, hold = [], PiperXRobot._hold
+
+    def recorded(robot):
+        cmd = hold(robot)
+        holds.append(cmd[:6].copy())
+        return cmd
+
+    with mock.patch.object(PiperXRobot, "_hold", recorded):
+        yield holds
+
+
+def _assert_limited(bus: list[np.ndarray], holds: list[np.ndarray], step: float = 0.05) -> None:
+    """Every joint command on the bus moved at most ``step`` from the one before it, unless it is one of the driver's
+    holds: the measured position, which the lagging arm may leave more than a step behind its last target."""
+    bus = np.asarray(bus)
+    jumps = np.flatnonzero(np.abs(np.diff(bus, axis=0)).max(axis=1) > step + 1e-5) + 1
+    for i in jumps:
+        assert any(np.allclose(bus[i], h, atol=1e-4) for h in holds), (
+            f"bus command {i} moved {np.abs(bus[i] - bus[i - 1]).max():.4f} rad past the limiter's {step} and is no "
+            f"hold ({len(holds)} holds)"
+        )
 
 
 def test_connect_does_not_move_then_round_trip_matches_the_commanded_joints(robot):
@@ -180,7 +213,8 @@ def test_watchdog_holds_when_commands_stop(robot, caplog):
     held = sim.joint_commands[-1]
     np.testing.assert_allclose(held, sim.joints()[:6], atol=0.01)  # the hold is where the arm is
     assert robot._held and robot._fault is None
-    robot.send_action(_act(q0))  # driving resumes from the measured position
+    sent = _vec(robot.send_action(_act(q0 - 1.0)))  # driving resumes one step from the hold, not the last target
+    np.testing.assert_allclose(sent[:6], held - 0.05, atol=1e-4)
 
 
 def test_arm_fault_latches_and_disconnect_disables_only_at_rest(robot, tmp_path):
@@ -308,15 +342,17 @@ def test_rl2_policy_drives_the_simulated_arm_with_lerobot_rollout(tiny_base_dirs
     ch = _channel()
     arm = acquire_sim_arm(ch, "piper", "cube_in_toolbox", "new")
     try:
-        _run_cli(lerobot_rollout, [
-            "lerobot-rollout", "--strategy.type=base", f"--policy.path={ckpt}", "--policy.device=cpu",
-            "--robot.type=piperx", "--robot.id=sim", f"--robot.calibration_dir={tmp_path / 'c'}",
-            f"--robot.can_channel={ch}", "--robot.can_interface=virtual", "--robot.sim_arm=true",
-            f"--robot.cameras={_cams(ch)}", "--fps=10", "--duration=2", f"--task={TASK}",
-        ])  # fmt: skip
-        bus = np.array(arm.joint_commands)
+        with _recording_holds() as holds:
+            _run_cli(lerobot_rollout, [
+                "lerobot-rollout", "--strategy.type=base", f"--policy.path={ckpt}", "--policy.device=cpu",
+                "--robot.type=piperx", "--robot.id=sim", f"--robot.calibration_dir={tmp_path / 'c'}",
+                f"--robot.can_channel={ch}", "--robot.can_interface=virtual", "--robot.sim_arm=true",
+                f"--robot.cameras={_cams(ch)}", SHARED_CPU, "--fps=10", "--duration=2", f"--task={TASK}",
+            ])  # fmt: skip
+        bus = list(arm.joint_commands)
         assert len(bus) >= 10  # the policy's actions reached the arm (then LeRobot returned it to its start)
-        assert np.abs(np.diff(bus, axis=0)).max() <= 0.05 + 1e-5  # through the safety limiter
+        assert holds  # the disconnect held
+        _assert_limited(bus, holds)  # through the safety limiter
         assert SimulatedPiperArm.registry[ch] is arm
     finally:
         release_sim_arm(arm)
@@ -345,19 +381,19 @@ def test_rl2_policy_drives_the_simulated_arm_with_lerobot_rollout_rtc(tiny_base_
     ch = _channel()
     arm = acquire_sim_arm(ch, "piper", "cube_in_toolbox", "new")
     try:
-        with mock.patch.object(RL2Policy, "predict_action_chunk", recorded):
+        with mock.patch.object(RL2Policy, "predict_action_chunk", recorded), _recording_holds() as holds:
             _run_cli(lerobot_rollout, [
                 "lerobot-rollout", "--strategy.type=base", "--inference.type=rtc", "--inference.queue_threshold=6",
                 "--inference.rtc.execution_horizon=4", f"--policy.path={ckpt}", "--policy.device=cpu",
                 "--robot.type=piperx", "--robot.id=sim", f"--robot.calibration_dir={tmp_path / 'c'}",
                 f"--robot.can_channel={ch}", "--robot.can_interface=virtual", "--robot.sim_arm=true",
-                f"--robot.cameras={_cams(ch)}", "--fps=10", "--duration=2", f"--task={TASK}",
+                f"--robot.cameras={_cams(ch)}", SHARED_CPU, "--fps=10", "--duration=2", f"--task={TASK}",
             ])  # fmt: skip
         assert len(calls) >= 2 and calls[0][1] is None  # the first chunk has nothing to continue
         guided = [(d, prev) for d, prev, _ in calls[1:] if prev is not None]
         assert guided and all(prev.shape == (4, 7) for _, prev in guided)  # the leftover, cut to the horizon
         assert calls[0][2].execution_horizon == 4  # the engine's --inference.rtc.* reached the policy
         assert len(arm.joint_commands) >= 10
-        assert np.abs(np.diff(np.array(arm.joint_commands), axis=0)).max() <= 0.05 + 1e-5  # through the limiter
+        _assert_limited(list(arm.joint_commands), holds)  # through the limiter
     finally:
         release_sim_arm(arm)
