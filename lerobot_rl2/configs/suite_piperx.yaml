@@ -58,7 +58,7 @@ scales:
   # random weights). The latents are written without images, so the steering head trains at ~2 steps/s at batch 128;
   # env ~6.5 ms/step with both cameras. The detector grid keeps λ_reg 1e-3 / 1e-2: their configs led the grid
   # (λ_reg 0.1 and 1.0 scored well below on validation AUC)
-  small:
+  small: &small
     demos_per_task: 50
     image_size: 64
     base_steps: 2000
@@ -95,6 +95,12 @@ scales:
     # the first-step novelty test on beside SAFE's band: chosen by its validation pilot (docs/results/README.md,
     # "The novelty test in the default run")
     novelty_alpha: 0.1
+  # a stronger base, piloted against `small` on validation seeds (docs/results/README.md, "A stronger base"):
+  # twice the demos and three times the base's steps, everything else small's
+  small_strong:
+    <<: *small
+    demos_per_task: 100
+    base_steps: 6000
   # for a GPU
   paper:
     demos_per_task: 200
