@@ -53,10 +53,10 @@ scales:
     alpha_sweep_episodes: 1
     alpha_sweep_wording_episodes: 1
     alpha_sweep_wordings: 2
-  # the default, sized for 2 CPU cores from measured costs: base ~2.7 steps/s at batch 32, 64 px (data-bound: LeRobot
-  # decodes both cameras of every queried row); lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning: this base starts from
-  # random weights). The latents are written without images, so the steering head trains at ~2 steps/s at batch 128;
-  # env ~6.5 ms/step with both cameras. The detector grid keeps λ_reg 1e-3 / 1e-2: their configs led the grid
+  # the default, sized for 2 CPU cores from measured costs (docs/results/piperx-small-novelty/from_scratch/stages.json,
+  # 28 min in all): the base's 2000 steps at batch 32, 64 px take ~150 s; lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning:
+  # this base starts from random weights). The latents are written without images, so the steering head's 1000 steps
+  # at batch 128 take ~140 s with its latents. The detector grid keeps λ_reg 1e-3 / 1e-2: their configs led the grid
   # (λ_reg 0.1 and 1.0 scored well below on validation AUC)
   small: &small
     demos_per_task: 50
