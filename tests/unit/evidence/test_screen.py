@@ -15,7 +15,8 @@ from lerobot_rl2.evidence.screen import KEEP, kept_tasks, screen_table
 REPO = Path(__file__).resolve().parents[3]
 RESULTS = REPO / "docs" / "results"
 # each run's screen, of its own base
-SCREENS = ["piperx-small/older_expert/ood_screen", "piperx-small-kept/ood_screen", "piperx-small/ood_screen"]
+SCREENS = ["piperx-small/older_expert/ood_screen", "piperx-small-kept/ood_screen", "piperx-small/ood_screen",
+           "piperx-small_strong/ood_screen"]
 
 
 def _records(outcomes: dict[str, tuple[str, int, int]], **kw) -> list[dict]:
@@ -69,6 +70,7 @@ def test_the_committed_screen_is_reproduced_from_its_episodes(tmp_path, screen):
 BASELINE = "--baseline=docs/results/piperx-small/older_expert/ood_screen/pilot/episodes.jsonl"
 KEPT_BASELINE = "--baseline=docs/results/piperx-small-kept/ood_screen/pilot/episodes.jsonl"
 NOVELTY_BASELINE = "--baseline=docs/results/piperx-small/ood_screen/pilot/episodes.jsonl"
+STRONG_BASELINE = "--baseline=docs/results/piperx-small/ood_screen/pilot_novelty/episodes.jsonl"
 PILOTS = [  # (folder, the mode every other is compared with, more rl2-report arguments)
     ("piperx-small/older_expert/ood_screen/pilot", "compose_always", ()),
     ("piperx-small/older_expert/ood_screen/pilot_rollouts", "compose_always", (BASELINE,)),
@@ -77,6 +79,7 @@ PILOTS = [  # (folder, the mode every other is compared with, more rl2-report ar
     ("piperx-small-kept/ood_screen/pilot_rephrase_fallback", "compose_adaptive", (KEPT_BASELINE,)),
     ("piperx-small/ood_screen/pilot", "compose_adaptive", ()),
     ("piperx-small/ood_screen/pilot_novelty", "compose_adaptive", (NOVELTY_BASELINE,)),
+    ("piperx-small_strong/ood_screen/pilot", "compose_adaptive", (STRONG_BASELINE,)),
 ]
 
 
