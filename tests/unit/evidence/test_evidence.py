@@ -306,6 +306,7 @@ def test_rl2_report_reproduces_the_committed_results(run, tmp_path):
 AGAINST = [
     ("piperx-small-novelty", "piperx-small-novelty/safe_alone", "piperx-small-novelty/against_safe_alone"),
     ("piperx-small-kept/novelty", "piperx-small-kept", "piperx-small-kept/novelty/against_safe_alone"),
+    ("piperx-small_strong", "piperx-small-novelty", "piperx-small_strong/against_small"),
 ]
 
 
