@@ -6,7 +6,7 @@ partly. Candidates: every PiperX task of the sim's ``unseen_object``, ``ood_prom
 in-domain tasks are screened beside them for reference. The episodes start at env seed
 ``validation start + SCREEN_OFFSET`` (the alpha stage's runs start at the validation block's start).
 
-    .venv/bin/python scripts/screen_ood_tasks.py --output_dir=<run> [--scale=small] [--episodes=20] \\
+    .venv/bin/python scripts/screen_ood_tasks.py --output_dir=<run> [--scale=small_strong] [--episodes=20] \\
         [--tasks=cube_in_toolbox_ood_prompt,tape_in_toolbox] [--jobs=2]
 
 Writes ``<run>/ood_screen/``: one lerobot-eval run per task, ``episodes.jsonl`` and ``screen.md``. A finished run of
@@ -46,7 +46,7 @@ def candidates() -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--output_dir", default=None, help="a pipeline run (rl2-pipeline --output_dir) with its checkpoint")
-    ap.add_argument("--scale", default="small")
+    ap.add_argument("--scale", default=None, help="the run's scale (default: the suite's default_scale)")
     ap.add_argument("--episodes", type=int, default=20, help="episodes per task")
     ap.add_argument("--tasks", default=None, help="comma-separated OOD candidates (default: the sim's)")
     ap.add_argument("--jobs", type=int, default=None, help="lerobot-eval runs at a time (default: the pipeline's)")
@@ -73,7 +73,7 @@ def main() -> None:
     ckpt = pipe.verified_ckpt  # no mode run here uses the detector, so no need of the later stages
     if not (ckpt / "config.json").is_file():
         raise SystemExit(f"{ckpt} holds no rl2 checkpoint: run the pipeline up to its verifier stage first "
-                         f"(rl2-pipeline --scale={args.scale} --output_dir={args.output_dir})")  # fmt: skip
+                         f"(rl2-pipeline --scale={pipe.cfg.scale} --output_dir={args.output_dir})")  # fmt: skip
     ood = args.tasks.split(",") if args.tasks else candidates()
     unknown = [t for t in ood if t not in TASKS]
     if unknown:

@@ -9,9 +9,10 @@ seed_blocks:
   test_stride: 1000000
 
 # What a run is made on (rl2-pipeline --suite=metaworld): LeRobot's --env.type=metaworld (button-press family); OOD =
-# held-out members of the trained family (a wall in the way). Each --scale is the piperx suite's with the fields below
-# changed (fields of lerobot_rl2.pipeline.config.Scale).
+# held-out members of the trained family (a wall in the way). Each --scale named under scale_overrides is the piperx
+# suite's with the fields there changed (fields of lerobot_rl2.pipeline.config.Scale).
 env_type: metaworld
+default_scale: small  # the scale rl2-pipeline --suite=metaworld runs without --scale
 title: Meta-World (button-press family)
 rephrases: rl2:rephrases_metaworld.yaml
 instructions: rl2:instructions_metaworld_train.yaml

@@ -12,6 +12,9 @@ seed_blocks:
 # here), and the sizes of each --scale (fields of lerobot_rl2.pipeline.config.Scale). OOD = unseen prompts of the
 # trained tasks.
 env_type: piperx
+# the scale rl2-pipeline (and scripts/run_demo.sh) runs without --scale: chosen on validation seeds
+# (docs/results/README.md, "A stronger base")
+default_scale: small_strong
 title: the PiperX sim
 rephrases: rl2:rephrases_piperx.yaml               # test-time rephrases of every task's instruction
 instructions: rl2:instructions_piperx_train.yaml   # training-time phrasings: the demos' language augmentation
@@ -53,7 +56,7 @@ scales:
     alpha_sweep_episodes: 1
     alpha_sweep_wording_episodes: 1
     alpha_sweep_wordings: 2
-  # the default, sized for 2 CPU cores from measured costs (docs/results/piperx-small-novelty/from_scratch/stages.json,
+  # sized for 2 CPU cores from measured costs (docs/results/piperx-small-novelty/from_scratch/stages.json,
   # 28 min in all): the base's 2000 steps at batch 32, 64 px take ~150 s; lr 1e-3 (SmolVLA's 1e-4 is for fine-tuning:
   # this base starts from random weights). The latents are written without images, so the steering head's 1000 steps
   # at batch 128 take ~140 s with its latents. The detector grid keeps λ_reg 1e-3 / 1e-2: their configs led the grid
@@ -95,8 +98,8 @@ scales:
     # the first-step novelty test on beside SAFE's band: chosen by its validation pilot (docs/results/README.md,
     # "The novelty test in the default run")
     novelty_alpha: 0.1
-  # a stronger base, piloted against `small` on validation seeds (docs/results/README.md, "A stronger base"):
-  # twice the demos and three times the base's steps, everything else small's
+  # the default: a stronger base, kept by its pilot against `small` on validation seeds (docs/results/README.md,
+  # "A stronger base"): twice the demos and three times the base's steps, everything else small's
   small_strong:
     <<: *small
     demos_per_task: 100

@@ -128,6 +128,7 @@ class Suite:
     rephrases: Path  # test-time rephrases of every task's instruction (--policy.rephrases_path)
     instructions: Path  # training-time phrasings of the in-domain instructions (the demos' language augmentation)
     scales: dict[str, Scale]
+    default_scale: str  # the scale rl2-pipeline runs without --scale
     # unseen wordings of the in-domain instructions for the detector's rollouts (Scale.detector_wording_episodes)
     detector_wordings: Path | None = None
     # more of them, held out from the detector too, for the alpha stage (Scale.alpha_sweep_wording_episodes)
@@ -164,18 +165,26 @@ def _scale(values: dict[str, Any], where: str) -> Scale:
 
 
 def load_suite(name: str) -> Suite:
-    """The suite ``name`` from its table; its scales are the table's ``scales``, or the ``scales_from`` suite's
-    with ``scale_overrides`` applied."""
+    """The suite ``name`` from its table; its scales are the table's ``scales``, or those of the ``scales_from``
+    suite that ``scale_overrides`` names, with its changes applied; ``default_scale`` names one of them."""
     table = _suite_table(name)
     where = f"lerobot_rl2/configs/suite_{name}.yaml"
     if "scales_from" in table:
         parent = _suite_table(table["scales_from"])["scales"]
-        raw = {k: {**parent[k], **(table.get("scale_overrides") or {}).get(k, {})} for k in parent}
+        overrides = table.get("scale_overrides") or {}
+        unknown = sorted(set(overrides) - set(parent))
+        if unknown:
+            raise ValueError(f"{where}: scale_overrides names {unknown}, not scales of suite_{table['scales_from']}"
+                             f".yaml ({sorted(parent)})")  # fmt: skip
+        raw = {k: {**parent[k], **v} for k, v in overrides.items()}
     else:
         raw = table["scales"]
+    default = table.get("default_scale")
+    if default not in raw:
+        raise ValueError(f"{where}: default_scale={default!r} must name one of its scales, {sorted(raw)}")
     tables = {k: resolve_table(table[k], f"{where}: {k}") if table.get(k) else None
               for k in ("rephrases", "instructions", "detector_wordings", "alpha_wordings")}  # fmt: skip
-    return Suite(name=name, env_type=table["env_type"], title=table["title"],
+    return Suite(name=name, env_type=table["env_type"], title=table["title"], default_scale=default,
                  scales={k: _scale(v, f"{where}: scales.{k}") for k, v in raw.items()}, **tables)  # fmt: skip
 
 
@@ -191,7 +200,8 @@ SUITES = {name: load_suite(name) for name in suite_names()}
 @dataclass
 class PipelineConfig:
     output_dir: str = "outputs/rl2_pipeline"
-    scale: str = "small"  # smoke | small | paper
+    scale: str | None = None  # a scale of the suite's table (piperx: smoke, small, small_strong, paper); default: its
+    # default_scale (piperx: small_strong; metaworld: small)
     suite: str = "piperx"  # piperx (our sim) | metaworld (LeRobot's --env.type=metaworld): see SUITES
     stages: list[str] = field(default_factory=lambda: list(STAGES))
     modes: list[str] = field(default_factory=lambda: list(MODES))
@@ -236,16 +246,17 @@ class PipelineConfig:
             raise ValueError(f"--jobs={self.jobs}: give at least 1 (runs made at a time)")
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
-        if self.ood_tasks is not None and not self.ood_tasks:
-            raise ValueError("--ood_tasks is empty: name the eval's OOD tasks, or leave it out for the scale's")
-        if self.ood_tasks:
-            self._check_ood_tasks()
         if self.eval_seeds is not None and (not self.eval_seeds or min(self.eval_seeds) < 0):
             raise ValueError(f"--eval_seeds={self.eval_seeds}: give eval seeds >= 0, or leave it out for the scale's")
         if self.suite not in SUITES:
             raise ValueError(f"--suite={self.suite!r}: choose one of {sorted(SUITES)}")
+        self.scale = self.scale or SUITES[self.suite].default_scale
         if self.scale not in SUITES[self.suite].scales:
             raise ValueError(f"--scale={self.scale!r}: choose one of {sorted(SUITES[self.suite].scales)}")
+        if self.ood_tasks is not None and not self.ood_tasks:
+            raise ValueError("--ood_tasks is empty: name the eval's OOD tasks, or leave it out for the scale's")
+        if self.ood_tasks:
+            self._check_ood_tasks()
         self.rephrases_path = self.rephrases_path or str(SUITES[self.suite].rephrases)
         if self.instructions_path == "none":  # no language augmentation
             self.instructions_path = ""

@@ -122,11 +122,31 @@ class Pipeline:
                                  f"this is --scale={self.cfg.scale} --suite={self.cfg.suite}: give another "
                                  "--output_dir")  # fmt: skip
 
+    def _check_base_located(self) -> None:
+        """The rl2 checkpoints of a run dir that was copied or moved still name the base where the run was made
+        (LeRobot's configs hold absolute paths), and their modes load it there: say so, and refuse when it is gone."""
+        heads = (self.steering_ckpt, self.out / "verifier" / "pretrained_model",
+                 self.out / "detector" / "pretrained_model", self.out / "alpha" / "pretrained_model")  # fmt: skip
+        for config in (h / "config.json" for h in heads):
+            named = json.loads(config.read_text()).get("base_policy_path") if config.is_file() else None
+            if not named or not Path(named).is_absolute() or Path(named).resolve() == self.base_ckpt.resolve():
+                continue
+            if not Path(named).exists():
+                raise FileNotFoundError(
+                    f"{config} names the base {named}, which is gone: {self.out} was copied or moved from the run dir "
+                    "that held it. Put that run dir back, or train this one's heads on its own base with "
+                    "--redo=steering (the stages after it run again)"
+                )
+            logger.warning("%s names the base %s, outside %s (a copied or moved run dir): its modes load that base, "
+                           "so keep it in place", config, named, self.out)  # fmt: skip
+            return
+
     def run(self) -> Path:
         """Run the stages of ``--stages`` in order; returns where the report is (written by the report stage)."""
         from lerobot_rl2.pipeline.stages import STAGE_RUNNERS
 
         self._check_same_scale()
+        self._check_base_located()
         todo = [s for s in STAGES if s in self.cfg.stages]
         self.check_prerequisites(todo)
         for stage in self.cfg.redo:

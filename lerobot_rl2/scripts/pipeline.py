@@ -2,7 +2,7 @@
 
 ::
 
-    rl2-pipeline                                  # --scale=small: 2 CPU cores
+    rl2-pipeline                                  # the suite's default scale (small_strong): 2 CPU cores
     rl2-pipeline --scale=smoke --output_dir=outputs/rl2_smoke
     rl2-pipeline --stages='[eval,report]'         # run some stages alone (earlier ones must be done)
 

@@ -102,6 +102,7 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
     ({"novelty_alpha": 1.0}, r"--novelty_alpha=1.0: give an α in \(0, 1\), e.g. 0.1, or 0 for SAFE's band alone"),
     ({"novelty_alpha": -0.1}, r"--novelty_alpha=-0.1: give an α in \(0, 1\), e.g. 0.1, or 0 for SAFE's band"),
     ({"stages": ["demos"], "redo": ["base"]}, r"--redo=\['base'\] names stages that --stages=\['demos'\] leaves out"),
+    ({"suite": "metaworld", "scale": "small_strong"}, r"--scale='small_strong': choose one of \['paper', 'small', 'sm"),
 ])  # fmt: skip
 def test_bad_pipeline_options_are_refused_before_any_work(kwargs, message, tmp_path):
     from lerobot_rl2.pipeline import PipelineConfig
@@ -117,6 +118,8 @@ def test_bad_pipeline_options_are_refused_before_any_work(kwargs, message, tmp_p
     (lambda t: t["scales"]["small"].update(novelty_alpha=1.5), r"scales.small.novelty_alpha=1.5: give an α in \(0, "),
     (lambda t: t["scales"]["smoke"].update(detector_task_file="rl2:no.yaml"),
      r"scales.smoke.detector_task_file='rl2:no.yaml': the package ships no table"),
+    (lambda t: t.update(default_scale="medium"),
+     r"default_scale='medium' must name one of its scales, \['paper', 'small', 'small_strong', 'smoke'\]"),
 ])  # fmt: skip
 def test_a_bad_suite_table_names_the_file_the_scale_and_the_field(edit, message, monkeypatch):
     import copy
@@ -128,3 +131,46 @@ def test_a_bad_suite_table_names_the_file_the_scale_and_the_field(edit, message,
     monkeypatch.setattr(config, "_suite_table", lambda name: table)
     with pytest.raises((ValueError, FileNotFoundError), match=r"lerobot_rl2/configs/suite_piperx.yaml: " + message):
         config.load_suite("piperx")
+
+
+def test_each_suite_runs_its_default_scale_and_inherits_only_the_scales_it_names(monkeypatch, tmp_path):
+    import copy
+
+    from lerobot_rl2.pipeline import PipelineConfig, config
+
+    assert PipelineConfig(output_dir=str(tmp_path / "a")).scale == "small_strong"  # chosen on validation seeds
+    assert PipelineConfig(output_dir=str(tmp_path / "b"), suite="metaworld").scale == "small"
+    assert sorted(config.SUITES["metaworld"].scales) == ["paper", "small", "smoke"]  # not piperx's small_strong
+    tables = {name: copy.deepcopy(config._suite_table(name)) for name in ("piperx", "metaworld")}
+    tables["metaworld"]["scale_overrides"]["huge"] = {"demos_per_task": 3}
+    monkeypatch.setattr(config, "_suite_table", lambda name: tables[name])
+    with pytest.raises(ValueError, match=r"suite_metaworld.yaml: scale_overrides names \['huge'\], not scales of "
+                                         r"suite_piperx.yaml"):  # fmt: skip
+        config.load_suite("metaworld")
+
+
+def test_a_copied_run_dir_says_which_base_its_heads_load_and_refuses_a_gone_one(tmp_path, caplog):
+    import json
+    import logging
+
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    made, copy = tmp_path / "made", tmp_path / "copy"
+    for run in (made, copy):
+        Pipeline(PipelineConfig(output_dir=str(run))).base_ckpt.mkdir(parents=True)
+    pipe = Pipeline(PipelineConfig(output_dir=str(copy), stages=["alpha"]))
+    config = pipe.out / "detector" / "pretrained_model" / "config.json"
+    config.parent.mkdir(parents=True)
+    named = Pipeline(PipelineConfig(output_dir=str(made))).base_ckpt
+    config.write_text(json.dumps({"type": "rl2", "base_policy_path": str(named)}))
+    with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="stage alpha reads what stage detector"):
+        pipe.run()  # the prerequisites are checked after the warning
+    assert f"names the base {named}, outside {pipe.out} (a copied or moved run dir)" in caplog.text
+    named.rename(tmp_path / "elsewhere")
+    with pytest.raises(FileNotFoundError, match=rf"names the base {named}, which is gone: .* --redo=steering"):
+        pipe.run()
+    config.write_text(json.dumps({"type": "rl2", "base_policy_path": str(pipe.base_ckpt)}))  # its own base: silent
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="stage alpha reads"):
+        pipe.run()
+    assert "names the base" not in caplog.text

@@ -307,7 +307,7 @@ def test_an_alpha_stage_that_sweeps_nothing_refuses_a_given_novelty_alpha_and_wa
         alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), novelty_alpha=0.2)))
     with caplog.at_level("WARNING", logger=alpha.__name__):
         assert alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out)))) == {"alpha": None, "alphas": [0.2]}
-    assert "lerobot_rl2/configs/suite_piperx.yaml: scales.small.novelty_alpha=0.1 is not used: " in caplog.text
+    assert "lerobot_rl2/configs/suite_piperx.yaml: scales.small_strong.novelty_alpha=0.1 is not used: " in caplog.text
     caplog.clear()
     with caplog.at_level("WARNING", logger=alpha.__name__):
         alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), novelty_alpha=0)))
@@ -496,15 +496,16 @@ def test_ood_tasks_and_eval_seeds_override_the_scales_and_the_command_records_th
     cfg = PipelineConfig(output_dir=str(out), ood_tasks=["tape_in_toolbox", "carrot_on_plate_dim_light"],
                          eval_seeds=[6, 7], eval_episodes=67)  # fmt: skip
     p = Pipeline(cfg)
-    small = SCALES["small"]
+    small = SCALES["small_strong"]  # the default scale
     assert (p.s.ood, p.s.eval_seeds, p.s.eval_episodes) == (cfg.ood_tasks, [6, 7], 67)
     assert p.s.in_domain == small.in_domain and p.s.base_steps == small.base_steps  # the rest: the scale's
     assert {(t, k) for _, t, k in p.eval_runs()} == {(t, k) for t in [*small.in_domain, *cfg.ood_tasks] for k in (6, 7)}
-    assert cfg.command() == (f"rl2-pipeline --scale=small --eval_episodes=67 --ood_tasks='[tape_in_toolbox,"
+    assert cfg.command() == (f"rl2-pipeline --scale=small_strong --eval_episodes=67 --ood_tasks='[tape_in_toolbox,"
                              f"carrot_on_plate_dim_light]' --eval_seeds='[6,7]' --output_dir={out}")  # fmt: skip
     some = PipelineConfig(output_dir=str(out), eval_seeds=[9], modes=["vanilla", "compose_adaptive"])
-    assert some.command() == f"rl2-pipeline --scale=small --eval_seeds='[9]' --modes='[vanilla,compose_adaptive]' " \
-                             f"--output_dir={out}"  # a table of some modes names them  # fmt: skip
+    assert some.command() == (
+        f"rl2-pipeline --scale=small_strong --eval_seeds='[9]' --modes='[vanilla,compose_adaptive]' --output_dir={out}"
+    )  # a table of some modes names them
 
 
 def test_novelty_alpha_defaults_to_the_scales_and_zero_turns_it_off_in_the_command_too(tmp_path):
@@ -515,12 +516,12 @@ def test_novelty_alpha_defaults_to_the_scales_and_zero_turns_it_off_in_the_comma
     from lerobot_rl2.pipeline import PipelineConfig
 
     out = tmp_path / "run"
-    assert SCALES["small"].novelty_alpha == 0.1 and SCALES["smoke"].novelty_alpha == 0.0
+    assert SCALES["small_strong"].novelty_alpha == 0.1 and SCALES["smoke"].novelty_alpha == 0.0
     default, off = PipelineConfig(output_dir=str(out)), PipelineConfig(output_dir=str(out), novelty_alpha=0)
     smoke = PipelineConfig(output_dir=str(out), scale="smoke")
     assert (default.novelty, off.novelty, smoke.novelty) == (0.1, None, None)
-    assert default.command() == f"rl2-pipeline --scale=small --output_dir={out}"
-    assert off.command() == f"rl2-pipeline --scale=small --novelty_alpha=0 --output_dir={out}"
+    assert default.command() == f"rl2-pipeline --scale=small_strong --output_dir={out}"
+    assert off.command() == f"rl2-pipeline --scale=small_strong --novelty_alpha=0 --output_dir={out}"
     parsed = draccus.parse(PipelineConfig, args=["--novelty_alpha=0", f"--output_dir={out}"])
     assert (parsed.novelty_alpha, parsed.novelty, parsed.command()) == (0.0, None, off.command())
     on = PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.25)

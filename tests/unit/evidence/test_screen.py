@@ -15,8 +15,12 @@ from lerobot_rl2.evidence.screen import KEEP, kept_tasks, screen_table
 REPO = Path(__file__).resolve().parents[3]
 RESULTS = REPO / "docs" / "results"
 # each run's screen, of its own base
-SCREENS = ["piperx-small/older_expert/ood_screen", "piperx-small-kept/ood_screen", "piperx-small/ood_screen",
-           "piperx-small_strong/ood_screen"]
+SCREENS = [
+    "piperx-small/older_expert/ood_screen",
+    "piperx-small-kept/ood_screen",
+    "piperx-small/ood_screen",
+    "piperx-small_strong/ood_screen",
+]
 
 
 def _records(outcomes: dict[str, tuple[str, int, int]], **kw) -> list[dict]:
