@@ -31,7 +31,7 @@ from lerobot_rl2.evidence.report import write_report
 from lerobot_rl2.evidence.screen import kept_tasks, screen_table
 from lerobot_rl2.pipeline.config import PipelineConfig
 from lerobot_rl2.pipeline.fingerprints import finished_overall
-from lerobot_rl2.pipeline.runner import Pipeline
+from lerobot_rl2.pipeline.runner import Pipeline, recorded_run
 from lerobot_rl2.sim.tasks import TASKS
 
 SCREEN_OFFSET = 200_000_000  # from the validation block's start: seeds no alpha-stage run reaches
@@ -46,7 +46,7 @@ def candidates() -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--output_dir", default=None, help="a pipeline run (rl2-pipeline --output_dir) with its checkpoint")
-    ap.add_argument("--scale", default=None, help="the run's scale (default: the suite's default_scale)")
+    ap.add_argument("--scale", default=None, help="the run's scale (default: the one its stages ran at)")
     ap.add_argument("--episodes", type=int, default=20, help="episodes per task")
     ap.add_argument("--tasks", default=None, help="comma-separated OOD candidates (default: the sim's)")
     ap.add_argument("--jobs", type=int, default=None, help="lerobot-eval runs at a time (default: the pipeline's)")
@@ -68,8 +68,12 @@ def main() -> None:
                          "the pilot's no more than the screen's (its episodes pair with the screen's)")  # fmt: skip
     if not args.output_dir:
         raise SystemExit("give --output_dir=<run> (a pipeline run), or --from_episodes=<episodes.jsonl>")
-    pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale, suite="piperx", jobs=args.jobs,
-                                   verifier=args.verifier))  # fmt: skip
+    made = recorded_run(Path(args.output_dir))
+    if made and made[1] and args.scale and args.scale != made[1]:
+        raise SystemExit(f"{args.output_dir} holds a --scale={made[1]} run ({made[0]}): leave --scale out, or give "
+                         f"--scale={made[1]}")  # fmt: skip
+    pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale or (made[1] if made else None),
+                                   suite="piperx", jobs=args.jobs, verifier=args.verifier))  # fmt: skip
     ckpt = pipe.verified_ckpt  # no mode run here uses the detector, so no need of the later stages
     if not (ckpt / "config.json").is_file():
         raise SystemExit(f"{ckpt} holds no rl2 checkpoint: run the pipeline up to its verifier stage first "

@@ -10,7 +10,7 @@ seed_blocks:
 
 # What a run is made on (rl2-pipeline --suite=metaworld): LeRobot's --env.type=metaworld (button-press family); OOD =
 # held-out members of the trained family (a wall in the way). Each --scale named under scale_overrides is the piperx
-# suite's with the fields there changed (fields of lerobot_rl2.pipeline.config.Scale).
+# suite's with the fields there changed (fields of lerobot_rl2.pipeline.config.Scale); the suite has no other scales.
 env_type: metaworld
 default_scale: small  # the scale rl2-pipeline --suite=metaworld runs without --scale
 title: Meta-World (button-press family)

@@ -51,8 +51,8 @@ def eval_start_seed(seed: int, suite: str = "piperx") -> int:
 
 @dataclass
 class Scale:
-    """Sizes of one run (one ``scales:`` entry of a suite table). ``smoke``: CI (minutes); ``small``: the default,
-    for 2 CPU cores; ``paper``: for a GPU."""
+    """Sizes of one run (one ``scales:`` entry of a suite table). ``smoke``: CI (minutes); ``small`` and
+    ``small_strong`` (PiperX's default, a stronger base): for 2 CPU cores; ``paper``: for a GPU."""
 
     demos_per_task: int
     image_size: int
@@ -153,8 +153,8 @@ def _scale(values: dict[str, Any], where: str) -> Scale:
     unknown = sorted(set(values) - known)
     if unknown:
         raise ValueError(f"{where}: unknown Scale fields {unknown}; known: {sorted(known)}")
-    try:
-        scale = Scale(**values)
+    try:  # lists of their own: a table's merge keys (<<: *small) share them between scales
+        scale = Scale(**{k: list(v) if isinstance(v, list) else v for k, v in values.items()})
     except TypeError as e:
         raise ValueError(f"{where}: {e}") from None
     check_novelty_alpha(scale.novelty_alpha, f"{where}.novelty_alpha")
@@ -176,7 +176,7 @@ def load_suite(name: str) -> Suite:
         if unknown:
             raise ValueError(f"{where}: scale_overrides names {unknown}, not scales of suite_{table['scales_from']}"
                              f".yaml ({sorted(parent)})")  # fmt: skip
-        raw = {k: {**parent[k], **v} for k, v in overrides.items()}
+        raw = {k: {**parent[k], **(v or {})} for k, v in overrides.items()}
     else:
         raw = table["scales"]
     default = table.get("default_scale")
@@ -250,7 +250,8 @@ class PipelineConfig:
             raise ValueError(f"--eval_seeds={self.eval_seeds}: give eval seeds >= 0, or leave it out for the scale's")
         if self.suite not in SUITES:
             raise ValueError(f"--suite={self.suite!r}: choose one of {sorted(SUITES)}")
-        self.scale = self.scale or SUITES[self.suite].default_scale
+        if self.scale is None:
+            self.scale = SUITES[self.suite].default_scale
         if self.scale not in SUITES[self.suite].scales:
             raise ValueError(f"--scale={self.scale!r}: choose one of {sorted(SUITES[self.suite].scales)}")
         if self.ood_tasks is not None and not self.ood_tasks:

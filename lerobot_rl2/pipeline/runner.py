@@ -111,35 +111,40 @@ class Pipeline:
 
     def _check_same_scale(self) -> None:
         """A finished stage of another scale or suite in this output dir would be silently re-used: refuse."""
-        for stage in STAGES:
-            done = self.done_file(stage)
-            if not done.is_file():
-                continue
-            info = json.loads(done.read_text())
-            other = (info.get("scale_name", self.cfg.scale), info.get("suite", "piperx"))
-            if other != (self.cfg.scale, self.cfg.suite):
-                raise ValueError(f"{self.out} holds a --scale={other[0]} --suite={other[1]} run ({done.name}); "
-                                 f"this is --scale={self.cfg.scale} --suite={self.cfg.suite}: give another "
-                                 "--output_dir")  # fmt: skip
+        made = recorded_run(self.out)
+        if made is not None and (made[1] or self.cfg.scale, made[2]) != (self.cfg.scale, self.cfg.suite):
+            done, scale, suite = made
+            raise ValueError(f"{self.out} holds a --scale={scale} --suite={suite} run ({done}); this is "
+                             f"--scale={self.cfg.scale} --suite={self.cfg.suite}: give --scale={scale} --suite={suite} "
+                             "to resume it, or another --output_dir")  # fmt: skip
 
     def _check_base_located(self) -> None:
         """The rl2 checkpoints of a run dir that was copied or moved still name the base where the run was made
-        (LeRobot's configs hold absolute paths), and their modes load it there: say so, and refuse when it is gone."""
-        heads = (self.steering_ckpt, self.out / "verifier" / "pretrained_model",
-                 self.out / "detector" / "pretrained_model", self.out / "alpha" / "pretrained_model")  # fmt: skip
-        for config in (h / "config.json" for h in heads):
+        (LeRobot's configs hold absolute paths), and their modes load it there: say so, and refuse when it is gone.
+        The heads of ``--redo`` stages and of the stages after them are left out: they are made again here."""
+        heads = {"steering": self.steering_ckpt, "verifier": self.out / "verifier" / "pretrained_model",
+                 "detector": self.out / "detector" / "pretrained_model",
+                 "alpha": self.out / "alpha" / "pretrained_model"}  # fmt: skip
+        first_redo = min((STAGES.index(s) for s in self.cfg.redo), default=len(STAGES))
+        elsewhere = []
+        for stage, head in heads.items():
+            config = head / "config.json"
             named = json.loads(config.read_text()).get("base_policy_path") if config.is_file() else None
-            if not named or not Path(named).is_absolute() or Path(named).resolve() == self.base_ckpt.resolve():
+            if STAGES.index(stage) >= first_redo or not named or not Path(named).is_absolute():
                 continue
-            if not Path(named).exists():
-                raise FileNotFoundError(
-                    f"{config} names the base {named}, which is gone: {self.out} was copied or moved from the run dir "
-                    "that held it. Put that run dir back, or train this one's heads on its own base with "
-                    "--redo=steering (the stages after it run again)"
-                )
-            logger.warning("%s names the base %s, outside %s (a copied or moved run dir): its modes load that base, "
-                           "so keep it in place", config, named, self.out)  # fmt: skip
-            return
+            if Path(named).resolve() != self.base_ckpt.resolve():
+                elsewhere.append((config, Path(named)))
+        gone = [(config, named) for config, named in elsewhere if not named.exists()]
+        if gone:
+            config, named = gone[0]
+            raise FileNotFoundError(
+                f"{config} names the base {named}, which is gone: {self.out} was copied or moved from the run dir "
+                "that held it. Put that run dir back, or train this one's heads on its own base with "
+                "--redo=steering (the stages after it run again)"
+            )
+        if elsewhere:
+            logger.warning("%s names the base %s, outside %s (a copied or moved run dir; %d heads in all): their modes "
+                           "load that base, so keep it in place", *elsewhere[0], self.out, len(elsewhere))  # fmt: skip
 
     def run(self) -> Path:
         """Run the stages of ``--stages`` in order; returns where the report is (written by the report stage)."""
@@ -383,3 +388,14 @@ def code_version() -> dict[str, Any]:
     if not commit:
         return {"version": version("lerobot_policy_rl2")}
     return {"commit": commit, "uncommitted_changes": bool(git("status", "--porcelain", "--untracked-files=no"))}
+
+
+def recorded_run(out: Path) -> tuple[str, str | None, str] | None:
+    """The first finished stage's done file in the run dir ``out``, with the scale (None where the done file is older
+    than the record of it) and the suite it ran at; None when no stage has finished there."""
+    for stage in STAGES:
+        done = Path(out) / f"{stage}.done.json"
+        if done.is_file():
+            info = json.loads(done.read_text())
+            return done.name, info.get("scale_name"), info.get("suite", "piperx")
+    return None

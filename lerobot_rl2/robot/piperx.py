@@ -322,8 +322,8 @@ class PiperXRobot(Robot):
             if self._feedback_age() > cfg.feedback_timeout_s:
                 self._latch(PiperXError(
                     f"CAN feedback from the arm on {cfg.can_channel!r} stopped (none for {self._feedback_age():.2f} s "
-                    f"> {cfg.feedback_timeout_s} s): cable, power or adapter lost. Holding the last measured position; "
-                    "reconnect once the bus is back."
+                    f"> {cfg.feedback_timeout_s} s): cable, power or adapter lost. Commanded a hold at the last "
+                    "measured position; reconnect once the bus is back."
                 ))  # fmt: skip
                 continue
             fault = self._check_arm_status()

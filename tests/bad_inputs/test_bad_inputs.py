@@ -161,7 +161,7 @@ def test_a_bad_command_line_ends_with_one_line_and_no_traceback(tmp_path):
                        timeout=300, cwd=tmp_path)  # fmt: skip
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == [
-        "rl2-pipeline: error: --scale='smal': choose one of ['paper', 'small', 'smoke']",
+        "rl2-pipeline: error: --scale='smal': choose one of ['paper', 'small', 'small_strong', 'smoke']",
         "(RL2_TRACEBACK=1 shows the traceback)",
     ]
     r = subprocess.run([str(BIN / "rl2-pipeline"), "--scale=smal"], capture_output=True, text=True,

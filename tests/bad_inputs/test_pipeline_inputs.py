@@ -169,6 +169,9 @@ def test_a_copied_run_dir_says_which_base_its_heads_load_and_refuses_a_gone_one(
     named.rename(tmp_path / "elsewhere")
     with pytest.raises(FileNotFoundError, match=rf"names the base {named}, which is gone: .* --redo=steering"):
         pipe.run()
+    remedy = Pipeline(PipelineConfig(output_dir=str(copy), stages=["steering", "alpha"], redo=["steering"]))
+    with pytest.raises(ValueError, match="stage steering reads what stage latents writes"):  # the head is made again
+        remedy.run()
     config.write_text(json.dumps({"type": "rl2", "base_policy_path": str(pipe.base_ckpt)}))  # its own base: silent
     caplog.clear()
     with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="stage alpha reads"):

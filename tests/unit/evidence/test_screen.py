@@ -101,6 +101,17 @@ def test_the_committed_pilot_is_reproduced_by_rl2_report(tmp_path, folder, refer
         assert (tmp_path / name).read_text() == (pilot / name).read_text(), name
 
 
+def test_the_screen_runs_at_the_scale_its_run_dir_was_made_at(tmp_path):
+    import json
+
+    (tmp_path / "base.done.json").write_text(json.dumps({"stage": "base", "scale_name": "small", "suite": "piperx"}))
+    script = [sys.executable, str(REPO / "scripts" / "screen_ood_tasks.py"), f"--output_dir={tmp_path}"]
+    done = subprocess.run(script, capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and f"(rl2-pipeline --scale=small --output_dir={tmp_path})" in done.stderr
+    done = subprocess.run([*script, "--scale=small_strong"], capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and f"{tmp_path} holds a --scale=small run (base.done.json)" in done.stderr
+
+
 def test_the_screen_refuses_a_pilot_longer_than_the_screen():
     cmd = [sys.executable, str(REPO / "scripts" / "screen_ood_tasks.py"), "--output_dir=nowhere", "--episodes=20",
            "--pilot_episodes=50"]  # fmt: skip
