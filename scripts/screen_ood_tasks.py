@@ -63,7 +63,7 @@ def main() -> None:
     if args.from_episodes:
         print(write_screen(Path(args.from_episodes)))
         return
-    if min(args.episodes, args.pilot_episodes) < 1 or args.pilot_episodes > args.episodes:
+    if min(args.episodes, args.pilot_episodes) < 1 or (args.pilot_modes and args.pilot_episodes > args.episodes):
         raise SystemExit(f"--episodes={args.episodes}, --pilot_episodes={args.pilot_episodes}: give positive numbers, "
                          "the pilot's no more than the screen's (its episodes pair with the screen's)")  # fmt: skip
     if not args.output_dir:

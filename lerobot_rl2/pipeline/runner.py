@@ -142,9 +142,9 @@ class Pipeline:
                 "that held it. Put that run dir back, or train this one's heads on its own base with "
                 "--redo=steering (the stages after it run again)"
             )
-        if elsewhere:
-            logger.warning("%s names the base %s, outside %s (a copied or moved run dir; %d heads in all): their modes "
-                           "load that base, so keep it in place", *elsewhere[0], self.out, len(elsewhere))  # fmt: skip
+        for named in sorted({named for _, named in elsewhere}):
+            logger.warning("heads of %s name the base %s, outside it (a copied or moved run dir): their modes load "
+                           "that base, so keep it in place", self.out, named)  # fmt: skip
 
     def run(self) -> Path:
         """Run the stages of ``--stages`` in order; returns where the report is (written by the report stage)."""
@@ -391,8 +391,7 @@ def code_version() -> dict[str, Any]:
 
 
 def recorded_run(out: Path) -> tuple[str, str | None, str] | None:
-    """The first finished stage's done file in the run dir ``out``, with the scale (None where the done file is older
-    than the record of it) and the suite it ran at; None when no stage has finished there."""
+    """The first done file in the run dir ``out`` with the scale (None in old ones) and suite it ran at, or None."""
     for stage in STAGES:
         done = Path(out) / f"{stage}.done.json"
         if done.is_file():

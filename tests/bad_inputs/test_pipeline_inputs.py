@@ -165,7 +165,7 @@ def test_a_copied_run_dir_says_which_base_its_heads_load_and_refuses_a_gone_one(
     config.write_text(json.dumps({"type": "rl2", "base_policy_path": str(named)}))
     with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="stage alpha reads what stage detector"):
         pipe.run()  # the prerequisites are checked after the warning
-    assert f"names the base {named}, outside {pipe.out} (a copied or moved run dir)" in caplog.text
+    assert f"heads of {pipe.out} name the base {named}, outside it (a copied or moved run dir)" in caplog.text
     named.rename(tmp_path / "elsewhere")
     with pytest.raises(FileNotFoundError, match=rf"names the base {named}, which is gone: .* --redo=steering"):
         pipe.run()
@@ -176,4 +176,4 @@ def test_a_copied_run_dir_says_which_base_its_heads_load_and_refuses_a_gone_one(
     caplog.clear()
     with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="stage alpha reads"):
         pipe.run()
-    assert "names the base" not in caplog.text
+    assert "name the base" not in caplog.text

@@ -114,7 +114,7 @@ def test_the_screen_runs_at_the_scale_its_run_dir_was_made_at(tmp_path):
 
 def test_the_screen_refuses_a_pilot_longer_than_the_screen():
     cmd = [sys.executable, str(REPO / "scripts" / "screen_ood_tasks.py"), "--output_dir=nowhere", "--episodes=20",
-           "--pilot_episodes=50"]  # fmt: skip
+           "--pilot_modes=rephrase", "--pilot_episodes=50"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode != 0 and "the pilot's no more than the screen's" in done.stderr
 
