@@ -69,11 +69,12 @@ def main() -> None:
     if not args.output_dir:
         raise SystemExit("give --output_dir=<run> (a pipeline run), or --from_episodes=<episodes.jsonl>")
     made = recorded_run(Path(args.output_dir))
-    if made and made[1] and args.scale and args.scale != made[1]:
-        raise SystemExit(f"{args.output_dir} holds a --scale={made[1]} run ({made[0]}): leave --scale out, or give "
-                         f"--scale={made[1]}")  # fmt: skip
     pipe = Pipeline(PipelineConfig(output_dir=args.output_dir, scale=args.scale or (made[1] if made else None),
                                    suite="piperx", jobs=args.jobs, verifier=args.verifier))  # fmt: skip
+    try:
+        pipe.check_same_scale()
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     ckpt = pipe.verified_ckpt  # no mode run here uses the detector, so no need of the later stages
     if not (ckpt / "config.json").is_file():
         raise SystemExit(f"{ckpt} holds no rl2 checkpoint: run the pipeline up to its verifier stage first "

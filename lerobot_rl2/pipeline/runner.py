@@ -11,7 +11,6 @@ import json
 import logging
 import os
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import asdict
@@ -25,10 +24,10 @@ from lerobot_rl2.patches import env_requesting
 from lerobot_rl2.pipeline.config import DEMOS_REPO, STAGE_OUTPUTS, STAGES, PipelineConfig
 from lerobot_rl2.pipeline.fingerprints import checkpoint_fingerprints, finished_overall
 from lerobot_rl2.pipeline.jobs import default_jobs, run_commands, run_lerobot_evals
+from lerobot_rl2.pipeline.provenance import code_version, environment
 
 logger = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parents[2]  # a clone's root (its git commit is recorded in run.json)
 ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
 
 
@@ -109,8 +108,9 @@ class Pipeline:
         argvs = [[str(self.bin / a[0]), *a[1:]] for a in argvs]
         run_commands(argvs, self.jobs, self.out / "logs" / f"{stage}.log", env, f"stage {stage!r}")
 
-    def _check_same_scale(self) -> None:
-        """A finished stage of another scale or suite in this output dir would be silently re-used: refuse."""
+    def check_same_scale(self) -> None:
+        """A finished stage of another scale or suite in this output dir would be silently re-used: refuse
+        (``ValueError`` naming the ``--scale`` and ``--suite`` that resume it)."""
         made = recorded_run(self.out)
         if made is not None and (made[1] or self.cfg.scale, made[2]) != (self.cfg.scale, self.cfg.suite):
             done, scale, suite = made
@@ -150,7 +150,7 @@ class Pipeline:
         """Run the stages of ``--stages`` in order; returns where the report is (written by the report stage)."""
         from lerobot_rl2.pipeline.stages import STAGE_RUNNERS
 
-        self._check_same_scale()
+        self.check_same_scale()
         self._check_base_located()
         todo = [s for s in STAGES if s in self.cfg.stages]
         self.check_prerequisites(todo)
@@ -166,7 +166,7 @@ class Pipeline:
             extra = STAGE_RUNNERS[stage](self) or {}
             self.done_file(stage).write_text(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1),
                                                          "scale_name": self.cfg.scale, "suite": self.cfg.suite,
-                                                         "scale": asdict(self.s),
+                                                         "scale": asdict(self.s), "environment": environment(),
                                                          **extra}, indent=2))  # fmt: skip
         return self.out / "results.md"
 
@@ -363,7 +363,8 @@ class Pipeline:
         novelty = json.loads((self.final_ckpt / "config.json").read_text()).get("detector", {}).get("novelty_alpha")
         keys = ("alpha", "task_alphas", "unseen_alpha", "chosen", "ranked", "success", "steering_beats_base", "seed")
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
-                "command": self.cfg.command(), "code": code_version(), "verifier": self.cfg.verifier,
+                "command": self.cfg.command(), "code": code_version(), "environment": environment(),
+                "verifier": self.cfg.verifier,
                 "adaptive_fallback": self.cfg.adaptive_fallback, "steering_data": self.cfg.steering_data,
                 **({"novelty_alpha": novelty} if novelty is not None else {}),
                 "alpha": {k: sweep[k] for k in keys if k in sweep},
@@ -373,21 +374,6 @@ class Pipeline:
                                   for m in self.cfg.modes if m not in self.eval_modes()}}  # fmt: skip
         (self.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
         return info
-
-
-def code_version() -> dict[str, Any]:
-    """The git commit of this package's checkout and whether it had uncommitted changes (``{}`` when the package is
-    not a git checkout, e.g. an installed wheel: then its version)."""
-    from importlib.metadata import version
-
-    def git(*args: str) -> str:
-        r = subprocess.run(["git", "-C", str(REPO_ROOT), *args], capture_output=True, text=True, timeout=30)
-        return r.stdout.strip() if r.returncode == 0 else ""
-
-    commit = git("rev-parse", "HEAD") if (REPO_ROOT / ".git").exists() else ""
-    if not commit:
-        return {"version": version("lerobot_policy_rl2")}
-    return {"commit": commit, "uncommitted_changes": bool(git("status", "--porcelain", "--untracked-files=no"))}
 
 
 def recorded_run(out: Path) -> tuple[str, str | None, str] | None:

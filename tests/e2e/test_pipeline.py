@@ -63,6 +63,14 @@ def test_smoke_run_writes_every_stage_and_a_well_formed_table(smoke):
     assert 0.0 <= json.loads((out / "verifier.done.json").read_text())["top1_all"] <= 1.0
     res = json.loads((out / "results.json").read_text())
     assert res["run"]["verifier"] == "contrastive"
+    # what made the weights and the episodes: every stage and the run name the installed torch and this CPU
+    from importlib.metadata import version
+
+    from lerobot_rl2.pipeline.provenance import cpu_model
+
+    made = [json.loads((out / f"{stage}.done.json").read_text())["environment"] for stage in STAGES]
+    made.append(json.loads((out / "run.json").read_text())["environment"])
+    assert all(e["packages"]["torch"] == version("torch") and e["cpu"] == cpu_model() for e in made)
     assert "ranked by the contrastive verifier" in (out / "results.md").read_text()
     assert res["modes"] == MODES and res["tasks"] == {"in_domain": s.in_domain, "ood": s.ood}
     for task in s.in_domain + s.ood:

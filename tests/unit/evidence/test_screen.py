@@ -109,7 +109,9 @@ def test_the_screen_runs_at_the_scale_its_run_dir_was_made_at(tmp_path):
     done = subprocess.run(script, capture_output=True, text=True, timeout=300)
     assert done.returncode != 0 and f"(rl2-pipeline --scale=small --output_dir={tmp_path})" in done.stderr
     done = subprocess.run([*script, "--scale=small_strong"], capture_output=True, text=True, timeout=300)
-    assert done.returncode != 0 and f"{tmp_path} holds a --scale=small run (base.done.json)" in done.stderr
+    refused = (f"{tmp_path} holds a --scale=small --suite=piperx run (base.done.json); this is "
+               "--scale=small_strong --suite=piperx: give --scale=small --suite=piperx to resume it")  # fmt: skip
+    assert done.returncode != 0 and refused in done.stderr
 
 
 def test_the_screen_refuses_a_pilot_longer_than_the_screen():
