@@ -6,8 +6,8 @@
 Prints a table per cell (task, mode, seed block): the episodes both hold, how many came out the same (success and
 length), how many changed outcome, and each side's success rate (``lerobot_rl2/evidence/reruns.py``). With
 ``--output`` it writes the comparison as JSON, with both files' paths as given, and the table beside it (``.md``);
-``tests/unit/evidence/test_reruns.py`` checks that every committed ``docs/results/*/reruns.json`` is what its files
-give.
+``tests/unit/evidence/test_reruns.py`` checks that every committed ``reruns.json`` under ``docs/results/`` is what
+its files give.
 """
 
 from __future__ import annotations

@@ -85,10 +85,11 @@ def test_the_script_writes_the_comparison_and_its_table(tmp_path):
     assert out.with_suffix(".md").read_text() == run.stdout.rstrip("\n") + "\n"
 
 
-COMMITTED = sorted((REPO / "docs" / "results").glob("*/reruns.json"))
+RESULTS = REPO / "docs" / "results"
+COMMITTED = sorted(RESULTS.rglob("reruns.json"))
 
 
-@pytest.mark.parametrize("path", COMMITTED, ids=[p.parent.name for p in COMMITTED])
+@pytest.mark.parametrize("path", COMMITTED, ids=[str(p.parent.relative_to(RESULTS)) for p in COMMITTED])
 def test_committed_comparisons_are_what_their_episodes_give(path):
     written = json.loads(path.read_text())
     rerun, published = (load_episodes(REPO / written.pop(k)) for k in ("rerun", "published"))
