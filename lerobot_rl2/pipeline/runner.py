@@ -29,6 +29,7 @@ from lerobot_rl2.pipeline.provenance import code_version, environment
 logger = logging.getLogger(__name__)
 
 ALPHA_SKIPPED_NO_ADAPTIVE = "compose_adaptive is not among --modes"
+HEAD_LOADING_STAGES = ("verifier", "detector", "alpha", "eval")  # the stages that load an rl2 head, and its base
 
 
 class Pipeline:
@@ -121,7 +122,10 @@ class Pipeline:
     def _check_base_located(self) -> None:
         """The rl2 checkpoints of a run dir that was copied or moved still name the base where the run was made
         (LeRobot's configs hold absolute paths), and their modes load it there: say so, and refuse when it is gone.
-        The heads of ``--redo`` stages and of the stages after them are left out: they are made again here."""
+        The heads of ``--redo`` stages and of the stages after them are left out: they are made again here. Runs
+        whose stages load no head (the report alone, or stages before the steering head's) are not checked."""
+        if not set(self.cfg.stages) & set(HEAD_LOADING_STAGES):
+            return
         heads = {"steering": self.steering_ckpt, "verifier": self.out / "verifier" / "pretrained_model",
                  "detector": self.out / "detector" / "pretrained_model",
                  "alpha": self.out / "alpha" / "pretrained_model"}  # fmt: skip

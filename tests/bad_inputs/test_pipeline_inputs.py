@@ -169,6 +169,9 @@ def test_a_copied_run_dir_says_which_base_its_heads_load_and_refuses_a_gone_one(
     named.rename(tmp_path / "elsewhere")
     with pytest.raises(FileNotFoundError, match=rf"names the base {named}, which is gone: .* --redo=steering"):
         pipe.run()
+    report = Pipeline(PipelineConfig(output_dir=str(copy), stages=["report"]))  # loads no head: not refused
+    with pytest.raises(ValueError, match="stage report reads what stage eval writes"):
+        report.run()
     remedy = Pipeline(PipelineConfig(output_dir=str(copy), stages=["steering", "alpha"], redo=["steering"]))
     with pytest.raises(ValueError, match="stage steering reads what stage latents writes"):  # the head is made again
         remedy.run()
