@@ -19,8 +19,8 @@ NUMERIC_PACKAGES = ("torch", "numpy", "mujoco", "lerobot", "transformers", "gymn
 
 
 def code_version() -> dict[str, Any]:
-    """The git commit of this package's checkout and whether it had uncommitted changes (``{}`` when the package is
-    not a git checkout, e.g. an installed wheel: then its version)."""
+    """The git commit of this package's checkout and whether it had uncommitted changes, or, when the package is not
+    a git checkout (e.g. an installed wheel), ``{"version": <its installed version>}``."""
 
     def git(*args: str) -> str:
         r = subprocess.run(["git", "-C", str(REPO_ROOT), *args], capture_output=True, text=True, timeout=30)
@@ -36,18 +36,19 @@ def cpu_model() -> dict[str, str]:
     """The CPU's model name, family, model and stepping (``/proc/cpuinfo`` on Linux; elsewhere
     :func:`platform.processor`)."""
     fields = {"model name": "name", "cpu family": "family", "model": "model", "stepping": "stepping"}
+    fallback = {"name": platform.processor() or platform.machine()}
     info: dict[str, str] = {}
     try:
         lines = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
-        return {"name": platform.processor() or platform.machine()}
+        return fallback
     for line in lines:
         if not line.strip():
             break  # the first processor's block is enough
         key, _, value = line.partition(":")
         if key.strip() in fields:
             info[fields[key.strip()]] = value.strip()
-    return info or {"name": platform.processor() or platform.machine()}
+    return info or fallback
 
 
 @functools.cache
