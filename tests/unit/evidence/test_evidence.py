@@ -307,7 +307,9 @@ AGAINST = [
     ("piperx-small-novelty", "piperx-small-novelty/safe_alone", "piperx-small-novelty/against_safe_alone"),
     ("piperx-small-kept/novelty", "piperx-small-kept", "piperx-small-kept/novelty/against_safe_alone"),
     ("piperx-small_strong", "piperx-small-novelty", "piperx-small_strong/against_small"),
+    ("piperx-small_strong-kept", "piperx-small-kept", "piperx-small_strong-kept/against_small"),
 ]
+README_RUN = "piperx-small_strong-kept"  # the run whose results.md is the README's results table
 
 
 @pytest.mark.parametrize(("run", "baseline", "page"), AGAINST, ids=[a[2] for a in AGAINST])
@@ -322,10 +324,10 @@ def test_a_committed_run_against_its_baseline_is_reproduced(run, baseline, page,
 
 def test_the_readme_table_is_the_committed_report():
     readme = (REPO / "README.md").read_text()
-    begin, end = "<!-- results: docs/results/piperx-small-kept/results.md -->\n", "<!-- /results -->"
+    begin, end = f"<!-- results: docs/results/{README_RUN}/results.md -->\n", "<!-- /results -->"
     assert begin in readme and end in readme
     block = readme.split(begin, 1)[1].split(end, 1)[0]
-    page = (RESULTS / "piperx-small-kept" / "results.md").read_text()
+    page = (RESULTS / README_RUN / "results.md").read_text()
     assert block == page.split("\n", 2)[2]  # the page less its title line and the blank line after it
 
 
