@@ -229,6 +229,9 @@ class PipelineConfig:
     novelty_alpha: float | None = None
     device: str = "cpu"
     eval_episodes: int | None = None  # episodes per seed and task, overriding the scale's (e.g. 50 for the result)
+    # the steering head's training steps, overriding the scale's (Scale.steering_steps); a finished steering stage of
+    # another number of steps is made again, and the stages after it
+    steering_steps: int | None = None
     # the eval's OOD tasks and eval seeds, overriding the scale's (a published run with its own table, e.g. the
     # OOD screen's kept tasks on eval seeds no earlier run read)
     ood_tasks: list[str] | None = None
@@ -246,6 +249,8 @@ class PipelineConfig:
             raise ValueError(f"--jobs={self.jobs}: give at least 1 (runs made at a time)")
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ValueError(f"--eval_episodes={self.eval_episodes}: give a positive number of episodes")
+        if self.steering_steps is not None and self.steering_steps < 1:
+            raise ValueError(f"--steering_steps={self.steering_steps}: give a positive number of training steps")
         if self.eval_seeds is not None and (not self.eval_seeds or min(self.eval_seeds) < 0):
             raise ValueError(f"--eval_seeds={self.eval_seeds}: give eval seeds >= 0, or leave it out for the scale's")
         if self.suite not in SUITES:
@@ -309,7 +314,7 @@ class PipelineConfig:
     def sizes(self) -> Scale:
         s = self.suite_spec.scales[self.scale]
         given = {"eval_episodes": self.eval_episodes, "ood": self.ood_tasks, "eval_seeds": self.eval_seeds,
-                 "novelty_alpha": self.novelty_alpha}  # fmt: skip
+                 "novelty_alpha": self.novelty_alpha, "steering_steps": self.steering_steps}  # fmt: skip
         return replace(s, **{k: v for k, v in given.items() if v is not None})
 
     def novelty_source(self) -> str:
@@ -334,5 +339,6 @@ class PipelineConfig:
         default_fallback = PipelineConfig.__dataclass_fields__["adaptive_fallback"].default
         extra += "" if self.adaptive_fallback == default_fallback else f" --adaptive_fallback={self.adaptive_fallback}"
         extra += "" if self.steering_data == "demos" else f" --steering_data={self.steering_data}"
+        extra += "" if self.steering_steps is None else f" --steering_steps={self.steering_steps}"
         extra += "" if self.novelty_alpha is None else f" --novelty_alpha={self.novelty_alpha:g}"
         return f"rl2-pipeline --scale={self.scale}{extra} --output_dir={self.output_dir}"

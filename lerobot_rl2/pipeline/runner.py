@@ -226,8 +226,11 @@ class Pipeline:
         (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
         alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or swept
         with another ``--novelty_alpha``, a
-        detector stage whose rollouts ran another ``--adaptive_fallback``, or a latents stage made for another
-        ``--steering_data``."""
+        detector stage whose rollouts ran another ``--adaptive_fallback``, a latents stage made for another
+        ``--steering_data``, or a steering stage trained for another number of steps (``--steering_steps``)."""
+        if stage == "steering":
+            info = json.loads(self.done_file(stage).read_text())
+            return info["scale"]["steering_steps"] != self.s.steering_steps
         if stage == "latents":  # made for the other --steering_data
             info = json.loads(self.done_file(stage).read_text())
             return info.get("steering_data", "demos") != self.cfg.steering_data

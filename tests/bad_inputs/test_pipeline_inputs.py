@@ -91,6 +91,7 @@ def test_the_detector_wordings_are_unseen_and_a_test_prompt_among_them_is_refuse
 @pytest.mark.parametrize(("kwargs", "message"), [
     ({"jobs": 0}, r"--jobs=0: give at least 1"),
     ({"eval_episodes": 0}, r"--eval_episodes=0: give a positive number of episodes"),
+    ({"steering_steps": 0}, r"--steering_steps=0: give a positive number of training steps"),
     ({"suite": "libero"}, r"--suite='libero': choose one of \['metaworld', 'piperx'\]"),
     ({"verifier": "oracle"}, r"--verifier='oracle': choose one of \['contrastive', 'critic'\]"),
     ({"adaptive_fallback": "rl"}, r"--adaptive_fallback='rl': choose one of"),

@@ -497,6 +497,28 @@ def test_steering_data_with_rollouts_trains_the_head_on_the_demos_and_the_bases_
     assert Pipeline(PipelineConfig(scale="smoke", output_dir=str(out)))._stale("latents")  # back to demos only
 
 
+def test_steering_steps_trains_a_finished_head_again_for_the_new_number_of_steps(smoke, tmp_path):
+    """--steering_steps on a finished run: its steering stage is stale, is trained again from scratch (not resumed
+    from the finished head's checkpoints) for the new number of steps, the stages after it are no longer done, and the
+    command records the flag."""
+    import shutil
+
+    from lerobot_rl2.pipeline import Pipeline, PipelineConfig
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos"))
+    longer = PipelineConfig(scale="smoke", output_dir=str(out), steering_steps=SCALES["smoke"].steering_steps + 2)
+    default = PipelineConfig(scale="smoke", output_dir=str(out))
+    assert Pipeline(longer)._stale("steering") and not Pipeline(default)._stale("steering")
+    _pipeline(out, f"--steering_steps={longer.steering_steps}", "--stages=[steering]")
+    train = json.loads((out / "steering/checkpoints/last/pretrained_model/train_config.json").read_text())
+    assert train["steps"] == longer.steering_steps and train["resume"] is False
+    assert (out / "steering/checkpoints/last").resolve().name == f"{longer.steering_steps:06d}"
+    assert json.loads((out / "steering.done.json").read_text())["scale"]["steering_steps"] == longer.steering_steps
+    assert not (out / "verifier.done.json").exists() and not Pipeline(longer)._stale("steering")
+    assert longer.command() == f"rl2-pipeline --scale=smoke --steering_steps={longer.steering_steps} --output_dir={out}"
+
+
 def test_ood_tasks_and_eval_seeds_override_the_scales_and_the_command_records_them(tmp_path):
     from lerobot_rl2.pipeline import Pipeline, PipelineConfig
 

@@ -87,11 +87,14 @@ def steering(pipe: Pipeline) -> None:
     repo_id, root = pipe.steering_latents
     last = train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.is_file():
-        made = json.loads(last.read_text())["dataset"]
-        if made.get("repo_id") == repo_id and Path(made.get("root") or "").name == root.name:
+        train = json.loads(last.read_text())
+        made = train["dataset"]
+        same_data = made.get("repo_id") == repo_id and Path(made.get("root") or "").name == root.name
+        if same_data and train.get("steps") == s.steering_steps:
             pipe.sh("steering", "lerobot-train", f"--config_path={last}", "--resume=true")  # interrupted: resume
             return
-        logger.warning("%s trained on %s (now %s): training it again", train_dir, made.get("root"), root)
+        logger.warning("%s trained on %s for %s steps (now %s, %d steps): training it again", train_dir,
+                       made.get("root"), train.get("steps"), root, s.steering_steps)  # fmt: skip
         shutil.rmtree(train_dir)
     pipe.sh("steering", "lerobot-train", "--policy.type=rl2", f"--policy.base_policy_path={pipe.base_ckpt}",
             *pipe.head_args(), f"--dataset.repo_id={repo_id}",
