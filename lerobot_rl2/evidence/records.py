@@ -28,27 +28,26 @@ class RecordError(ValueError):
     """An episodes file or an eval run directory that cannot give records."""
 
 
-def first_flagged_steps(telemetry: Path, lengths: list[int], n_action_steps: int) -> list[int | None]:
-    """Per episode, the first replanning step whose branch was ``compose`` (the detector flagged it) within the
-    episode (steps that start after its end, where lerobot-eval steps a finished env until its batch is done, are
-    not counted). Episodes are numbered batch after batch, env after env, as lerobot-eval numbers them."""
-    first: dict[tuple[int, int], int] = {}
-    envs: dict[int, set[int]] = {}
+def episode_steps(telemetry: Path) -> list[list[dict[str, Any]]]:
+    """The telemetry lines (``telemetry.jsonl``) of each episode, in step order. Episodes are numbered batch after
+    batch, env after env, as lerobot-eval numbers them; an episode's lines run past its end where lerobot-eval steps
+    a finished env until its batch is done."""
+    steps: dict[int, dict[int, list[dict[str, Any]]]] = {}
     with telemetry.open() as f:
         for line in f:
             t = json.loads(line)
-            batch, env, step = t["episode_batch"], t["env"], t["step"]
-            envs.setdefault(batch, set()).add(env)
-            if t["branch"] == "compose" and (batch, env) not in first:
-                first[(batch, env)] = step
+            steps.setdefault(t["episode_batch"], {}).setdefault(t["env"], []).append(t)
+    return [steps[batch][env] for batch in sorted(steps) for env in sorted(steps[batch])]
+
+
+def first_flagged_steps(telemetry: Path, lengths: list[int], n_action_steps: int) -> list[int | None]:
+    """Per episode, the first replanning step whose branch was ``compose`` (the detector flagged it) within the
+    episode (steps that start after its end are not counted)."""
     flagged: list[int | None] = []
-    for batch in sorted(envs):
-        for env in sorted(envs[batch]):
-            i = len(flagged)
-            step = first.get((batch, env))
-            inside = step is not None and i < len(lengths) and step * n_action_steps < lengths[i]
-            flagged.append(step if inside else None)
-    return flagged[: len(lengths)]
+    for steps, length in zip(episode_steps(telemetry), lengths, strict=False):
+        step = next((t["step"] for t in steps if t["branch"] == "compose"), None)
+        flagged.append(step if step is not None and step * n_action_steps < length else None)
+    return flagged
 
 
 def run_records(run: Path, **meta: Any) -> list[dict[str, Any]]:

@@ -1,9 +1,10 @@
-"""The statistics of the report: Wilson intervals for success rates, the exact McNemar test for paired episodes, and
-an interval for the difference of paired rates."""
+"""The statistics of the report: Wilson intervals for success rates, the exact McNemar test for paired episodes, an
+interval for the difference of paired rates, and Fisher's exact test for two independent groups of episodes."""
 
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
@@ -43,3 +44,18 @@ def paired_difference_interval(only_a: int, only_b: int, pairs: int, z: float = 
     d = (b - c) / n
     half = z * math.sqrt(max(0.0, (b + c) - (b - c) ** 2 / n)) / n
     return max(-1.0, d - half), min(1.0, d + half)
+
+
+def fisher_exact(successes_a: int, n_a: int, successes_b: int, n_b: int) -> float:
+    """Two-sided p-value of Fisher's exact test that two independent groups (``successes_a`` of ``n_a`` episodes,
+    ``successes_b`` of ``n_b``) share one success rate: the total probability, with the margins fixed, of the tables
+    no more likely than the observed one."""
+    if min(n_a, n_b) < 1 or not (0 <= successes_a <= n_a and 0 <= successes_b <= n_b):
+        raise ValueError(f"fisher_exact({successes_a}, {n_a}, {successes_b}, {n_b}): need n >= 1 and "
+                         "0 <= successes <= n in each group")  # fmt: skip
+    total = successes_a + successes_b
+    lo, hi = max(0, total - n_b), min(total, n_a)
+    prob = {k: math.comb(n_a, k) * math.comb(n_b, total - k) for k in range(lo, hi + 1)}
+    observed = prob[successes_a]  # exact integers: tables as likely as the observed one count, whatever the size
+    tail = sum(p for p in prob.values() if p <= observed)
+    return min(1.0, float(Fraction(tail, math.comb(n_a + n_b, total))))
