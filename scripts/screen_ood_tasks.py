@@ -19,6 +19,8 @@ ones), ``--pilot_episodes`` each from the same seeds (``compose_adaptive`` with 
 its alpha stage), and writes ``<run>/ood_screen/pilot/``: their records with the screen's paired ``vanilla``
 episodes and ``rl2-report``'s page of them, every mode compared with the last pilot mode
 (``rl2-report --episodes=<run>/ood_screen/pilot/episodes.jsonl --reference=compose_always`` writes it again).
+``--pilot_args='--policy.sampling.compose_weight=0.25' --pilot_name=w025`` runs the pilot modes with those
+``--policy.*`` arguments too, into ``<run>/ood_screen/pilot_w025/``.
 """
 
 from __future__ import annotations
@@ -55,6 +57,10 @@ def main() -> None:
     ap.add_argument("--pilot_episodes", type=int, default=50, help="episodes per kept task and pilot mode")
     ap.add_argument("--pilot_tasks", default=None, help="comma-separated screened tasks the pilot runs instead of the "
                     "kept ones (e.g. a run's own eval tasks, in-domain ones too)")  # fmt: skip
+    ap.add_argument("--pilot_args", default=None, help="space-separated --policy.* arguments the pilot modes run "
+                    "with, e.g. '--policy.sampling.compose_weight=0.25' (needs --pilot_name)")  # fmt: skip
+    ap.add_argument("--pilot_name", default=None, help="with --pilot_args: the pilot is written to "
+                    "<run>/ood_screen/pilot_<name>/")  # fmt: skip
     ap.add_argument("--verifier", default="contrastive", help="the run's verifier (rl2-pipeline --verifier): critic "
                     "screens and pilots the steering head's checkpoint, ranked by its critic, in "
                     "<run>/ood_screen_critic")  # fmt: skip
@@ -85,6 +91,7 @@ def main() -> None:
         raise SystemExit(f"--tasks names {unknown}, not PiperX tasks; choose from {list(TASKS)}")
     tasks = [*pipe.s.in_domain, *[t for t in ood if t not in pipe.s.in_domain]]
     named = pilot_tasks(args.pilot_tasks, tasks) if args.pilot_tasks else None  # refused before any episode runs
+    extra, pilot_dir = pilot_args(args.pilot_args, args.pilot_name)
     out = pipe.out / ("ood_screen" if args.verifier == "contrastive" else f"ood_screen_{args.verifier}")
     records = _evaluate(pipe, ckpt, "vanilla", tasks, args.episodes, out)
     print(write_screen(write_episodes(records, out / "episodes.jsonl")))
@@ -92,8 +99,9 @@ def main() -> None:
         kept = named or kept_tasks(records)
         pilot = [r for r in records if r["task"] in kept and r["episode_index"] < args.pilot_episodes]
         for mode in args.pilot_modes.split(","):
-            pilot += _evaluate(pipe, _pilot_ckpt(pipe, mode), mode, kept, args.pilot_episodes, out / "pilot" / mode)
-        episodes = write_episodes(pilot, out / "pilot" / "episodes.jsonl")
+            pilot += _evaluate(pipe, _pilot_ckpt(pipe, mode), mode, kept, args.pilot_episodes, out / pilot_dir / mode,
+                               extra)  # fmt: skip
+        episodes = write_episodes(pilot, out / pilot_dir / "episodes.jsonl")
         print(write_report(episodes, reference=args.pilot_modes.split(",")[-1]).read_text())
 
 
@@ -106,6 +114,22 @@ def pilot_tasks(named: str, screened: list[str]) -> list[str]:
         raise SystemExit(f"--pilot_tasks names {unscreened}, which this screen does not run; screen them too "
                          f"(--tasks=...), or choose from {screened}")  # fmt: skip
     return tasks
+
+
+def pilot_args(given: str | None, name: str | None) -> tuple[tuple[str, ...], str]:
+    """``--pilot_args`` / ``--pilot_name``: the extra ``--policy.*`` arguments of the pilot's runs and the folder
+    under ``ood_screen/`` they are written to (``pilot`` without them, so that their runs never mix)."""
+    if not given:
+        if name:
+            raise SystemExit(f"--pilot_name={name} names a pilot with --pilot_args: give both, or neither")
+        return (), "pilot"
+    extra = tuple(given.split())
+    bad = [a for a in extra if not a.startswith("--policy.") or "=" not in a]
+    if bad:
+        raise SystemExit(f"--pilot_args has {bad}: give --policy.<field>=<value> arguments only")
+    if not name or not name.replace("_", "").isalnum():
+        raise SystemExit(f"--pilot_args needs --pilot_name=<letters, digits, _> for its folder (got {name!r})")
+    return extra, f"pilot_{name}"
 
 
 def _pilot_ckpt(pipe: Pipeline, mode: str) -> Path:
@@ -122,11 +146,14 @@ def _pilot_ckpt(pipe: Pipeline, mode: str) -> Path:
     return pipe.final_ckpt
 
 
-def _evaluate(pipe: Pipeline, ckpt: Path, mode: str, tasks: list[str], episodes: int, out: Path) -> list[dict]:
-    """``mode`` on ``tasks`` from the screen's start seed (runs finished with this checkpoint kept): the records."""
+def _evaluate(pipe: Pipeline, ckpt: Path, mode: str, tasks: list[str], episodes: int, out: Path,
+              extra: tuple[str, ...] = ()) -> list[dict]:  # fmt: skip
+    """``mode`` on ``tasks`` from the screen's start seed (runs finished with this checkpoint kept), with the extra
+    ``--policy.*`` arguments ``extra``: the records."""
     start = pipe.blocks.validation[0] + SCREEN_OFFSET
     fingerprint = pipe.ckpt_fingerprint(ckpt, mode)
-    runs = [(pipe.eval_argv(ckpt, mode, task, episodes, start, out / task), out / task, start, fingerprint)
+    runs = [(pipe.eval_argv(ckpt, mode, task, episodes, start, out / task, extra=extra), out / task, start,
+             fingerprint)
             for task in tasks if finished_overall(out / task, fingerprint, start, episodes) is None]  # fmt: skip
     if runs:
         pipe.evaluate_runs("ood_screen", runs, ckpt, block="validation")

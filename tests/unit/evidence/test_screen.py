@@ -157,3 +157,16 @@ def test_pilot_tasks_must_be_screened_so_their_episodes_pair_with_the_screens():
         "cube_in_toolbox", "cube_in_toolbox_ood_prompt"]  # fmt: skip
     with pytest.raises(SystemExit, match=r"--pilot_tasks names \['tape_in_toolbox'\], which this screen does not run"):
         script.pilot_tasks("cube_in_toolbox,tape_in_toolbox", screened)
+
+
+def test_pilot_args_run_in_a_folder_of_their_own_and_only_policy_arguments_are_taken():
+    script = _screen_script()
+    assert script.pilot_args(None, None) == ((), "pilot")
+    assert script.pilot_args("--policy.sampling.compose_weight=0.25  --policy.temperature=1", "w025") == (
+        ("--policy.sampling.compose_weight=0.25", "--policy.temperature=1"), "pilot_w025")  # fmt: skip
+    with pytest.raises(SystemExit, match=r"--pilot_args has \['--eval.n_episodes=3'\]: give --policy.<field>=<value>"):
+        script.pilot_args("--policy.sampling.compose_weight=0.25 --eval.n_episodes=3", "w")
+    with pytest.raises(SystemExit, match="--pilot_args needs --pilot_name=<letters, digits, _> for its folder"):
+        script.pilot_args("--policy.sampling.compose_weight=0.25", "../up")
+    with pytest.raises(SystemExit, match="--pilot_name=w025 names a pilot with --pilot_args: give both, or neither"):
+        script.pilot_args(None, "w025")
