@@ -56,7 +56,7 @@ def choice_summary(episodes: list[dict[str, Any]], samples_per_prompt: int) -> d
         flat = np.asarray([step_choice(s, samples_per_prompt) for e in steered for s in e["steps"]])
         first = np.asarray([step_choice(e["steps"][0], samples_per_prompt)[0] for e in steered])
         success = np.asarray([e["success"] for e in steered], dtype=bool)
-        bins = np.clip(np.digitize(first, W_BINS[1:-1]), 0, len(W_BINS) - 2)
+        bins = np.digitize(first, W_BINS[1:-1])  # 0 .. len(W_BINS) - 2: w = 1 falls in the last bin
         low = first < 0.5
         out[split] = {
             "episodes": len(steered), "steps": len(flat),
@@ -85,7 +85,7 @@ def _rate(success: np.ndarray) -> dict[str, Any]:
 
 def run_episodes(run: Path) -> tuple[list[dict[str, Any]], int]:
     """The steered steps of every ``compose_adaptive`` eval run of ``run``, per episode, and the run's S."""
-    from lerobot_rl2.evidence.records import episode_steps, run_records
+    from lerobot_rl2.evidence.records import episode_steps, run_n_action_steps, run_records
     from lerobot_rl2.pipeline import Pipeline, PipelineConfig
     from lerobot_rl2.pipeline.runner import recorded_run
 
@@ -93,16 +93,18 @@ def run_episodes(run: Path) -> tuple[list[dict[str, Any]], int]:
     if made is None:
         raise SystemExit(f"{run} holds no rl2-pipeline run: give --run=<its --output_dir>")
     pipe = Pipeline(PipelineConfig(output_dir=str(run), scale=made[1], suite=made[2]))
-    n_action_steps = json.loads((pipe.final_ckpt / "config.json").read_text())["n_action_steps"]
     episodes = []
     for where in sorted((run / "eval" / "compose_adaptive").glob("*/seed*")):  # every eval run, whatever its options
         task, seed = where.parent.name, int(where.name.removeprefix("seed"))
         split = "in_domain" if task in pipe.s.in_domain else "ood"
         records = run_records(where, suite=made[2], scale=made[1], task=task, mode="compose_adaptive",
                               seed_block="test", seed=seed, split=split)  # fmt: skip
-        for r, steps in zip(records, episode_steps(where / "telemetry" / "telemetry.jsonl"), strict=False):
-            inside = [s for s in steps if s["branch"] == "compose" and s["step"] * n_action_steps < r["length"]]
-            episodes.append({"split": split, "success": r["success"], "steps": inside})
+        steps = episode_steps(where / "telemetry" / "telemetry.jsonl", [r["length"] for r in records],
+                              run_n_action_steps(where))  # fmt: skip
+        for r, ep in zip(records, steps, strict=False):
+            episodes.append(
+                {"split": split, "success": r["success"], "steps": [s for s in ep if s["branch"] == "compose"]}
+            )
     if not episodes:
         raise SystemExit(f"{run}: its eval stage ran no compose_adaptive run")
     return episodes, pipe.s.samples_per_prompt

@@ -28,26 +28,30 @@ class RecordError(ValueError):
     """An episodes file or an eval run directory that cannot give records."""
 
 
-def episode_steps(telemetry: Path) -> list[list[dict[str, Any]]]:
-    """The telemetry lines (``telemetry.jsonl``) of each episode, in step order. Episodes are numbered batch after
-    batch, env after env, as lerobot-eval numbers them; an episode's lines run past its end where lerobot-eval steps
-    a finished env until its batch is done."""
+def episode_steps(telemetry: Path, lengths: list[int], n_action_steps: int) -> list[list[dict[str, Any]]]:
+    """The telemetry lines (``telemetry.jsonl``) of each episode's replanning steps, in step order, without the steps
+    that start after its end (``lengths``: env steps per episode), where lerobot-eval steps a finished env until its
+    batch is done. Episodes are numbered batch after batch, env after env, as lerobot-eval numbers them."""
     steps: dict[int, dict[int, list[dict[str, Any]]]] = {}
     with telemetry.open() as f:
         for line in f:
             t = json.loads(line)
             steps.setdefault(t["episode_batch"], {}).setdefault(t["env"], []).append(t)
-    return [steps[batch][env] for batch in sorted(steps) for env in sorted(steps[batch])]
+    episodes = [steps[batch][env] for batch in sorted(steps) for env in sorted(steps[batch])]
+    return [[t for t in ep if t["step"] * n_action_steps < length]
+            for ep, length in zip(episodes, lengths, strict=False)]  # fmt: skip
 
 
 def first_flagged_steps(telemetry: Path, lengths: list[int], n_action_steps: int) -> list[int | None]:
-    """Per episode, the first replanning step whose branch was ``compose`` (the detector flagged it) within the
-    episode (steps that start after its end are not counted)."""
-    flagged: list[int | None] = []
-    for steps, length in zip(episode_steps(telemetry), lengths, strict=False):
-        step = next((t["step"] for t in steps if t["branch"] == "compose"), None)
-        flagged.append(step if step is not None and step * n_action_steps < length else None)
-    return flagged
+    """Per episode, the first replanning step inside it whose branch was ``compose`` (the detector flagged it)."""
+    return [next((t["step"] for t in ep if t["branch"] == "compose"), None)
+            for ep in episode_steps(telemetry, lengths, n_action_steps)]  # fmt: skip
+
+
+def run_n_action_steps(run: Path) -> int:
+    """The actions a finished eval run's checkpoint executes per replanning step (its ``rl2_checkpoint.json``)."""
+    made = json.loads((run / "rl2_checkpoint.json").read_text())
+    return json.loads((Path(made["path"]) / "config.json").read_text())["n_action_steps"]
 
 
 def run_records(run: Path, **meta: Any) -> list[dict[str, Any]]:
@@ -68,8 +72,7 @@ def run_records(run: Path, **meta: Any) -> list[dict[str, Any]]:
     if meta["mode"] == "compose_adaptive":
         if not telemetry.is_file():
             raise RecordError(f"{run}: a compose_adaptive run without {telemetry} (rerun it with the pipeline)")
-        n_action_steps = json.loads((Path(made["path"]) / "config.json").read_text())["n_action_steps"]
-        flagged = first_flagged_steps(telemetry, lengths, n_action_steps)
+        flagged = first_flagged_steps(telemetry, lengths, run_n_action_steps(run))
     start = made["start_seed"]  # lerobot-eval resets episode i with --seed + i
     return [{**meta, "start_seed": start, "episode_index": i, "env_seed": start + i, "success": ok,
              "length": int(lengths[i]), "first_flagged_step": flagged[i], "fingerprint": made["fingerprint"]}
