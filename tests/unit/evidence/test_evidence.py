@@ -219,6 +219,29 @@ def test_the_targets_are_judged_from_the_report_with_how_far_each_falls_short():
     assert "targets" not in build_report([*recs, _record(task="c", seed_block="validation")])
 
 
+def test_meta_worlds_targets_judge_the_share_of_compose_always_gain_that_compose_adaptive_keeps():
+    t, f = True, False
+
+    def rows(adaptive: int, always: int = 8) -> list[dict]:
+        recs = _records({("a_ood", "vanilla"): [t] * 2 + [f] * 8,
+                         ("a_ood", "compose_always"): [t] * always + [f] * (10 - always),
+                         ("a_ood", "compose_adaptive"): [t] * adaptive + [f] * (10 - adaptive),
+                         ("b", "vanilla"): [t] * 10, ("b", "compose_adaptive"): [t] * 10})  # fmt: skip
+        return build_report([{**r, "suite": "metaworld"} for r in recs])["targets"]
+
+    # compose_always +60 points over vanilla; compose_adaptive +40 keeps 67 %, short of 80 % (48 points) by 8
+    short = rows(adaptive=6)
+    assert short[0]["measured"] == "+40.0 points against `compose_always`'s +60.0: keeps 67 %"
+    assert (short[0]["met"], short[0]["short_by"]) == (False, 8.0)
+    assert rows(adaptive=7)[0]["measured"].endswith("keeps 83 %") and rows(adaptive=7)[0]["met"]
+    nothing = rows(adaptive=3, always=2)[0]  # compose_always gains nothing: nothing is kept, whatever adaptive does
+    assert nothing["measured"].endswith("no gain to keep") and not nothing["met"]
+    # its in-domain row is the PiperX sim's; no row compares with repeated / rephrase; 50 episodes per cell, 2 + 2 tasks
+    assert short[1]["target"].startswith("in-domain: `compose_adaptive` within 1 point of `vanilla`")
+    size = [(r["target"], r["short_by"]) for r in short[2:]]
+    assert size == [(">= 50 episodes per (task, mode)", 40), (">= 2 in_domain tasks", 1), (">= 2 ood tasks", 1)]
+
+
 def test_another_reference_mode_is_compared_with_every_other_and_flags_stay_compose_adaptives():
     t, f = True, False
     recs = _records({("a_ood", "vanilla"): [f, f, t, f], ("a_ood", "compose_always"): [t, t, t, f],
