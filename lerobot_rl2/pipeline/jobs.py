@@ -37,6 +37,15 @@ RUN_THREADS = 1  # torch threads of every evaluation and rollout collection, wha
 EPISODE_LENGTHS = "episode_lengths.json"  # written next to lerobot-eval's eval_info.json
 
 
+def log_header(argv: Sequence[str]) -> str:
+    """The lines a stage log gets before a command's output: when it started (UTC) and the command. A stage run
+    again appends to its log, so the last header is the last run's."""
+    from datetime import UTC, datetime
+
+    started = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    return f"\n# started {started}\n$ {shlex.join(argv)}\n"
+
+
 def run_lerobot_eval(argv: list[str]) -> None:
     """``lerobot-eval`` exactly as its console script runs it, in this process: the pipeline runs dozens of
     evaluations and each fresh process would re-import torch and LeRobot. The length of every episode (env steps up
@@ -121,7 +130,7 @@ def run_commands(argvs: Sequence[list[str]], jobs: int, log: Path, env: dict[str
 
     def run(i: int) -> int:
         with parts[i].open("a") as f:
-            f.write(f"\n$ {shlex.join([Path(argvs[i][0]).name, *argvs[i][1:]])}\n")
+            f.write(log_header([Path(argvs[i][0]).name, *argvs[i][1:]]))
             f.flush()
             return subprocess.run(argvs[i], stdout=f, stderr=subprocess.STDOUT, env=env).returncode
 

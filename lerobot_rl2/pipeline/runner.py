@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shlex
 import sys
 import time
 from dataclasses import asdict
@@ -23,7 +22,7 @@ from lerobot_rl2.evidence.seeds import SeedBlocks, seed_blocks
 from lerobot_rl2.patches import env_requesting
 from lerobot_rl2.pipeline.config import DEMOS_REPO, STAGE_OUTPUTS, STAGES, PipelineConfig
 from lerobot_rl2.pipeline.fingerprints import checkpoint_fingerprints, finished_overall
-from lerobot_rl2.pipeline.jobs import default_jobs, run_commands, run_lerobot_evals
+from lerobot_rl2.pipeline.jobs import default_jobs, log_header, run_commands, run_lerobot_evals
 from lerobot_rl2.pipeline.provenance import code_version, environment
 
 logger = logging.getLogger(__name__)
@@ -356,7 +355,7 @@ class Pipeline:
             for argv, out, _, _ in runs:
                 # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 shutil.rmtree(out, ignore_errors=True)
-                f.write(f"\n$ {shlex.join(argv)}\n")
+                f.write(log_header(argv))
         for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, desc=f"lerobot-eval ({stage})"):
             _, out, seed, fingerprint = runs[i]
             (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,
