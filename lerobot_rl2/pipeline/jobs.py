@@ -37,13 +37,14 @@ RUN_THREADS = 1  # torch threads of every evaluation and rollout collection, wha
 EPISODE_LENGTHS = "episode_lengths.json"  # written next to lerobot-eval's eval_info.json
 
 
-def log_header(argv: Sequence[str]) -> str:
-    """The lines a stage log gets before a command's output: when it started (UTC) and the command. A stage run
-    again appends to its log, so the last header is the last run's."""
+def log_header(argv: Sequence[str], event: str = "started") -> str:
+    """The lines a stage log gets before a command's output: the time (UTC) of ``event`` (``started``, or ``queued``
+    for runs written to the log before the first of them starts) and the command. A stage run again appends to its
+    log, so the last header is the last run's."""
     from datetime import UTC, datetime
 
-    started = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
-    return f"\n# started {started}\n$ {shlex.join(argv)}\n"
+    at = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    return f"\n# {event} {at}\n$ {shlex.join(argv)}\n"
 
 
 def run_lerobot_eval(argv: list[str]) -> None:

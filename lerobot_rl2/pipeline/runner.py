@@ -355,7 +355,7 @@ class Pipeline:
             for argv, out, _, _ in runs:
                 # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 shutil.rmtree(out, ignore_errors=True)
-                f.write(log_header(argv))
+                f.write(log_header(argv, "queued"))  # their outputs follow as workers run them
         for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, desc=f"lerobot-eval ({stage})"):
             _, out, seed, fingerprint = runs[i]
             (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,

@@ -31,3 +31,11 @@ def test_each_command_gets_its_start_time_and_command_line_and_a_rerun_appends(t
         assert lines[i + 1].startswith(f"$ {sys.executable.rsplit('/', 1)[-1]} -c ")
         assert lines[i + 2] == f"out {argv[2][-3]}"
     assert not list(log.parent.glob("*.part*.log"))  # the parts of side-by-side runs are merged and removed
+
+
+def test_runs_written_to_the_log_before_they_start_say_they_were_queued():
+    from lerobot_rl2.pipeline.jobs import log_header
+
+    head = log_header(["lerobot-eval", "--output_dir=a b"], "queued").splitlines()
+    assert head[0] == "" and re.fullmatch(r"# queued \d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC", head[1])
+    assert head[2] == "$ lerobot-eval '--output_dir=a b'"
