@@ -18,8 +18,9 @@ rephrases: rl2:rephrases_metaworld.yaml
 instructions: rl2:instructions_metaworld_train.yaml
 detector_wordings: rl2:detector_wordings_metaworld.yaml
 scales_from: piperx
-# LeRobot's env fixes 500-step episodes (success ends one) and 480² frames (~0.1 s a step on 2 CPU cores with software
-# rendering, so a failed episode costs ~1 min). The base rarely fails in-domain, so the detector's failures come from
+# LeRobot's env fixes 500-step episodes (success ends one) and 480² frames (~0.13 s a render on 2 CPU cores with
+# software rendering; evaluations and rollouts render only the frames the policy reads, every n_action_steps: see
+# docs/pipeline.md). The base rarely fails in-domain, so the detector's failures come from
 # its rollouts under unseen wordings (two episodes each, so that validation holds some too) and from other Meta-World
 # tasks, scenes it does not know (a button on a coffee machine, a handle, a wall before a goal; never trained nor
 # evaluated on): trained on the wordings' failures alone, the detector fired too late on the wall tasks. No alpha

@@ -227,6 +227,13 @@ def collect_rollouts(
     ``keep_images``: also record the cameras; ``like``: the root of a LeRobotDataset (the demos) whose robot type and
     state, action and camera names the rollouts take, so that LeRobot can merge the two (``rl2-merge-latents``)."""
     reworded = reworded or {}
+    if keep_images and getattr(env_cfg, "type", None) == "metaworld":
+        from lerobot_rl2.sim.metaworld import RENDER_EVERY, render_every_from_environ
+
+        if render_every_from_environ() > 1:  # the frames between replans would be stale copies
+            raise ValueError(f"--keep_images=true keeps every step's frame, and {RENDER_EVERY}="
+                             f"{render_every_from_environ()} renders every {render_every_from_environ()}th only: "
+                             f"unset {RENDER_EVERY} for this collection")  # fmt: skip
     from lerobot.envs.factory import make_env_pre_post_processors
 
     from lerobot_rl2.processor_rl2 import make_rl2_pre_post_processors

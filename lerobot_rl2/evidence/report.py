@@ -173,10 +173,14 @@ def _choices_lines(run: dict[str, Any]) -> list[str]:
         lines += ["", f"Where the detector does not flag, `{REFERENCE}` runs {what} "
                   f"(`--adaptive_fallback={run['adaptive_fallback']}`), and the detector learnt from rollouts in that "
                   "mode."]  # fmt: skip
-    if run.get("novelty_alpha") is not None:
-        lines += ["", f"The detector's gate also runs the first-step novelty test (`--novelty_alpha="
-                  f"{run['novelty_alpha']}`): a flag from either steers, in the alpha stage's runs too."]  # fmt: skip
     alpha = run.get("alpha") or {}
+    if run.get("novelty_alpha") is not None:
+        where = "" if alpha.get("unswept") else ", in the alpha stage's runs too"
+        lines += ["", f"The detector's gate also runs the first-step novelty test (`--novelty_alpha="
+                  f"{run['novelty_alpha']}`): a flag from either steers{where}."]  # fmt: skip
+    if alpha.get("unswept"):
+        lines += ["", f"Detector α: the detector's pick by balanced accuracy, {alpha['alpha']}, not swept "
+                  f"({alpha['unswept']})."]  # fmt: skip
     if alpha.get("chosen"):
         lines += ["", f"Detector α, chosen before the test eval on validation seeds (from `--seed={alpha['seed']}`): "
                   "each in-domain task's own band by its own runs, the combined band (instructions without a band "

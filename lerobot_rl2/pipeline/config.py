@@ -114,7 +114,7 @@ class Scale:
     steering_rollout_episodes: int = 0
     steering_rollout_seeds: list[int] = field(default_factory=lambda: [10])
     # the first-step novelty test's α beside SAFE's band in compose_adaptive's gate (--novelty_alpha); 0: SAFE's
-    # band alone. Needs an alpha stage that sweeps (the test is set in the checkpoint it writes)
+    # band alone. Set in the checkpoint the alpha stage writes (with the swept α, or the detector's if none is swept)
     novelty_alpha: float = 0.0
 
 

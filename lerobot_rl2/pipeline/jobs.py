@@ -47,11 +47,12 @@ def log_header(argv: Sequence[str], event: str = "started") -> str:
     return f"\n# {event} {at}\n$ {shlex.join(argv)}\n"
 
 
-def run_lerobot_eval(argv: list[str]) -> None:
-    """``lerobot-eval`` exactly as its console script runs it, in this process: the pipeline runs dozens of
-    evaluations and each fresh process would re-import torch and LeRobot. The length of every episode (env steps up
-    to and including its first done, which LeRobot computes and drops) is written to ``<--output_dir>/``
-    :data:`EPISODE_LENGTHS`, in episode order, for the episode records (:mod:`lerobot_rl2.evidence.records`)."""
+def run_lerobot_eval(argv: list[str], environ: dict[str, str] | None = None) -> None:
+    """``lerobot-eval`` exactly as its console script runs it, in this process (with ``environ`` added to its
+    environment while it runs): the pipeline runs dozens of evaluations and each fresh process would re-import torch
+    and LeRobot. The length of every episode (env steps up to and including its first done, which LeRobot computes
+    and drops) is written to ``<--output_dir>/`` :data:`EPISODE_LENGTHS`, in episode order, for the episode records
+    (:mod:`lerobot_rl2.evidence.records`)."""
     import json
     from unittest import mock
 
@@ -66,7 +67,8 @@ def run_lerobot_eval(argv: list[str]) -> None:
         lengths.extend(int(d.int().argmax()) + 1 if d.any() else d.numel() for d in done)
         return data
 
-    with mock.patch.object(sys, "argv", argv), mock.patch.object(lerobot_eval, "rollout", rollout):
+    with (mock.patch.object(sys, "argv", argv), mock.patch.object(lerobot_eval, "rollout", rollout),
+          mock.patch.dict(os.environ, environ or {})):  # fmt: skip
         lerobot_eval.main()
     out = next((a.split("=", 1)[1] for a in argv if a.startswith("--output_dir=")), None)
     episodes = next((int(a.split("=", 1)[1]) for a in argv if a.startswith("--eval.n_episodes=")), len(lengths))
@@ -84,10 +86,12 @@ def _init_worker(log: str, threads: int) -> None:
     os.close(fd)
 
 
-def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: str) -> Iterator[int]:
-    """Run every ``lerobot-eval`` argv, yielding its index once it has finished. ``jobs`` 1: one after another in this
-    process; more: that many at a time in worker processes (spawned: no forked torch or EGL state), writing to
-    ``log``. The first failure stops the rest and is raised with its command."""
+def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: str,
+                      environ: dict[str, str] | None = None) -> Iterator[int]:  # fmt: skip
+    """Run every ``lerobot-eval`` argv (``environ`` added to its environment), yielding its index once it has
+    finished. ``jobs`` 1: one after another in this process; more: that many at a time in worker processes (spawned:
+    no forked torch or EGL state), writing to ``log``. The first failure stops the rest and is raised with its
+    command."""
     if not argvs:
         return
     if jobs <= 1:
@@ -97,7 +101,7 @@ def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: st
         torch.set_num_threads(RUN_THREADS)
         try:
             for i, argv in enumerate(tqdm(argvs, desc=desc, unit="run")):
-                run_lerobot_eval(argv)
+                run_lerobot_eval(argv, environ)
                 yield i
         finally:
             torch.set_num_threads(threads)
@@ -106,7 +110,7 @@ def run_lerobot_evals(argvs: Sequence[list[str]], jobs: int, log: Path, desc: st
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_init_worker, initargs=(str(log), RUN_THREADS))  # fmt: skip
     try:
-        futures = {pool.submit(run_lerobot_eval, argv): i for i, argv in enumerate(argvs)}
+        futures = {pool.submit(run_lerobot_eval, argv, environ): i for i, argv in enumerate(argvs)}
         for future in tqdm(as_completed(futures), total=len(futures), desc=f"{desc} ({workers} at a time)",
                            unit="run"):  # fmt: skip
             i = futures[future]

@@ -84,11 +84,11 @@ class Pipeline:
 
     @property
     def final_ckpt(self) -> Path:
-        """The rl2 checkpoint every mode is evaluated with: :attr:`detector_ckpt`, set to the alpha stage's α when
-        that stage swept some."""
+        """The rl2 checkpoint every mode is evaluated with: :attr:`detector_ckpt`, with the alpha stage's α and the
+        novelty test when that stage wrote one (it does when it sweeps, or sets the test)."""
         done = self.done_file("alpha")
-        swept = done.is_file() and json.loads(done.read_text()).get("alpha") is not None and not self.detector_problem
-        return self.out / "alpha" / "pretrained_model" if swept else self.detector_ckpt
+        wrote = done.is_file() and json.loads(done.read_text()).get("alpha") is not None and not self.detector_problem
+        return self.out / "alpha" / "pretrained_model" if wrote else self.detector_ckpt
 
     def done_file(self, stage: str) -> Path:
         return self.out / f"{stage}.done.json"
@@ -100,13 +100,28 @@ class Pipeline:
         """Run one command (a console script of this venv), appending its output to the stage log."""
         self.sh_many(stage, [list(argv)])
 
-    def sh_many(self, stage: str, argvs: list[list[str]], threads: int | None = None) -> None:
+    def sh_many(self, stage: str, argvs: list[list[str]], threads: int | None = None,
+                environ: dict[str, str] | None = None) -> None:  # fmt: skip
         """Run commands (console scripts of this venv) ``--jobs`` at a time, each with ``threads`` torch threads
-        (None: torch's default), their output appended to the stage log
+        (None: torch's default) and ``environ`` added to its environment, their output appended to the stage log
         (:func:`~lerobot_rl2.pipeline.jobs.run_commands`)."""
-        env = self.env if threads is None else {**self.env, "OMP_NUM_THREADS": str(threads)}
+        env = {**self.env, **(environ or {}), **({} if threads is None else {"OMP_NUM_THREADS": str(threads)})}
         argvs = [[str(self.bin / a[0]), *a[1:]] for a in argvs]
         run_commands(argvs, self.jobs, self.out / "logs" / f"{stage}.log", env, f"stage {stage!r}")
+
+    def render_environ(self, ckpt: Path) -> dict[str, str]:
+        """The environment of the runs of ``ckpt`` that read frames only when it replans (lerobot-eval, the
+        detector's rollouts): on Meta-World, the camera rendered every ``n_action_steps`` only
+        (:class:`lerobot_rl2.sim.metaworld_env.MetaworldEnv`: the same episodes, a k-th of the rendering)."""
+        if self.cfg.suite_spec.env_type != "metaworld":
+            return {}
+        from lerobot_rl2.sim.metaworld import RENDER_EVERY
+
+        steps = json.loads((ckpt / "config.json").read_text()).get("n_action_steps")
+        if not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"{ckpt / 'config.json'}: n_action_steps={steps!r}, not the positive number of steps "
+                             "between replans that Meta-World's frames are rendered at")  # fmt: skip
+        return {RENDER_EVERY: str(steps)}
 
     def check_same_scale(self) -> None:
         """A finished stage of another scale or suite in this output dir would be silently re-used: refuse
@@ -223,8 +238,8 @@ class Pipeline:
     def _stale(self, stage: str) -> bool:
         """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
         (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
-        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or swept
-        with another ``--novelty_alpha``, a
+        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or set
+        another ``--novelty_alpha`` (or none), a
         detector stage whose rollouts ran another ``--adaptive_fallback``, a latents stage made for another
         ``--steering_data``, or a steering stage trained for another number of steps (``--steering_steps``)."""
         if stage == "steering":
@@ -238,9 +253,10 @@ class Pipeline:
             return info.get("adaptive_fallback", "vanilla") != self.cfg.adaptive_fallback
         if stage == "alpha":
             info = json.loads(self.done_file(stage).read_text())
-            unswept = info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE and "compose_adaptive" in self.cfg.modes
-            if info.get("alpha") is None:  # swept nothing, so set no test: again only to refuse --novelty_alpha
-                return unswept or bool(self.cfg.novelty_alpha)
+            if info.get("alpha") is None:  # wrote no checkpoint
+                if info.get("skipped") == ALPHA_SKIPPED_NO_ADAPTIVE:
+                    return "compose_adaptive" in self.cfg.modes
+                return "alphas" in info and self.cfg.novelty is not None  # swept nothing; now a test to set
             return info.get("novelty_alpha") != self.cfg.novelty
         if stage != "eval":
             return False
@@ -356,7 +372,8 @@ class Pipeline:
                 # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 shutil.rmtree(out, ignore_errors=True)
                 f.write(log_header(argv, "queued"))  # their outputs follow as workers run them
-        for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, desc=f"lerobot-eval ({stage})"):
+        environ = self.render_environ(ckpt)
+        for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, f"lerobot-eval ({stage})", environ):
             _, out, seed, fingerprint = runs[i]
             (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,
                                                                  "start_seed": seed}))  # fmt: skip
@@ -367,7 +384,17 @@ class Pipeline:
         done = self.done_file("alpha")
         sweep = json.loads(done.read_text()) if done.is_file() else {}
         novelty = json.loads((self.final_ckpt / "config.json").read_text()).get("detector", {}).get("novelty_alpha")
-        keys = ("alpha", "task_alphas", "unseen_alpha", "chosen", "ranked", "success", "steering_beats_base", "seed")
+        keys = (
+            "alpha",
+            "task_alphas",
+            "unseen_alpha",
+            "chosen",
+            "ranked",
+            "success",
+            "steering_beats_base",
+            "seed",
+            "unswept",
+        )
         info = {"suite": self.cfg.suite, "suite_title": self.cfg.suite_spec.title, "scale": self.cfg.scale,
                 "command": self.cfg.command(), "code": code_version(), "environment": environment(),
                 "verifier": self.cfg.verifier,

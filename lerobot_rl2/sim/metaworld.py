@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,29 @@ FPS = 80  # LeRobot's MetaworldEnv config (episodes are 500 steps; success ends 
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper"]
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
 _WELD = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]  # metaworld 3.0.0's weld parameters
+
+
+# ------------------------------------------------------------------------------------------- rendering
+# render the camera at every k-th step of an episode only (unset: every step); see lerobot_rl2.sim.metaworld_env
+RENDER_EVERY = "LEROBOT_RL2_METAWORLD_RENDER_EVERY"
+
+
+def check_render_every(value: Any, where: str = RENDER_EVERY) -> int:
+    """``value`` as a positive int, else a ``ValueError`` naming ``where``."""
+    try:
+        every = int(value)
+    except (TypeError, ValueError):
+        every = 0
+    if every < 1 or str(value).strip() != str(every):
+        raise ValueError(f"{where}={value!r}: give a positive integer, the policy's --policy.n_action_steps (the "
+                         "steps between its replans), or 1 (or unset it) to render every step")  # fmt: skip
+    return every
+
+
+def render_every_from_environ() -> int:
+    """:data:`RENDER_EVERY` of this process (1 when unset)."""
+    value = os.environ.get(RENDER_EVERY, "").strip()
+    return check_render_every(value) if value else 1
 
 
 # ------------------------------------------------------------------------------------------- mujoco-4 fix
@@ -156,7 +180,7 @@ def record_demos(root: Path, repo_id: str, tasks: list[str], episodes_per_task: 
     rec, done = open_demo_dataset(root, repo_id, fps=FPS, robot_type="sawyer", features=demo_features(image_size),
                                  use_videos=False)  # fmt: skip
     for ti, task in enumerate(tasks):
-        env = MetaworldEnv(task=task, obs_type="pixels_agent_pos")
+        env = MetaworldEnv(task=task, obs_type="pixels_agent_pos", render_every=1)  # every frame is kept
 
         def attempt(have: int, tries: int, env: Any = env, ti: int = ti) -> list[dict] | None:
             frames: list[dict] = []

@@ -9,17 +9,54 @@ from typing import Any
 import numpy as np
 from lerobot.envs.metaworld import MetaworldEnv as _LeRobotMetaworldEnv
 
-from lerobot_rl2.sim.metaworld import patch_metaworld
+from lerobot_rl2.sim.metaworld import check_render_every, patch_metaworld, render_every_from_environ
 
 patch_metaworld()
 
 
 class MetaworldEnv(_LeRobotMetaworldEnv):
-    """LeRobot's Meta-World env. Two differences: it runs on MuJoCo 4, and ``render()`` (``lerobot-eval``'s videos)
-    returns the frame of the last observation instead of rendering the same camera of the same state a second time
-    (the same pixels, at half the cost of a step: rendering is most of it on a CPU)."""
+    """LeRobot's Meta-World env. Three differences:
+
+    - it runs on MuJoCo 4;
+    - ``render()`` (``lerobot-eval``'s videos) returns the frame of the last observation instead of rendering the
+      same camera of the same state a second time (the same pixels, at half the cost of a step: rendering is most
+      of it on a CPU);
+    - with ``render_every=k`` (default: ``LEROBOT_RL2_METAWORLD_RENDER_EVERY`` of the environment, else 1) the
+      camera is rendered at steps 0, k, 2k, ... of an episode only, and the observations between carry the last
+      frame rendered. A policy that replans every k steps and reads the image only when it replans
+      (``--policy.n_action_steps=k``: rl2's modes, LeRobot's chunked policies) then runs the same episodes with a
+      k-th of the rendering, which is almost all of a step's time (the physics is under 1 ms). Frames that every
+      step keeps (demos, ``--keep_images``) need k = 1.
+    """
 
     _last_frame: np.ndarray | None = None
+
+    def __init__(self, *args: Any, render_every: int | None = None, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        every = render_every_from_environ() if render_every is None else render_every
+        self.render_every = check_render_every(every, "render_every")
+        self._since_reset = 0  # steps since the episode's reset
+        self._camera: np.ndarray | None = None  # the inner env's last render
+
+    def _ensure_env(self) -> None:
+        created = self._env is None
+        super()._ensure_env()
+        if created and self.render_every > 1:  # LeRobot's observation reads the inner env's render()
+            self._env.render = self._scheduled_render
+
+    def _scheduled_render(self) -> np.ndarray:
+        """The inner env's camera, rendered when the step is due (or nothing is rendered yet), else its last one."""
+        if self._camera is None or self._since_reset % self.render_every == 0:
+            self._camera = type(self._env).render(self._env)
+        return self._camera
+
+    def reset(self, seed: int | None = None, **kwargs: Any) -> Any:
+        self._since_reset = 0
+        return super().reset(seed=seed, **kwargs)
+
+    def step(self, action: np.ndarray) -> Any:
+        self._since_reset += 1  # LeRobot's step resets the env itself when the episode ends (the count with it)
+        return super().step(action)
 
     def _format_raw_obs(self, raw_obs: np.ndarray) -> Any:
         obs = super()._format_raw_obs(raw_obs)

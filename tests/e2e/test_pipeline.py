@@ -300,26 +300,43 @@ def test_an_alpha_stage_that_swept_nothing_without_compose_adaptive_runs_again_o
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": 0.3}))  # swept without the test
     assert Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # the scale's default now has it
     without.done_file("alpha").write_text(json.dumps({"stage": "alpha", "alpha": None, "alphas": [0.3]}))
-    assert not Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # swept nothing: no test to set either
-    assert Pipeline(PipelineConfig(output_dir=out, novelty_alpha=0.1))._stale("alpha")  # again, to refuse it
+    assert not Pipeline(PipelineConfig(output_dir=out, novelty_alpha=0))._stale("alpha")  # nothing to set either
+    assert Pipeline(PipelineConfig(output_dir=out))._stale("alpha")  # the scale's novelty test is to be set
 
 
-def test_an_alpha_stage_that_sweeps_nothing_refuses_a_given_novelty_alpha_and_warns_of_the_scales(tmp_path, caplog):
+def test_an_alpha_stage_that_sweeps_nothing_sets_the_novelty_test_beside_the_detectors_own_alpha(smoke, tmp_path):
+    """With fewer than 2 α to sweep the detector's balanced-accuracy pick stays; the stage writes the evaluated
+    checkpoint only to set the novelty test, and writes none for SAFE's band alone."""
+    import shutil
+
+    from lerobot_rl2 import RL2Config
+    from lerobot_rl2.heads.calibration import RL2State
     from lerobot_rl2.pipeline import Pipeline, PipelineConfig
 
     out = tmp_path / "run"
-    (out / "detector").mkdir(parents=True)
-    (out / "detector" / "detector_report.json").write_text(json.dumps({"top_alphas": [0.2]}))
-    refused = r"--novelty_alpha=0.2: this run's alpha stage sweeps nothing \(the detector kept 1 α \(\[0.2\]\), fewer"
-    with pytest.raises(ValueError, match=refused):
-        alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), novelty_alpha=0.2)))
-    with caplog.at_level("WARNING", logger=alpha.__name__):
-        assert alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out)))) == {"alpha": None, "alphas": [0.2]}
-    assert "lerobot_rl2/configs/suite_piperx.yaml: scales.small_strong.novelty_alpha=0.1 is not used: " in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger=alpha.__name__):
-        alpha.alpha(Pipeline(PipelineConfig(output_dir=str(out), novelty_alpha=0)))
-    assert "is not used" not in caplog.text
+    shutil.copytree(smoke[0], out, ignore=shutil.ignore_patterns("videos", "alpha*", "eval*"))
+    report = out / "detector" / "detector_report.json"
+    det = json.loads(report.read_text())
+    report.write_text(json.dumps({**det, "top_alphas": det["top_alphas"][:1]}))
+    detector = RL2State.load(out / "detector" / "pretrained_model").detector
+    safe_alone = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke"))  # the smoke scale: no novelty test
+    assert alpha.alpha(safe_alone) == {"alpha": None, "alphas": det["top_alphas"][:1]}
+    final = out / "alpha" / "pretrained_model"
+    assert not final.exists() and safe_alone.final_ckpt == out / "detector" / "pretrained_model"
+
+    gated = Pipeline(PipelineConfig(output_dir=str(out), scale="smoke", novelty_alpha=0.1))
+    done = alpha.alpha(gated)
+    assert done == {"alpha": detector.alpha, "task_alphas": detector.task_alphas, "unseen_alpha": detector.unseen_alpha,
+                    "unswept": f"the detector kept 1 α ({det['top_alphas'][:1]}), fewer than 2 to sweep",
+                    "novelty_alpha": 0.1}  # fmt: skip
+    assert not list((out / "alpha").rglob("eval_info.json"))  # no sweep run
+    assert RL2Config.from_pretrained(final).detector.novelty_alpha == 0.1
+    kept = RL2State.load(final).detector
+    assert (kept.alpha, kept.task_alphas, kept.unseen_alpha) == (detector.alpha, detector.task_alphas,
+                                                                 detector.unseen_alpha)  # fmt: skip
+    gated.done_file("alpha").write_text(json.dumps({"stage": "alpha", **done}))
+    assert gated.final_ckpt == final and gated.write_run_info()["novelty_alpha"] == 0.1
+    assert not gated._stale("alpha") and Pipeline(PipelineConfig(output_dir=str(out), scale="smoke"))._stale("alpha")
 
 
 def test_novelty_alpha_sweeps_alpha_with_the_test_on_and_sets_it_in_the_evaluated_checkpoint(smoke, tmp_path):

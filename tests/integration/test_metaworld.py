@@ -146,3 +146,59 @@ def test_render_returns_the_frame_a_second_render_would_give():
     for cached, rendered, observed in frames:
         assert np.array_equal(cached, rendered) and np.array_equal(cached, observed)
     assert not np.array_equal(frames[0][0], frames[-1][0])  # the arm moved: the frames are not all one
+
+
+def test_rendering_every_kth_step_gives_those_steps_frames_and_holds_them_between():
+    from unittest import mock
+
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
+
+    k, steps = 3, 7
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 4)).astype(np.float32)
+
+    def episode(env: MetaworldEnv) -> list[tuple]:
+        obs, _ = env.reset(seed=11)
+        seen = [(obs["pixels"], obs["agent_pos"], None)]
+        for a in actions:
+            obs, reward, *_ = env.step(a)
+            seen.append((obs["pixels"], obs["agent_pos"], reward))
+        return seen
+
+    full = MetaworldEnv(task=TASK, obs_type="pixels_agent_pos", render_every=1)
+    lazy = MetaworldEnv(task=TASK, obs_type="pixels_agent_pos", render_every=k)
+    every, kth = episode(full), episode(lazy)
+    lazy._ensure_env()
+    cls, renders = type(lazy._env), []
+    real = cls.render
+    with mock.patch.object(cls, "render", lambda self: renders.append(1) or real(self)):
+        again = episode(lazy)  # a second episode of the same env: the count starts again at its reset
+    full.close(), lazy.close()
+    assert len(renders) == len(range(0, steps + 1, k))  # steps 0, 3 and 6 of 0..7
+    for t, ((_, pos, reward), (lazy_pixels, lazy_pos, lazy_reward)) in enumerate(zip(every, kth, strict=True)):
+        assert np.array_equal(lazy_pixels, every[t - t % k][0])  # the frame of the last step due
+        assert np.array_equal(pos, lazy_pos) and reward == lazy_reward  # the physics is every step's
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(kth, again, strict=True))
+    assert not np.array_equal(every[1][0], every[0][0])  # the arm moved: holding a frame is not a no-op
+
+
+def test_render_every_comes_from_the_environment_and_a_bad_value_is_a_clear_error(monkeypatch):
+    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+
+    from lerobot_rl2.data.rollouts import collect_rollouts
+    from lerobot_rl2.sim.metaworld import RENDER_EVERY
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
+
+    assert MetaworldEnv(task=TASK).render_every == 1
+    monkeypatch.setenv(RENDER_EVERY, "10")
+    assert MetaworldEnv(task=TASK).render_every == 10
+    assert MetaworldEnv(task=TASK, render_every=1).render_every == 1  # the demos keep every frame
+    with pytest.raises(
+        ValueError,
+        match=r"--keep_images=true keeps every step's frame, and "
+        rf"{RENDER_EVERY}=10 renders every 10th only: unset {RENDER_EVERY}",
+    ):
+        collect_rollouts(None, MetaworldEnvConfig(task=TASK), [TASK], Path("unused"), 1, [0], keep_images=True)
+    for bad in ("0", "ten", "2.5", "-3"):
+        monkeypatch.setenv(RENDER_EVERY, bad)
+        with pytest.raises(ValueError, match=rf"{RENDER_EVERY}='{bad}': give a positive integer, the policy's "):
+            MetaworldEnv(task=TASK)

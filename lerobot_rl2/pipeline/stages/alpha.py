@@ -27,9 +27,9 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
     ``compose_adaptive`` on its group's tasks from the validation seed block (with ``--novelty_alpha``, the
     first-step novelty test on), and so do ``vanilla`` and ``compose_always`` (the base alone, the steering alone).
     The best mean success wins, a tie broken as :func:`~lerobot_rl2.heads.conformal.select_swept_alpha` says. The
-    choices (and ``--novelty_alpha``) go into ``alpha/pretrained_model``, the checkpoint the eval stage then uses."""
-    import shutil
-
+    choices (and ``--novelty_alpha``) go into ``alpha/pretrained_model``, the checkpoint the eval stage then uses.
+    With nothing to sweep (no ``alpha_sweep_episodes``, or fewer than 2 α kept) the detector's balanced-accuracy
+    pick stays, and that checkpoint is written only to set the novelty test; without the test there is none."""
     report = pipe.out / "detector" / "detector_report.json"
     if "compose_adaptive" not in pipe.cfg.modes:  # run again once it is (:meth:`_stale`)
         return {"alpha": None, "skipped": ALPHA_SKIPPED_NO_ADAPTIVE}
@@ -37,16 +37,13 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
         return {"alpha": None}
     runs = sweep_tasks(pipe)
     det = json.loads(report.read_text())
+    unswept = None
     if not runs or len(det["top_alphas"]) < 2:
-        why = (f"the detector kept {len(det['top_alphas'])} α ({det['top_alphas']}), fewer than 2 to sweep" if runs
-               else f"the scale {pipe.cfg.scale} sets no alpha_sweep_episodes in its suite table")  # fmt: skip
-        unswept = f"this run's alpha stage sweeps nothing ({why}), so no checkpoint carries the novelty test"
-        if pipe.cfg.novelty_alpha:  # asked for on the command line; the test is set in the checkpoint written here
-            raise ValueError(f"--novelty_alpha={pipe.cfg.novelty_alpha:g}: {unswept}; give --novelty_alpha=0 "
-                             "for SAFE's band alone")  # fmt: skip
-        if pipe.cfg.novelty:  # the scale's default: evaluated with SAFE's band alone, as run.json then says
-            logger.warning("%s=%g is not used: %s", pipe.cfg.novelty_source(), pipe.cfg.novelty, unswept)
-        return {"alpha": None, "alphas": det["top_alphas"]}
+        kept = det["top_alphas"]
+        unswept = (f"the detector kept {len(kept)} α ({kept}), fewer than 2 to sweep" if runs
+                   else f"the scale {pipe.cfg.scale} sets no alpha_sweep_episodes in its suite table")  # fmt: skip
+        if pipe.cfg.novelty is None:  # nothing to choose, nothing to set: the detector's checkpoint is evaluated
+            return {"alpha": None, "alphas": det["top_alphas"]}
     src = pipe.detector_ckpt
     state = RL2State.load(src)
     if pipe.cfg.novelty is not None:  # before any sweep run: the policy's own checks, once
@@ -55,24 +52,40 @@ def alpha(pipe: Pipeline) -> dict[str, Any]:
                              "test; its detector stage fits one on the in-domain rollouts (rl2-pipeline "
                              "--redo='[detector]'), or give --novelty_alpha=0 for SAFE's band alone")  # fmt: skip
         state.detector.novelty.check_alpha(pipe.cfg.novelty, pipe.cfg.novelty_source())
+    if unswept:  # the detector's own α (by balanced accuracy), the novelty test set beside its band
+        write_final_checkpoint(pipe, src, state)
+        logger.info("alpha stage sweeps nothing (%s): the detector's alpha %s, the novelty test at %g", unswept,
+                    state.detector.alpha, pipe.cfg.novelty)  # fmt: skip
+        return {"alpha": state.detector.alpha, "task_alphas": dict(state.detector.task_alphas),
+                "unseen_alpha": state.detector.unseen_alpha, "unswept": unswept,
+                "novelty_alpha": pipe.cfg.novelty}  # fmt: skip
     tasks = {task: pipe.instruction(task) if split == "in_domain" else None for split, task, _, _ in runs}
     group, ranked = alpha_groups(tasks, det, state.detector.instructions)
     success = sweep(pipe, runs, group, ranked, src)
     chosen, beats = choose_swept_alphas(ranked, success)
     task_alphas = {pipe.instruction(g): a for g, a in chosen.items() if g != COMBINED_GROUP}
     unseen = chosen.get(COMBINED_GROUP, det.get("chosen_unseen_alpha", det["chosen_alpha"]))
-    final = pipe.out / "alpha" / "pretrained_model"
-    shutil.rmtree(final, ignore_errors=True)
-    shutil.copytree(src, final)
     state.detector.task_alphas, state.detector.unseen_alpha = task_alphas, unseen
     state.detector.__post_init__()  # validates the choices against the stored bands
-    state.save(final)
-    if pipe.cfg.novelty is not None:
-        set_novelty_alpha(final, pipe.cfg.novelty)
+    write_final_checkpoint(pipe, src, state)
     logger.info("alpha sweep: %s -> task alphas %s, unseen_alpha %s", success, task_alphas, unseen)
     return {"alpha": state.detector.alpha, "task_alphas": task_alphas, "unseen_alpha": unseen,
             "chosen": chosen, "ranked": ranked, "success": success, "steering_beats_base": beats,
             "seed": pipe.blocks.validation_start(), "novelty_alpha": pipe.cfg.novelty}  # fmt: skip
+
+
+def write_final_checkpoint(pipe: Pipeline, src: Path, state: RL2State) -> Path:
+    """``alpha/pretrained_model``, the checkpoint the eval stage uses: ``src`` with ``state`` (its α choices) and,
+    when the run asks for it, the first-step novelty test on."""
+    import shutil
+
+    final = pipe.out / "alpha" / "pretrained_model"
+    shutil.rmtree(final, ignore_errors=True)
+    shutil.copytree(src, final)
+    state.save(final)
+    if pipe.cfg.novelty is not None:
+        set_novelty_alpha(final, pipe.cfg.novelty)
+    return final
 
 
 def set_novelty_alpha(ckpt: Path, novelty_alpha: float) -> None:

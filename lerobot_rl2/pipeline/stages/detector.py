@@ -23,7 +23,8 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
     collect, roots = collections(pipe)
     fallback = {"adaptive_fallback": pipe.cfg.adaptive_fallback}
     claim_rollout_roots(pipe, roots)
-    pipe.sh_many("detector", collect, threads=RUN_THREADS)  # ``--jobs`` at a time, like the evaluations
+    # ``--jobs`` at a time, like the evaluations, and like them rendering only the frames the policy reads
+    pipe.sh_many("detector", collect, threads=RUN_THREADS, environ=pipe.render_environ(pipe.verified_ckpt))
     from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
     from lerobot_rl2.heads.detector_training import check_trainable
 
@@ -108,7 +109,7 @@ def collections(pipe: Pipeline) -> tuple[list[list[str]], list[Path]]:
 
             told = reworded({task: pipe.instruction(task) for task in tasks}, table, suffix)
             save_reworded_tasks(told, path)
-            for task in tasks:  # one collection per env task (a failed Meta-World episode costs a minute)
+            for task in tasks:  # one collection per env task (a failed Meta-World episode is its slowest)
                 roots.append(pipe.out / f"rollouts_{name}" / task)
                 names = [n for n, (t, _) in told.items() if t == task]
                 collect.append(pipe.rollouts_argv(names, task_file, episodes, seeds, roots[-1], path, task,

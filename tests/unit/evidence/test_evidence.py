@@ -301,6 +301,21 @@ def test_write_report_is_deterministic_and_rl2_report_refuses_a_missing_file(tmp
     assert r.returncode == 1 and "rl2-report: " in r.stderr and "no such episodes file" in r.stderr
 
 
+def test_the_report_says_whether_alpha_was_swept_and_where_the_novelty_test_ran(tmp_path):
+    from lerobot_rl2.evidence.report import _choices_lines
+
+    unswept = {"novelty_alpha": 0.1, "alpha": {"alpha": 0.3, "unswept": "the scale small sets no alpha_sweep_episodes"}}
+    swept = {"novelty_alpha": 0.1, "alpha": {"alpha": 0.2, "chosen": {"a": 0.2}, "seed": 5, "ranked": {"a": [0.2]},
+                                             "success": {"a": {"alpha0.2": 50.0, "vanilla": 40.0,
+                                                               "compose_always": 45.0}}}}  # fmt: skip
+    text = "\n".join(_choices_lines(unswept))
+    assert "a flag from either steers." in text and "alpha stage's runs" not in text
+    assert "Detector α: the detector's pick by balanced accuracy, 0.3, not swept (the scale small sets no " in text
+    text = "\n".join(_choices_lines(swept))
+    assert "a flag from either steers, in the alpha stage's runs too." in text and "not swept" not in text
+    assert "- a: α = 0.2 (0.2: 50.0; `vanilla` 40.0, `compose_always` 45.0)." in text
+
+
 # ------------------------------------------------------------------------------------------------ committed results
 # a published run: a folder with its records and its run.json (pilots and screens have no run.json)
 PUBLISHED = sorted(p.parent for p in RESULTS.rglob("run.json") if (p.parent / "episodes.jsonl").is_file())

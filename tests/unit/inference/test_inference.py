@@ -322,3 +322,31 @@ def test_user_errors_fail_at_load_time(pi0, rephrases_file, tmp_path):
     pre, _ = make_rl2_pre_post_processors(policy.config)
     with pytest.raises(RephraseError, match="no rephrases for task 'stack the blocks'"):
         policy.predict_action_chunk(pre(make_batch(1, task="stack the blocks")))
+
+
+@pytest.mark.parametrize("mode", ["vanilla", "rephrase", "compose_always", "compose_adaptive"])
+def test_every_mode_reads_its_cameras_only_when_it_replans(pi0, rephrases_file, mode):
+    """What lets Meta-World render every ``n_action_steps`` only (``LEROBOT_RL2_METAWORLD_RENDER_EVERY``): frames
+    between replans may be anything, the actions are the same."""
+    policy = _policy(pi0, mode, rephrases_file)
+    pre, _ = make_rl2_pre_post_processors(policy.config)
+    k = policy.config.n_action_steps
+    assert k > 1
+
+    def actions(noise_at: str) -> torch.Tensor:
+        policy.reset()
+        torch.manual_seed(0)
+        out = []
+        for t in range(2 * k + 1):
+            batch = make_batch(2, task=TASK, seed=t)
+            if (noise_at == "between" and t % k) or (noise_at == "replan" and t == k):
+                g = torch.Generator().manual_seed(1000 + t)
+                batch = {key: torch.rand(v.shape, generator=g) if key.startswith("observation.images") else v
+                         for key, v in batch.items()}  # fmt: skip
+            with torch.inference_mode():
+                out.append(policy.select_action(pre(batch)))
+        return torch.stack(out)
+
+    true = actions("nowhere")
+    assert torch.equal(actions("between"), true)
+    assert not torch.equal(actions("replan"), true)  # where it replans, the frame counts
