@@ -322,7 +322,7 @@ PUBLISHED = sorted(p.parent for p in RESULTS.rglob("run.json") if (p.parent / "e
 
 
 def test_results_are_published():
-    assert [p.name for p in PUBLISHED] >= ["piperx-small"]
+    assert {"piperx-small", "metaworld-small"} <= {p.name for p in PUBLISHED}
 
 
 @pytest.mark.parametrize("run", PUBLISHED, ids=[str(p.relative_to(RESULTS)) for p in PUBLISHED])
