@@ -228,12 +228,9 @@ def collect_rollouts(
     state, action and camera names the rollouts take, so that LeRobot can merge the two (``rl2-merge-latents``)."""
     reworded = reworded or {}
     if keep_images and getattr(env_cfg, "type", None) == "metaworld":
-        from lerobot_rl2.sim.metaworld import RENDER_EVERY, render_every_from_environ
+        from lerobot_rl2.sim.metaworld import check_every_frame_rendered
 
-        if render_every_from_environ() > 1:  # the frames between replans would be stale copies
-            raise ValueError(f"--keep_images=true keeps every step's frame, and {RENDER_EVERY}="
-                             f"{render_every_from_environ()} renders every {render_every_from_environ()}th only: "
-                             f"unset {RENDER_EVERY} for this collection")  # fmt: skip
+        check_every_frame_rendered()
     from lerobot.envs.factory import make_env_pre_post_processors
 
     from lerobot_rl2.processor_rl2 import make_rl2_pre_post_processors

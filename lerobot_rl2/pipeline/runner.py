@@ -24,6 +24,7 @@ from lerobot_rl2.pipeline.config import DEMOS_REPO, STAGE_OUTPUTS, STAGES, Pipel
 from lerobot_rl2.pipeline.fingerprints import checkpoint_fingerprints, finished_overall
 from lerobot_rl2.pipeline.jobs import default_jobs, log_header, run_commands, run_lerobot_evals
 from lerobot_rl2.pipeline.provenance import code_version, environment
+from lerobot_rl2.sim.metaworld import render_environ
 
 logger = logging.getLogger(__name__)
 
@@ -38,8 +39,7 @@ class Pipeline:
         self.out = Path(cfg.output_dir).resolve()
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.bin = Path(sys.executable).parent
-        # the LeRobot commands it runs (the base's lerobot-train, lerobot-eval on Meta-World) get the plugin's
-        # LeRobot patches too (lerobot_rl2.patches: the same tensors, faster; Meta-World on MuJoCo 4)
+        # the LeRobot commands it runs get the plugin's LeRobot patches too (lerobot_rl2.patches)
         self.env = {**env_requesting(), "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
         self.jobs = cfg.jobs or default_jobs()  # runs made at a time (--jobs)
         self.blocks: SeedBlocks = seed_blocks(cfg.suite)
@@ -84,8 +84,7 @@ class Pipeline:
 
     @property
     def final_ckpt(self) -> Path:
-        """The rl2 checkpoint every mode is evaluated with: :attr:`detector_ckpt`, with the alpha stage's α and the
-        novelty test when that stage wrote one (it does when it sweeps, or sets the test)."""
+        """The checkpoint every mode is evaluated with: the alpha stage's where it wrote one, else the detector's."""
         done = self.done_file("alpha")
         wrote = done.is_file() and json.loads(done.read_text()).get("alpha") is not None and not self.detector_problem
         return self.out / "alpha" / "pretrained_model" if wrote else self.detector_ckpt
@@ -103,29 +102,13 @@ class Pipeline:
     def sh_many(self, stage: str, argvs: list[list[str]], threads: int | None = None,
                 environ: dict[str, str] | None = None) -> None:  # fmt: skip
         """Run commands (console scripts of this venv) ``--jobs`` at a time, each with ``threads`` torch threads
-        (None: torch's default) and ``environ`` added to its environment, their output appended to the stage log
-        (:func:`~lerobot_rl2.pipeline.jobs.run_commands`)."""
+        (None: torch's default) and ``environ`` added, output to the stage log (:func:`.jobs.run_commands`)."""
         env = {**self.env, **(environ or {}), **({} if threads is None else {"OMP_NUM_THREADS": str(threads)})}
         argvs = [[str(self.bin / a[0]), *a[1:]] for a in argvs]
         run_commands(argvs, self.jobs, self.out / "logs" / f"{stage}.log", env, f"stage {stage!r}")
 
-    def render_environ(self, ckpt: Path) -> dict[str, str]:
-        """The environment of the runs of ``ckpt`` that read frames only when it replans (lerobot-eval, the
-        detector's rollouts): on Meta-World, the camera rendered every ``n_action_steps`` only
-        (:class:`lerobot_rl2.sim.metaworld_env.MetaworldEnv`: the same episodes, a k-th of the rendering)."""
-        if self.cfg.suite_spec.env_type != "metaworld":
-            return {}
-        from lerobot_rl2.sim.metaworld import RENDER_EVERY
-
-        steps = json.loads((ckpt / "config.json").read_text()).get("n_action_steps")
-        if not isinstance(steps, int) or steps < 1:
-            raise ValueError(f"{ckpt / 'config.json'}: n_action_steps={steps!r}, not the positive number of steps "
-                             "between replans that Meta-World's frames are rendered at")  # fmt: skip
-        return {RENDER_EVERY: str(steps)}
-
     def check_same_scale(self) -> None:
-        """A finished stage of another scale or suite in this output dir would be silently re-used: refuse
-        (``ValueError`` naming the ``--scale`` and ``--suite`` that resume it)."""
+        """Refuse a finished stage of another scale or suite in this dir (naming the ``--scale`` and ``--suite``)."""
         made = recorded_run(self.out)
         if made is not None and (made[1] or self.cfg.scale, made[2]) != (self.cfg.scale, self.cfg.suite):
             done, scale, suite = made
@@ -236,12 +219,10 @@ class Pipeline:
         return finished_overall(self.eval_dir(mode, task, seed), fingerprint, start, self.s.eval_episodes)
 
     def _stale(self, stage: str) -> bool:
-        """A finished stage to run again: an eval stage that lacks a run of this size, checkpoint and start seed
-        (``--eval_episodes``, or runs an older version made from other seeds; its finished runs are kept), or an
-        alpha stage that swept nothing because ``compose_adaptive`` was not among ``--modes`` and now is, or set
-        another ``--novelty_alpha`` (or none), a
-        detector stage whose rollouts ran another ``--adaptive_fallback``, a latents stage made for another
-        ``--steering_data``, or a steering stage trained for another number of steps (``--steering_steps``)."""
+        """A finished stage to run again: an eval stage lacking a run of this size, checkpoint and start seed (its
+        finished runs are kept); an alpha stage that skipped ``compose_adaptive`` and now has it, or set another
+        ``--novelty_alpha``; a detector / latents / steering stage of another ``--adaptive_fallback`` /
+        ``--steering_data`` / ``--steering_steps``."""
         if stage == "steering":
             info = json.loads(self.done_file(stage).read_text())
             return info["scale"]["steering_steps"] != self.s.steering_steps
@@ -372,7 +353,7 @@ class Pipeline:
                 # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 shutil.rmtree(out, ignore_errors=True)
                 f.write(log_header(argv, "queued"))  # their outputs follow as workers run them
-        environ = self.render_environ(ckpt)
+        environ = render_environ(ckpt) if self.cfg.suite_spec.env_type == "metaworld" else {}
         for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, f"lerobot-eval ({stage})", environ):
             _, out, seed, fingerprint = runs[i]
             (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,

@@ -55,6 +55,25 @@ def render_every_from_environ() -> int:
     return check_render_every(value) if value else 1
 
 
+def check_every_frame_rendered() -> None:
+    """Refuse :data:`RENDER_EVERY` > 1 where every step's frame is kept (``--keep_images=true``)."""
+    every = render_every_from_environ()
+    if every > 1:  # the frames between replans would be stale copies
+        raise ValueError(f"--keep_images=true keeps every step's frame, and {RENDER_EVERY}={every} renders every "
+                         f"{every}th only: unset {RENDER_EVERY} for this collection")  # fmt: skip
+
+
+def render_environ(ckpt: Path) -> dict[str, str]:
+    """:data:`RENDER_EVERY` for the runs of the rl2 checkpoint ``ckpt``: its ``n_action_steps``."""
+    import json
+
+    steps = json.loads((Path(ckpt) / "config.json").read_text()).get("n_action_steps")
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"{Path(ckpt) / 'config.json'}: n_action_steps={steps!r}, not the positive number of "
+                         "steps between replans that Meta-World's frames are rendered at")  # fmt: skip
+    return {RENDER_EVERY: str(steps)}
+
+
 # ------------------------------------------------------------------------------------------- mujoco-4 fix
 def _reset_mocap_welds(self: Any) -> None:
     """metaworld's ``SawyerMocapBase.reset_mocap_welds``, for ``eq_data`` rows of any width ≥ 11."""

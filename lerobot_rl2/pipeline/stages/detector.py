@@ -14,6 +14,7 @@ from lerobot_rl2.pipeline.config import DETECTOR_OTHER_TASKS, DETECTOR_REPHRASES
 from lerobot_rl2.pipeline.jobs import RUN_THREADS
 from lerobot_rl2.pipeline.runner import Pipeline
 from lerobot_rl2.pipeline.wordings import known_wordings, unseen_wordings, wording_rephrases
+from lerobot_rl2.sim.metaworld import render_environ
 
 logger = logging.getLogger(__name__)
 
@@ -24,7 +25,12 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
     fallback = {"adaptive_fallback": pipe.cfg.adaptive_fallback}
     claim_rollout_roots(pipe, roots)
     # ``--jobs`` at a time, like the evaluations, and like them rendering only the frames the policy reads
-    pipe.sh_many("detector", collect, threads=RUN_THREADS, environ=pipe.render_environ(pipe.verified_ckpt))
+    pipe.sh_many(
+        "detector",
+        collect,
+        threads=RUN_THREADS,
+        environ=render_environ(pipe.verified_ckpt) if pipe.cfg.suite_spec.env_type == "metaworld" else {},
+    )
     from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
     from lerobot_rl2.heads.detector_training import check_trainable
 

@@ -10,7 +10,7 @@ import os
 import pytest
 
 from lerobot_rl2.pipeline import Pipeline, PipelineConfig
-from lerobot_rl2.sim.metaworld import RENDER_EVERY
+from lerobot_rl2.sim.metaworld import RENDER_EVERY, render_environ
 
 
 def _ckpt(tmp_path, n_action_steps):
@@ -22,13 +22,11 @@ def _ckpt(tmp_path, n_action_steps):
 
 def test_metaworld_runs_render_every_n_action_steps_of_the_checkpoint_and_piperx_runs_are_not_told(tmp_path):
     metaworld = Pipeline(PipelineConfig(suite="metaworld", output_dir=str(tmp_path / "mw")))
-    piperx = Pipeline(PipelineConfig(output_dir=str(tmp_path / "px")))
-    assert metaworld.render_environ(_ckpt(tmp_path, 10)) == {RENDER_EVERY: "10"}
-    assert piperx.render_environ(_ckpt(tmp_path, 10)) == {}
+    assert render_environ(_ckpt(tmp_path, 10)) == {RENDER_EVERY: "10"}
     assert RENDER_EVERY not in metaworld.env  # the demos' and the training commands' environment
     for bad in (None, 0):
         with pytest.raises(ValueError, match=rf"config.json: n_action_steps={bad!r}, not the positive number"):
-            metaworld.render_environ(_ckpt(tmp_path, bad))
+            render_environ(_ckpt(tmp_path, bad))
 
 
 def test_a_lerobot_eval_run_and_a_stages_commands_get_the_environment_they_are_given(tmp_path, monkeypatch):
