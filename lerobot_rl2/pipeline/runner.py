@@ -353,7 +353,7 @@ class Pipeline:
                 # interrupted, another size or checkpoint: lerobot-eval refuses an existing output dir
                 shutil.rmtree(out, ignore_errors=True)
                 f.write(log_header(argv, "queued"))  # their outputs follow as workers run them
-        environ = render_environ(ckpt) if self.cfg.suite_spec.env_type == "metaworld" else {}
+        environ = render_environ(ckpt, self.cfg.suite_spec.env_type)
         for i in run_lerobot_evals([r[0] for r in runs], self.jobs, log, f"lerobot-eval ({stage})", environ):
             _, out, seed, fingerprint = runs[i]
             (out / "rl2_checkpoint.json").write_text(json.dumps({"path": str(ckpt), "fingerprint": fingerprint,

@@ -63,10 +63,13 @@ def check_every_frame_rendered() -> None:
                          f"{every}th only: unset {RENDER_EVERY} for this collection")  # fmt: skip
 
 
-def render_environ(ckpt: Path) -> dict[str, str]:
-    """:data:`RENDER_EVERY` for the runs of the rl2 checkpoint ``ckpt``: its ``n_action_steps``."""
+def render_environ(ckpt: Path, env_type: str = "metaworld") -> dict[str, str]:
+    """:data:`RENDER_EVERY` for the runs of the rl2 checkpoint ``ckpt`` in an ``env_type`` env: its
+    ``n_action_steps`` on Meta-World, nothing elsewhere."""
     import json
 
+    if env_type != "metaworld":
+        return {}
     steps = json.loads((Path(ckpt) / "config.json").read_text()).get("n_action_steps")
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"{Path(ckpt) / 'config.json'}: n_action_steps={steps!r}, not the positive number of "

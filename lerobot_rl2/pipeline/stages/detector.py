@@ -29,7 +29,7 @@ def detector(pipe: Pipeline) -> dict[str, Any] | None:
         "detector",
         collect,
         threads=RUN_THREADS,
-        environ=render_environ(pipe.verified_ckpt) if pipe.cfg.suite_spec.env_type == "metaworld" else {},
+        environ=render_environ(pipe.verified_ckpt, pipe.cfg.suite_spec.env_type),
     )
     from lerobot_rl2.data.rollouts import RolloutError, load_rollouts
     from lerobot_rl2.heads.detector_training import check_trainable

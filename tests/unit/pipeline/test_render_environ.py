@@ -23,6 +23,7 @@ def _ckpt(tmp_path, n_action_steps):
 def test_metaworld_runs_render_every_n_action_steps_of_the_checkpoint_and_piperx_runs_are_not_told(tmp_path):
     metaworld = Pipeline(PipelineConfig(suite="metaworld", output_dir=str(tmp_path / "mw")))
     assert render_environ(_ckpt(tmp_path, 10)) == {RENDER_EVERY: "10"}
+    assert render_environ(_ckpt(tmp_path, 10), "piperx") == {}
     assert RENDER_EVERY not in metaworld.env  # the demos' and the training commands' environment
     for bad in (None, 0):
         with pytest.raises(ValueError, match=rf"config.json: n_action_steps={bad!r}, not the positive number"):
