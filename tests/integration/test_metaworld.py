@@ -181,6 +181,65 @@ def test_rendering_every_kth_step_gives_those_steps_frames_and_holds_them_betwee
     assert not np.array_equal(every[1][0], every[0][0])  # the arm moved: holding a frame is not a no-op
 
 
+def test_an_envs_frames_do_not_depend_on_the_other_envs_of_the_process():
+    """Another env made, stepped, closed and garbage-collected in the middle of an episode leaves its frames as they
+    are alone (before: frames rendered in the last-made GL context, and black once a closed env was collected)."""
+    import gc
+
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
+
+    actions = np.random.default_rng(1).uniform(-1, 1, (6, 4)).astype(np.float32)
+
+    def episode(env: MetaworldEnv, between=lambda t: None) -> list[np.ndarray]:
+        frames = [env.reset(seed=7)[0]["pixels"]]
+        for t, a in enumerate(actions):
+            between(t)
+            frames.append(env.step(a)[0]["pixels"])
+        return frames
+
+    alone_env = MetaworldEnv(task=TASK, render_every=2)
+    alone = episode(alone_env)
+    alone_env.close()
+    env, others = MetaworldEnv(task=TASK, render_every=2), {}
+
+    def other(t: int) -> None:
+        if t == 1:  # made after env: its GL context is the current one
+            others["env"] = MetaworldEnv(task=TASK)
+            others["env"].reset(seed=3)
+        elif t == 3:  # closed, collected later by the garbage collector
+            others["env"].close()
+        elif t == 4:
+            del others["env"]
+            gc.collect()
+        if "env" in others and t < 3:
+            others["env"].step(actions[t])
+
+    beside = episode(env, other)
+    env.close()
+    assert all(np.array_equal(a, b) for a, b in zip(alone, beside, strict=True))
+    assert beside[-1].any()  # not black
+
+
+def test_a_closed_env_is_freed_with_its_last_reference_not_by_the_garbage_collector():
+    """No reference cycle: the env (and its renderer) goes when its last reference does, whatever render_every."""
+    import gc
+    import weakref
+
+    from lerobot_rl2.sim.metaworld_env import MetaworldEnv
+
+    gc.disable()
+    try:
+        for every in (1, 10):
+            env = MetaworldEnv(task=TASK, render_every=every)
+            env.reset(seed=1)
+            ref = weakref.ref(env._env)
+            env.close()
+            del env
+            assert ref() is None, f"render_every={every}"
+    finally:
+        gc.enable()
+
+
 def test_render_every_comes_from_the_environment_and_a_bad_value_is_a_clear_error(monkeypatch):
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
