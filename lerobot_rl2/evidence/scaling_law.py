@@ -8,7 +8,10 @@
    every sample count N, the oracle picks the candidate closest to a*; the mean NRMSE of the pick per set is the
    curve;
 4. each curve is fitted with the exponentiated power law ``e(N) = exp(a · N^b)`` (as in RoboMonkey / Large Language
-   Monkeys; a < 0, b > 0 for a decreasing error).
+   Monkeys; a < 0, b > 0 for a decreasing error);
+5. optionally (``verifier``), the same candidates are also ranked by a deployable verifier (the checkpoint's own),
+   given each tuple's executed-action history from the dataset: its curve against the oracle's is what a verifier
+   leaves of the candidates' headroom.
 """
 
 from __future__ import annotations
@@ -58,45 +61,98 @@ class ScalingLawResult:
     curves: dict[str, dict[str, list[float]]]  # method -> set -> mean NRMSE per N
     fits: dict[str, dict[str, dict[str, float]]]
     samples: list[int]
+    verifier: str | None = None  # the deployable verifier that also ranked the candidates, if any
+    verifier_curves: dict[str, dict[str, list[float]]] | None = None  # method -> set -> mean NRMSE of its pick per N
+
+
+def split_history(actions: Tensor, is_pad: Tensor, history: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Dataset action windows (T, history + chunk, A) starting ``history`` frames before each tuple, with LeRobot's
+    ``action_is_pad`` (T, history + chunk) → the executed actions before the tuple (T, history, A), left-padded, how
+    many of them lie in the tuple's episode (T,), and the ground-truth chunk (T, chunk, A)."""
+    if actions.shape[1] <= history:
+        raise ValueError(f"action windows of {actions.shape[1]} frames hold no chunk after a history of {history}")
+    return actions[:, :history], (~is_pad[:, :history].bool()).sum(1), actions[:, history:]
+
+
+def history_groups(batch: dict[str, Any]) -> list[tuple[list[int], Tensor | None]]:
+    """The tuples grouped by the length of their history (``history`` / ``history_len`` in the batch), each group
+    with the valid part of its history, as inference passes it (None: no executed action yet); one group of every
+    tuple, without history, when the batch has none."""
+    t = len(batch["task"])
+    if "history_len" not in batch:
+        return [(list(range(t)), None)]
+    lens, hist = batch["history_len"].tolist(), batch["history"]
+    groups = []
+    for n in sorted(set(lens)):
+        rows = [i for i in range(t) if lens[i] == n]
+        groups.append((rows, hist[rows, hist.shape[1] - n :] if n else None))
+    return groups
 
 
 @torch.no_grad()
 def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], methods: list[str], k: int,
-                    max_prompts: int = 8, seed: int = 0, progress: Any = None) -> ScalingLawResult:  # fmt: skip
-    """``policy``: an RL2Policy with ``verifier.type=oracle`` and rephrases; ``batch``: T preprocessed observations
-    with their ground-truth ``action`` chunks (T, chunk, A)."""
-    from lerobot_rl2.data.rephrases import prompts_for
+                    max_prompts: int = 8, seed: int = 0, progress: Any = None,
+                    verifier: Any = None) -> ScalingLawResult:  # fmt: skip
+    """``policy``: an RL2Policy with rephrases; ``batch``: T preprocessed observations with their ground-truth
+    ``action`` chunks (T, chunk, A) and, for ``verifier``, their ``history`` / ``history_len``
+    (:func:`split_history`). The oracle picks the candidate closest to the ground truth; ``verifier`` (a
+    :class:`~lerobot_rl2.heads.verifiers.Verifier`) ranks the same candidates: the planner draws them again from the
+    same seed for each."""
+    from lerobot_rl2.heads.verifiers import OracleVerifier
 
     planner, cfg = policy._planner, policy.config
+    own = planner.verifier
     gt = batch["action"].float()
-    tasks = list(batch["task"])
+    tasks, groups = list(batch["task"]), history_groups(batch)
+    rankers = {"oracle": OracleVerifier(), **({"verifier": verifier} if verifier is not None else {})}
+    try:
+        base = _picks(planner, cfg, policy._rephrases, batch, groups, tasks, "vanilla", 1, max_prompts, seed,
+                      {"oracle": rankers["oracle"]})["oracle"][:, : gt.shape[1]]  # fmt: skip
+        scale = base.amax(0) - gt.amin(0)
+        base_err = nrmse(base, gt, scale).numpy()
+        order = np.argsort(base_err)
+        success, failure = order[:k].tolist(), order[-k:][::-1].tolist()
+        curves = {name: {m: {"failure": [], "success": []} for m in methods} for name in rankers}
+        for method in methods:
+            for n in samples:
+                picks = _picks(planner, cfg, policy._rephrases, batch, groups, tasks, METHOD_MODES[method], n,
+                               max_prompts, seed, rankers)  # fmt: skip
+                for name, chosen in picks.items():
+                    err = nrmse(chosen[:, : gt.shape[1]], gt, scale).numpy()
+                    curves[name][method]["failure"].append(float(err[failure].mean()))
+                    curves[name][method]["success"].append(float(err[success].mean()))
+                if progress is not None:
+                    progress.update(1)
+    finally:
+        planner.verifier, cfg.mode = own, "vanilla"
+    oracle = curves["oracle"]
+    fits = {m: {s: fit_exp_power_law(np.array(samples), np.array(c[s])) for s in c} for m, c in oracle.items()}
+    name = None if verifier is None else verifier.name
+    return ScalingLawResult(base_err, failure, success, oracle, fits, list(samples), name, curves.get("verifier"))
 
-    def pick(mode: str, n: int) -> Tensor:
-        cfg.mode = mode
-        p, s = split_for(n, max_prompts) if mode in ("rephrase", "rbf", "compose_always") else (1, n)
-        cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = p, s
-        prompts = [prompts_for(policy._rephrases, t, t, p) for t in tasks]
-        torch.manual_seed(seed)
-        chosen, _, _ = planner.plan(batch, prompts, step=0)
-        return chosen.float().cpu()[:, : gt.shape[1]]
 
-    base = pick("vanilla", 1)
-    scale = base.amax(0) - gt.amin(0)
-    base_err = nrmse(base, gt, scale).numpy()
-    order = np.argsort(base_err)
-    success, failure = order[:k].tolist(), order[-k:][::-1].tolist()
-    curves: dict[str, dict[str, list[float]]] = {}
-    for method in methods:
-        curves[method] = {"failure": [], "success": []}
-        for n in samples:
-            err = nrmse(pick(METHOD_MODES[method], n), gt, scale).numpy()
-            curves[method]["failure"].append(float(err[failure].mean()))
-            curves[method]["success"].append(float(err[success].mean()))
-            if progress is not None:
-                progress.update(1)
-    fits = {m: {s: fit_exp_power_law(np.array(samples), np.array(c[s])) for s in c} for m, c in curves.items()}
-    cfg.mode = "vanilla"
-    return ScalingLawResult(base_err, failure, success, curves, fits, list(samples))
+def _picks(planner: Any, cfg: Any, rephrases: Any, batch: dict[str, Any], groups: list, tasks: list[str], mode: str,
+           n: int, max_prompts: int, seed: int, rankers: dict[str, Any]) -> dict[str, Tensor]:  # fmt: skip
+    """Per ranker, the chunk it picks (T, chunk, A) among N candidates of ``mode``. Each history group's candidates
+    are drawn from ``seed`` + its index, again for every ranker, so that all rankers choose among the same ones."""
+    from lerobot_rl2.data.rephrases import prompts_for
+    from lerobot_rl2.inference.planner import rows_of
+
+    cfg.mode = mode
+    p, s = split_for(n, max_prompts) if mode in ("rephrase", "rbf", "compose_always") else (1, n)
+    cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = p, s
+    out: dict[str, Tensor] = {}
+    for g, (rows, history) in enumerate(groups):
+        sub = rows_of(batch, rows, len(tasks))
+        prompts = [prompts_for(rephrases, tasks[i], tasks[i], p) for i in rows]
+        for name, ranker in rankers.items():
+            planner.verifier = ranker
+            torch.manual_seed(seed + g)
+            chosen = planner.plan(sub, prompts, step=0, history=history)[0].float().cpu()
+            if name not in out:
+                out[name] = torch.zeros(len(tasks), *chosen.shape[1:])
+            out[name][rows] = chosen
+    return out
 
 
 def plot_scaling_law(res: ScalingLawResult, path: Any) -> None:
@@ -115,8 +171,11 @@ def plot_scaling_law(res: ScalingLawResult, path: Any) -> None:
             f = res.fits[method][which]
             ax.plot(n, c[which], "o", color=color, label=f"{method} (b={f['b']:.2f}, R²={f['r2']:.2f})")
             ax.plot(grid, np.exp(f["a"] * grid ** f["b"]), "-", color=color, alpha=0.6)
+            if res.verifier_curves is not None:
+                ax.plot(n, res.verifier_curves[method][which], "x--", color=color, alpha=0.8,
+                        label=f"{method}, {res.verifier} verifier's pick")  # fmt: skip
         ax.set_xscale("log", base=2)
-        ax.set_xlabel("samples N (oracle verifier)")
+        ax.set_xlabel("samples N (o: the oracle's pick, x: the verifier's)" if res.verifier else "samples N (oracle)")
         ax.set_ylabel("mean NRMSE")
         ax.set_title(f"{which} tuples (k={len(res.failure)})")
         ax.legend(fontsize=7)
@@ -134,4 +193,11 @@ def table_markdown(res: ScalingLawResult) -> str:
             f = res.fits[m][which]
             lines.append(f"| {m} | " + " | ".join(f"{v:.4f}" for v in c[which]) + f" | {f['a']:.3f} | {f['b']:.3f} |")
         lines.append("")
+        if res.verifier_curves is not None:
+            lines += [f"Picked by the `{res.verifier}` verifier among the same candidates:", "",
+                      "| method | " + " | ".join(f"N={n}" for n in res.samples) + " |",
+                      "|---|" + "---:|" * len(res.samples)]  # fmt: skip
+            lines += [f"| {m} | " + " | ".join(f"{v:.4f}" for v in c[which]) + " |"
+                      for m, c in res.verifier_curves.items()]  # fmt: skip
+            lines.append("")
     return "\n".join(lines)

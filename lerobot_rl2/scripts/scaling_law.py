@@ -6,6 +6,9 @@ success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section 
         --rephrases_path=rl2:rephrases_piperx.yaml --tuples=256 --k=64 --output_dir=outputs/scaling_law
 
 Writes ``scaling_law.md`` (table + fits), ``scaling_law.json`` and ``scaling_law.png`` (one panel per tuple set).
+``--verifier_pick=true`` also ranks the same candidates by the checkpoint's own verifier (``--policy.verifier`` of
+``--policy_path``, e.g. a ``verifier/pretrained_model`` of ``rl2-pipeline``), each tuple with its executed-action
+history read from the dataset, as inference gives it.
 """
 
 from __future__ import annotations
@@ -40,13 +43,11 @@ class ScalingLawConfig:
     output_dir: str = "outputs/rl2_scaling_law"
     seed: int = 0
     device: str = "cpu"
+    # also the pick of the checkpoint's own verifier among the same candidates (its curve beside the oracle's)
+    verifier_pick: bool = False
 
 
 def run(cfg: ScalingLawConfig) -> Path:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from torch.utils.data import default_collate
-
-    from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
     from lerobot_rl2.evidence.scaling_law import plot_scaling_law, run_scaling_law, table_markdown
 
     for name in ("policy_path", "repo_id"):
@@ -55,30 +56,65 @@ def run(cfg: ScalingLawConfig) -> Path:
     bad = [m for m in cfg.methods if m not in METHOD_MODES]
     if bad or 2 * cfg.k > cfg.tuples:
         raise SystemExit(f"rl2-scaling-law: methods must be in {list(METHOD_MODES)} and 2k <= tuples (got {bad})")
-    pcfg = RL2Config.from_pretrained(cfg.policy_path)
-    pcfg.verifier.type, pcfg.rephrases_path, pcfg.device = "oracle", cfg.rephrases_path, cfg.device
-    policy = RL2Policy.from_pretrained(cfg.policy_path, config=pcfg).eval()
-    pre, _ = make_rl2_pre_post_processors(policy.config)
-    meta = LeRobotDataset(cfg.repo_id, root=cfg.root).meta
-    chunk = policy.config.chunk_size
-    ds = LeRobotDataset(cfg.repo_id, root=cfg.root, delta_timestamps={"action": [i / meta.fps for i in range(chunk)]})
-    idx = np.linspace(0, len(ds) - 1, cfg.tuples).round().astype(int)
-    keys = [*policy.config.input_features, "action", "task"]
-    frames = [{k: ds[int(i)][k] for k in keys} for i in tqdm(idx, desc="tuples", unit="frame")]
-    batch = pre(default_collate(frames))
+    policy = _load_policy(cfg)
+    batch = _tuples(cfg, policy)
     total = len(cfg.methods) * len(cfg.samples)
+    verifier = policy._planner.verifier if cfg.verifier_pick else None
     with tqdm(total=total, desc="rl2-scaling-law", unit="curve point") as bar:
-        res = run_scaling_law(policy, batch, cfg.samples, cfg.methods, cfg.k, cfg.max_prompts, cfg.seed, bar)
+        res = run_scaling_law(policy, batch, cfg.samples, cfg.methods, cfg.k, cfg.max_prompts, cfg.seed, bar,
+                              verifier=verifier)  # fmt: skip
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     payload = {**{k: v for k, v in asdict(res).items() if k != "base_nrmse"},
                "base_nrmse": res.base_nrmse.tolist(), "config": asdict(cfg)}  # fmt: skip
     (out / "scaling_law.json").write_text(json.dumps(payload, indent=2))
-    text = f"# Test-time scaling law ({cfg.tuples} tuples, k={cfg.k}, oracle verifier)\n\n" + table_markdown(res)
+    picked = f"oracle verifier{f' and the {res.verifier} verifier' if res.verifier else ''}"
+    text = f"# Test-time scaling law ({cfg.tuples} tuples, k={cfg.k}, {picked})\n\n" + table_markdown(res)
     (out / "scaling_law.md").write_text(text)
     plot_scaling_law(res, out / "scaling_law.png")
     print(text)
     return out
+
+
+def _load_policy(cfg: ScalingLawConfig):
+    """The checkpoint with the scaling law's rephrases; its own verifier for ``--verifier_pick``, else the oracle."""
+    from lerobot_rl2 import RL2Config, RL2Policy
+
+    pcfg = RL2Config.from_pretrained(cfg.policy_path)
+    if cfg.verifier_pick and pcfg.verifier.type == "oracle":
+        raise SystemExit("rl2-scaling-law: --verifier_pick=true compares a deployable verifier with the oracle, and "
+                         f"{cfg.policy_path} has --policy.verifier.type=oracle; give a checkpoint with its own "
+                         "verifier (e.g. <run>/verifier/pretrained_model)")  # fmt: skip
+    if not cfg.verifier_pick:
+        pcfg.verifier.type = "oracle"
+    pcfg.rephrases_path, pcfg.device = cfg.rephrases_path, cfg.device
+    return RL2Policy.from_pretrained(cfg.policy_path, config=pcfg).eval()
+
+
+def _tuples(cfg: ScalingLawConfig, policy) -> dict:
+    """T evenly spaced dataset frames, preprocessed, with their ground-truth chunks (and, for ``--verifier_pick``,
+    the executed actions before each: ``history`` / ``history_len``)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from torch.utils.data import default_collate
+
+    from lerobot_rl2 import make_rl2_pre_post_processors
+    from lerobot_rl2.evidence.scaling_law import split_history
+
+    pre, _ = make_rl2_pre_post_processors(policy.config)
+    meta = LeRobotDataset(cfg.repo_id, root=cfg.root).meta
+    chunk = policy.config.chunk_size
+    h = policy.config.verifier.contrastive_history if cfg.verifier_pick else 0
+    window = {"action": [i / meta.fps for i in range(-h, chunk)]}
+    ds = LeRobotDataset(cfg.repo_id, root=cfg.root, delta_timestamps=window)
+    idx = np.linspace(0, len(ds) - 1, cfg.tuples).round().astype(int)
+    keys = [*policy.config.input_features, "action", "action_is_pad", "task"]
+    frames = [{k: ds[int(i)][k] for k in keys} for i in tqdm(idx, desc="tuples", unit="frame")]
+    raw = default_collate(frames)
+    history, history_len, raw["action"] = split_history(raw["action"], raw.pop("action_is_pad"), h)
+    batch = pre(raw)
+    if cfg.verifier_pick:
+        batch["history"], batch["history_len"] = history, history_len
+    return batch
 
 
 def main() -> None:

@@ -238,7 +238,7 @@ def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
     from lerobot_rl2.data.rephrases import load_rephrases, phrasings
 
     out, _ = smoke
-    ckpt = out / "steering" / "checkpoints" / "last" / "pretrained_model"
+    ckpt = out / "verifier" / "pretrained_model"  # the steering head and the contrastive verifier
     # the demos were recorded with several phrasings per task: give each of them its task's test-time rephrases
     rephrases, trained = load_rephrases(SUITES["piperx"].rephrases), load_rephrases(SUITES["piperx"].instructions)
     table = {p: phrasings(rephrases, ps[0])[1:] for ps in trained.values() for p in ps}
@@ -246,7 +246,7 @@ def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
     r = subprocess.run([str(BIN / "rl2-scaling-law"), f"--policy_path={ckpt}",
                         f"--rephrases_path={tmp_path / 'rephrases.yaml'}", "--repo_id=local/rl2_pipeline_demos",
                         f"--root={out / 'demos'}", "--tuples=16", "--k=4", "--samples=[1,2,4]",
-                        f"--output_dir={out / 'scaling'}"],
+                        "--verifier_pick=true", f"--output_dir={out / 'scaling'}"],
                        capture_output=True, text=True, env=ENV, timeout=900)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "scaling" / "scaling_law.json").read_text())
@@ -256,8 +256,14 @@ def test_scaling_law_and_its_plot_on_the_smoke_run(smoke, tmp_path):
     assert base[res["failure"]].min() >= base[res["success"]].max()  # sets from the base's own error
     for c in res["curves"].values():
         assert all(len(c[s]) == 3 and all(np.isfinite(c[s])) for s in ("failure", "success"))
+    # the contrastive verifier ranked the same candidates, each tuple with its history from the dataset
+    assert res["verifier"] == "contrastive" and set(res["verifier_curves"]) == set(res["curves"])
+    for m, c in res["verifier_curves"].items():
+        for s in ("failure", "success"):
+            assert c[s][0] == res["curves"][m][s][0] and len(c[s]) == 3  # N = 1: one candidate, the same pick
     assert (out / "scaling" / "scaling_law.png").stat().st_size > 10_000
-    assert "### failure tuples" in (out / "scaling" / "scaling_law.md").read_text()
+    text = (out / "scaling" / "scaling_law.md").read_text()
+    assert "### failure tuples" in text and "Picked by the `contrastive` verifier among the same candidates" in text
 
 
 def test_an_output_dir_of_another_scale_or_suite_is_refused(smoke):
