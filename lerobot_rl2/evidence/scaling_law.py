@@ -16,7 +16,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -63,6 +63,16 @@ class ScalingLawResult:
     samples: list[int]
     verifier: str | None = None  # the deployable verifier that also ranked the candidates, if any
     verifier_curves: dict[str, dict[str, list[float]]] | None = None  # method -> set -> mean NRMSE of its pick per N
+    # ranker ("oracle" / "verifier") -> method -> set -> per N, the NRMSE of its pick at each of the set's tuples
+    tuple_errors: dict[str, dict[str, dict[str, list[list[float]]]]] = field(default_factory=dict)
+
+
+def result_from_json(payload: dict[str, Any]) -> ScalingLawResult:
+    """A :class:`ScalingLawResult` from the ``scaling_law.json`` ``rl2-scaling-law`` wrote."""
+    names = [f.name for f in fields(ScalingLawResult)]
+    res = ScalingLawResult(**{k: payload[k] for k in names if k in payload})
+    res.base_nrmse = np.asarray(payload["base_nrmse"])
+    return res
 
 
 def split_history(actions: Tensor, is_pad: Tensor, history: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -113,14 +123,16 @@ def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], meth
         order = np.argsort(base_err)
         success, failure = order[:k].tolist(), order[-k:][::-1].tolist()
         curves = {name: {m: {"failure": [], "success": []} for m in methods} for name in rankers}
+        errors = {name: {m: {"failure": [], "success": []} for m in methods} for name in rankers}
         for method in methods:
             for n in samples:
                 picks = _picks(planner, cfg, policy._rephrases, batch, groups, tasks, METHOD_MODES[method], n,
                                max_prompts, seed, rankers)  # fmt: skip
                 for name, chosen in picks.items():
                     err = nrmse(chosen[:, : gt.shape[1]], gt, scale).numpy()
-                    curves[name][method]["failure"].append(float(err[failure].mean()))
-                    curves[name][method]["success"].append(float(err[success].mean()))
+                    for which, rows in (("failure", failure), ("success", success)):
+                        curves[name][method][which].append(float(err[rows].mean()))
+                        errors[name][method][which].append([round(float(e), 6) for e in err[rows]])
                 if progress is not None:
                     progress.update(1)
     finally:
@@ -128,7 +140,47 @@ def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], meth
     oracle = curves["oracle"]
     fits = {m: {s: fit_exp_power_law(np.array(samples), np.array(c[s])) for s in c} for m, c in oracle.items()}
     name = None if verifier is None else verifier.name
-    return ScalingLawResult(base_err, failure, success, oracle, fits, list(samples), name, curves.get("verifier"))
+    return ScalingLawResult(base_err, failure, success, oracle, fits, list(samples), name, curves.get("verifier"),
+                            errors)  # fmt: skip
+
+
+def paired_picks(res: ScalingLawResult, n: int, reference: str = "rephrase") -> list[dict[str, Any]]:
+    """At N = ``n``, per tuple set, paired by tuple: each method's pick against ``reference``'s (the oracle's picks,
+    then the verifier's), and the verifier's pick against a single candidate (N = 1, a pick at random): the mean NRMSE
+    of each side, on how many tuples each is the closer, and the exact sign test of those two counts."""
+    from lerobot_rl2.evidence.stats import exact_mcnemar
+
+    if n not in res.samples:
+        raise ValueError(f"N = {n} is not among the study's sample counts {res.samples}")
+    i, rows = res.samples.index(n), []
+
+    def pair(which: str, a_name: str, b_name: str, a: list[float], b: list[float]) -> None:
+        x, y = np.asarray(a), np.asarray(b)
+        closer_a, closer_b = int((x < y).sum()), int((y < x).sum())
+        rows.append({"set": which, "a": a_name, "b": b_name, "mean_a": float(x.mean()), "mean_b": float(y.mean()),
+                     "a_closer": closer_a, "b_closer": closer_b, "p": exact_mcnemar(closer_a, closer_b)})  # fmt: skip
+
+    for which in ("failure", "success"):
+        for ranker, errs in res.tuple_errors.items():
+            for m in errs:
+                if m != reference and reference in errs:
+                    pair(
+                        which, f"{m}, {ranker}", f"{reference}, {ranker}", errs[m][which][i], errs[reference][which][i]
+                    )
+        if "verifier" in res.tuple_errors and 1 in res.samples:
+            j = res.samples.index(1)
+            for m, e in res.tuple_errors["verifier"].items():
+                pair(which, f"{m}, verifier at N = {n}", f"{m}, N = 1", e[which][i], e[which][j])
+    return rows
+
+
+def paired_markdown(rows: list[dict[str, Any]], n: int) -> str:
+    """:func:`paired_picks` as a table."""
+    lines = [f"### Paired by tuple at N = {n}", "", "| tuples | a | b | mean NRMSE a | mean NRMSE b | a closer | "
+             "b closer | exact sign test p |", "|---|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines += [f"| {r['set']} | {r['a']} | {r['b']} | {r['mean_a']:.4f} | {r['mean_b']:.4f} | {r['a_closer']} | "
+              f"{r['b_closer']} | {r['p']:.3g} |" for r in rows]  # fmt: skip
+    return "\n".join([*lines, ""])
 
 
 def _picks(planner: Any, cfg: Any, rephrases: Any, batch: dict[str, Any], groups: list, tasks: list[str], mode: str,

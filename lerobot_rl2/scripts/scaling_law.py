@@ -8,14 +8,16 @@ success tuples of a LeRobot dataset, with exp(a·N^b) fits (the paper's Section 
 Writes ``scaling_law.md`` (table + fits), ``scaling_law.json`` and ``scaling_law.png`` (one panel per tuple set).
 ``--verifier_pick=true`` also ranks the same candidates by the checkpoint's own verifier (``--policy.verifier`` of
 ``--policy_path``, e.g. a ``verifier/pretrained_model`` of ``rl2-pipeline``), each tuple with its executed-action
-history read from the dataset, as inference gives it.
+history read from the dataset, as inference gives it; ``--paired_at=<N>`` adds tuple-by-tuple comparisons of the
+picks at that N (exact sign tests). ``--from_json=<dir>/scaling_law.json`` writes a study's tables and plot again
+from its JSON alone.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -25,7 +27,14 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_rl2.configs import bundled
-from lerobot_rl2.evidence.scaling_law import METHOD_MODES
+from lerobot_rl2.evidence.scaling_law import (
+    METHOD_MODES,
+    ScalingLawResult,
+    paired_markdown,
+    paired_picks,
+    plot_scaling_law,
+    table_markdown,
+)
 
 
 @dataclass
@@ -45,17 +54,25 @@ class ScalingLawConfig:
     device: str = "cpu"
     # also the pick of the checkpoint's own verifier among the same candidates (its curve beside the oracle's)
     verifier_pick: bool = False
+    paired_at: int | None = None  # an N of --samples: the picks there compared tuple by tuple (exact sign tests)
+    # a scaling_law.json written before: its tables and plot written again from it alone (no model, no dataset)
+    from_json: str | None = None
 
 
 def run(cfg: ScalingLawConfig) -> Path:
-    from lerobot_rl2.evidence.scaling_law import plot_scaling_law, run_scaling_law, table_markdown
+    from lerobot_rl2.evidence.scaling_law import result_from_json, run_scaling_law
 
-    for name in ("policy_path", "repo_id"):
+    for name in () if cfg.from_json else ("policy_path", "repo_id"):
         if not getattr(cfg, name):
             raise SystemExit(f"rl2-scaling-law: --{name} is required")
     bad = [m for m in cfg.methods if m not in METHOD_MODES]
     if bad or 2 * cfg.k > cfg.tuples:
         raise SystemExit(f"rl2-scaling-law: methods must be in {list(METHOD_MODES)} and 2k <= tuples (got {bad})")
+    if cfg.paired_at is not None and cfg.paired_at not in cfg.samples:
+        raise SystemExit(f"rl2-scaling-law: --paired_at={cfg.paired_at} is not in --samples={cfg.samples}")
+    if cfg.from_json:  # the study's own --paired_at, written wherever --output_dir says
+        payload = json.loads(Path(cfg.from_json).read_text())
+        return write_study(result_from_json(payload), replace(cfg, paired_at=payload["config"].get("paired_at")))
     policy = _load_policy(cfg)
     batch = _tuples(cfg, policy)
     total = len(cfg.methods) * len(cfg.samples)
@@ -63,13 +80,23 @@ def run(cfg: ScalingLawConfig) -> Path:
     with tqdm(total=total, desc="rl2-scaling-law", unit="curve point") as bar:
         res = run_scaling_law(policy, batch, cfg.samples, cfg.methods, cfg.k, cfg.max_prompts, cfg.seed, bar,
                               verifier=verifier)  # fmt: skip
+    return write_study(res, cfg)
+
+
+def write_study(res: ScalingLawResult, cfg: ScalingLawConfig) -> Path:
+    """``scaling_law.json`` (every pick's error: what the tables are computed from), ``scaling_law.md`` and the plot."""
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     payload = {**{k: v for k, v in asdict(res).items() if k != "base_nrmse"},
                "base_nrmse": res.base_nrmse.tolist(), "config": asdict(cfg)}  # fmt: skip
-    (out / "scaling_law.json").write_text(json.dumps(payload, indent=2))
     picked = f"oracle verifier{f' and the {res.verifier} verifier' if res.verifier else ''}"
-    text = f"# Test-time scaling law ({cfg.tuples} tuples, k={cfg.k}, {picked})\n\n" + table_markdown(res)
+    text = f"# Test-time scaling law ({len(res.base_nrmse)} tuples, k={len(res.failure)}, {picked})\n\n"
+    text += table_markdown(res)
+    if cfg.paired_at is not None:
+        payload["paired"] = paired_picks(res, cfg.paired_at)
+        text += "\n" + paired_markdown(payload["paired"], cfg.paired_at)
+    if not cfg.from_json:  # a table written again from its JSON leaves the JSON as it was
+        (out / "scaling_law.json").write_text(json.dumps(payload) + "\n")
     (out / "scaling_law.md").write_text(text)
     plot_scaling_law(res, out / "scaling_law.png")
     print(text)

@@ -5,6 +5,7 @@ its own history."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +15,11 @@ from torch import Tensor
 
 from lerobot_rl2 import RL2Config, RL2Policy, make_rl2_pre_post_processors
 from lerobot_rl2.evidence.scaling_law import (
+    ScalingLawResult,
     fit_exp_power_law,
     history_groups,
     nrmse,
+    paired_picks,
     run_scaling_law,
     split_for,
     split_history,
@@ -66,6 +69,7 @@ def test_tuples_are_grouped_by_history_length_with_the_valid_part_only():
     assert history_groups({"task": ["t"] * 2}) == [([0, 1], None)]
 
 
+REPO = Path(__file__).resolve().parents[3]
 TASK = "pick up the red cube and put it in the toolbox"
 REPHRASES = {TASK: ["grab the red block and drop it into the toolbox", "move the red cube to the toolbox",
                     "put the red cube inside the tool box"]}  # fmt: skip
@@ -139,3 +143,46 @@ def test_verifier_pick_on_a_checkpoint_whose_verifier_is_the_oracle_is_refused(t
     RL2Policy(cfg).save_pretrained(tmp_path / "ckpt")
     with pytest.raises(SystemExit, match=r"has --policy.verifier.type=oracle; give a checkpoint with its own verifier"):
         run(ScalingLawConfig(policy_path=str(tmp_path / "ckpt"), repo_id="local/none", verifier_pick=True))
+
+
+def _result(errors: dict, samples: list[int]) -> ScalingLawResult:
+    return ScalingLawResult(np.zeros(6), [0, 1, 2], [3, 4, 5], {}, {}, samples, "spy", None, errors)
+
+
+def test_paired_picks_count_on_which_tuples_each_side_is_closer():
+    same = {"failure": [[0.5, 0.5, 0.5], [0.3, 0.3, 0.3]], "success": [[0.1, 0.1, 0.1], [0.1, 0.1, 0.1]]}
+    errors = {
+        "oracle": {"rephrase": same, "rl2": {"failure": [[0.5] * 3, [0.2, 0.3, 0.1]], "success": same["success"]}},
+        "verifier": {"rephrase": same, "rl2": same},
+    }
+    rows = {(r["set"], r["a"], r["b"]): r for r in paired_picks(_result(errors, [1, 4]), 4)}
+    r = rows[("failure", "rl2, oracle", "rephrase, oracle")]
+    assert (r["a_closer"], r["b_closer"], r["p"]) == (2, 0, 0.5)  # the tie is neither's; exact two-sided 2 : 0
+    assert r["mean_a"] == pytest.approx(0.2) and r["mean_b"] == pytest.approx(0.3)
+    r = rows[("failure", "rephrase, verifier at N = 4", "rephrase, N = 1")]
+    assert (r["a_closer"], r["b_closer"]) == (3, 0)
+    assert (rows[("success", "rl2, verifier", "rephrase, verifier")]["a_closer"], len(rows)) == (0, 8)
+    with pytest.raises(ValueError, match=r"N = 8 is not among the study's sample counts \[1, 4\]"):
+        paired_picks(_result(errors, [1, 4]), 8)
+
+
+def test_a_study_written_again_from_its_json_gives_the_same_tables(study, tmp_path):
+    from lerobot_rl2.scripts.scaling_law import ScalingLawConfig, run, write_study
+
+    policy, batch = study
+    res = run_scaling_law(policy, batch, [1, 2], ["repeated", "rephrase"], 2, max_prompts=2, verifier=OracleVerifier())
+    write_study(res, ScalingLawConfig(output_dir=str(tmp_path / "a"), paired_at=2))
+    written = (tmp_path / "a" / "scaling_law.json").read_text()
+    assert "### Paired by tuple at N = 2" in (tmp_path / "a" / "scaling_law.md").read_text()
+    run(ScalingLawConfig(from_json=str(tmp_path / "a" / "scaling_law.json"), output_dir=str(tmp_path / "a")))
+    assert (tmp_path / "a" / "scaling_law.json").read_text() == written  # the JSON is the record, left as it was
+    run(ScalingLawConfig(from_json=str(tmp_path / "a" / "scaling_law.json"), output_dir=str(tmp_path / "b")))
+    assert (tmp_path / "b" / "scaling_law.md").read_text() == (tmp_path / "a" / "scaling_law.md").read_text()
+
+
+@pytest.mark.parametrize("study_json", sorted(REPO.glob("docs/results/**/scaling_law.json")), ids=str)
+def test_each_published_study_is_its_json_tables(study_json, tmp_path):
+    from lerobot_rl2.scripts.scaling_law import ScalingLawConfig, run
+
+    run(ScalingLawConfig(from_json=str(study_json), output_dir=str(tmp_path)))
+    assert (tmp_path / "scaling_law.md").read_text() == (study_json.parent / "scaling_law.md").read_text()
