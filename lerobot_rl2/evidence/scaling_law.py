@@ -4,12 +4,14 @@
    per-tuple NRMSE (paper eq. 1): ``sqrt(mean_i ((a_i − a*_i) / (max_T a_i − min_T a*_i))²)`` over the flattened
    chunk, the ranges taken over the T tuples (base actions for max, ground truth for min);
 2. the top-k tuples by NRMSE form the *failure* set, the bottom-k the *success* set;
-3. for every method (``repeated``, ``rephrase``, ``rbf``, ``rl``, ``concat``, ``rl2`` = compositional steering) and
+3. the curves draw their candidates from other seeds than that sample (:data:`CURVE_SEED_OFFSET`): N = 1 is a fresh
+   sample, not the one that put a tuple in its set, whose error is extreme by selection;
+4. for every method (``repeated``, ``rephrase``, ``rbf``, ``rl``, ``concat``, ``rl2`` = compositional steering) and
    every sample count N, the oracle picks the candidate closest to a*; the mean NRMSE of the pick per set is the
    curve;
-4. each curve is fitted with the exponentiated power law ``e(N) = exp(a · N^b)`` (as in RoboMonkey / Large Language
+5. each curve is fitted with the exponentiated power law ``e(N) = exp(a · N^b)`` (as in RoboMonkey / Large Language
    Monkeys; a < 0, b > 0 for a decreasing error);
-5. optionally (``verifier``), the same candidates are also ranked by a deployable verifier (the checkpoint's own),
+6. optionally (``verifier``), the same candidates are also ranked by a deployable verifier (the checkpoint's own),
    given each tuple's executed-action history from the dataset: its curve against the oracle's is what a verifier
    leaves of the candidates' headroom.
 """
@@ -23,6 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+CURVE_SEED_OFFSET = 1_000_003  # the curves' seeds start here, past the set-choosing sample's (one seed per group)
 METHOD_MODES = {"repeated": "repeated", "rephrase": "rephrase", "rbf": "rbf", "rl": "rl", "concat": "concat",
                 "rl2": "compose_always"}  # fmt: skip
 
@@ -127,7 +130,7 @@ def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], meth
         for method in methods:
             for n in samples:
                 picks = _picks(planner, cfg, policy._rephrases, batch, groups, tasks, METHOD_MODES[method], n,
-                               max_prompts, seed, rankers)  # fmt: skip
+                               max_prompts, seed + CURVE_SEED_OFFSET, rankers)  # fmt: skip
                 for name, chosen in picks.items():
                     err = nrmse(chosen[:, : gt.shape[1]], gt, scale).numpy()
                     for which, rows in (("failure", failure), ("success", success)):

@@ -112,6 +112,9 @@ def test_the_oracle_as_verifier_picks_what_the_oracle_picks_among_the_redrawn_ca
     res = run_scaling_law(policy, batch, [1, 2, 4], ["repeated", "rephrase", "rl2"], 2, max_prompts=2,
                           verifier=OracleVerifier())  # fmt: skip
     assert res.verifier == "oracle" and res.verifier_curves == res.curves  # the same candidates for both rankers
+    # N = 1 is a fresh sample, not the one that chose the sets (its error on the failure tuples is extreme by choice)
+    fresh, chose = res.tuple_errors["oracle"]["repeated"]["failure"][0], res.base_nrmse[res.failure]
+    assert not np.allclose(fresh, chose, atol=1e-5)
     assert policy._planner.verifier is own and policy.config.mode == "vanilla"  # the policy is left as it was
     plain = run_scaling_law(policy, {k: v for k, v in batch.items() if not k.startswith("history")}, [1, 2],
                             ["repeated"], 2)  # fmt: skip
