@@ -116,11 +116,11 @@ def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], meth
     planner, cfg = policy._planner, policy.config
     own = planner.verifier
     gt = batch["action"].float()
-    tasks, groups = list(batch["task"]), history_groups(batch)
+    groups = history_groups(batch)
     rankers = {"oracle": OracleVerifier(), **({"verifier": verifier} if verifier is not None else {})}
     try:
-        base = _picks(planner, cfg, policy._rephrases, batch, groups, tasks, "vanilla", 1, max_prompts, seed,
-                      {"oracle": rankers["oracle"]})["oracle"][:, : gt.shape[1]]  # fmt: skip
+        base = _picks(policy, batch, groups, "vanilla", 1, max_prompts, seed, {"oracle": rankers["oracle"]})
+        base = base["oracle"][:, : gt.shape[1]]
         scale = base.amax(0) - gt.amin(0)
         base_err = nrmse(base, gt, scale).numpy()
         order = np.argsort(base_err)
@@ -129,8 +129,8 @@ def run_scaling_law(policy: Any, batch: dict[str, Any], samples: list[int], meth
         errors = {name: {m: {"failure": [], "success": []} for m in methods} for name in rankers}
         for method in methods:
             for n in samples:
-                picks = _picks(planner, cfg, policy._rephrases, batch, groups, tasks, METHOD_MODES[method], n,
-                               max_prompts, seed + CURVE_SEED_OFFSET, rankers)  # fmt: skip
+                picks = _picks(policy, batch, groups, METHOD_MODES[method], n, max_prompts,
+                               seed + CURVE_SEED_OFFSET, rankers)  # fmt: skip
                 for name, chosen in picks.items():
                     err = nrmse(chosen[:, : gt.shape[1]], gt, scale).numpy()
                     for which, rows in (("failure", failure), ("success", success)):
@@ -165,11 +165,9 @@ def paired_picks(res: ScalingLawResult, n: int, reference: str = "rephrase") -> 
 
     for which in ("failure", "success"):
         for ranker, errs in res.tuple_errors.items():
-            for m in errs:
-                if m != reference and reference in errs:
-                    pair(
-                        which, f"{m}, {ranker}", f"{reference}, {ranker}", errs[m][which][i], errs[reference][which][i]
-                    )
+            others = [m for m in errs if m != reference] if reference in errs else []
+            for m in others:
+                pair(which, f"{m}, {ranker}", f"{reference}, {ranker}", errs[m][which][i], errs[reference][which][i])
         if "verifier" in res.tuple_errors and 1 in res.samples:
             j = res.samples.index(1)
             for m, e in res.tuple_errors["verifier"].items():
@@ -186,20 +184,21 @@ def paired_markdown(rows: list[dict[str, Any]], n: int) -> str:
     return "\n".join([*lines, ""])
 
 
-def _picks(planner: Any, cfg: Any, rephrases: Any, batch: dict[str, Any], groups: list, tasks: list[str], mode: str,
-           n: int, max_prompts: int, seed: int, rankers: dict[str, Any]) -> dict[str, Tensor]:  # fmt: skip
+def _picks(policy: Any, batch: dict[str, Any], groups: list, mode: str, n: int, max_prompts: int, seed: int,
+           rankers: dict[str, Any]) -> dict[str, Tensor]:  # fmt: skip
     """Per ranker, the chunk it picks (T, chunk, A) among N candidates of ``mode``. Each history group's candidates
     are drawn from ``seed`` + its index, again for every ranker, so that all rankers choose among the same ones."""
     from lerobot_rl2.data.rephrases import prompts_for
     from lerobot_rl2.inference.planner import rows_of
 
+    planner, cfg, tasks = policy._planner, policy.config, list(batch["task"])
     cfg.mode = mode
     p, s = split_for(n, max_prompts) if mode in ("rephrase", "rbf", "compose_always") else (1, n)
     cfg.sampling.num_prompts, cfg.sampling.samples_per_prompt = p, s
     out: dict[str, Tensor] = {}
     for g, (rows, history) in enumerate(groups):
         sub = rows_of(batch, rows, len(tasks))
-        prompts = [prompts_for(rephrases, tasks[i], tasks[i], p) for i in rows]
+        prompts = [prompts_for(policy._rephrases, tasks[i], tasks[i], p) for i in rows]
         for name, ranker in rankers.items():
             planner.verifier = ranker
             torch.manual_seed(seed + g)
